@@ -1,0 +1,204 @@
+//! The profile database (4.10)-(4.11): average velocities over a grid of (small, big)
+//! acceleration magnitudes, from the closed forms or from one simulated cycle per row.
+
+use rayon::prelude::*;
+use serde::{Deserialize, Serialize};
+
+use crate::error::Result;
+use crate::profile::{self, DesignPlant};
+use crate::spec::{
+    self, ActuatorSpec, ControlLaw, ControllerSpec, DatabaseSource, DesignKind, FrictionPair, FrictionSpec, GridSpec,
+    IntegratorSpec, JobSpec, MotionBlock, PlannerSpec, PlantSpec, ProfileKind,
+};
+
+/// What determines a database. A job's database is derived from the job's fields.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct DatabaseSpec {
+    pub plant: PlantSpec,
+    pub friction: FrictionPair,
+    #[serde(default)]
+    pub actuator: ActuatorSpec,
+    /// Default `stroke_exact`.
+    #[serde(default)]
+    pub design: DesignKind,
+    /// Default `analytic`.
+    #[serde(default)]
+    pub source: DatabaseSource,
+    #[serde(default)]
+    pub utorque_grid: GridSpec,
+    #[serde(default)]
+    pub contrarium_grid: GridSpec,
+    /// Integrator of the simulated rows.
+    #[serde(default)]
+    pub integrator: IntegratorSpec,
+}
+
+impl DatabaseSpec {
+    pub fn from_json(text: &str) -> Result<DatabaseSpec> {
+        spec::parse_json(text)
+    }
+
+    /// The database a (normalized) job plans with.
+    pub fn for_job(job: &JobSpec) -> DatabaseSpec {
+        DatabaseSpec {
+            plant: job.plant.clone(),
+            friction: job.friction.clone(),
+            actuator: job.actuator.clone(),
+            design: job.planner.design,
+            source: job.planner.database,
+            utorque_grid: job.planner.utorque_grid.clone(),
+            contrarium_grid: job.planner.contrarium_grid.clone(),
+            integrator: job.integrator.clone(),
+        }
+    }
+
+    pub fn normalize(mut self) -> Result<DatabaseSpec> {
+        self.plant.normalize("plant")?;
+        self.friction.normalize("friction")?;
+        self.actuator.normalize("actuator")?;
+        self.utorque_grid.normalize("utorque_grid")?;
+        self.contrarium_grid.normalize("contrarium_grid")?;
+        self.integrator.normalize("integrator")?;
+        Ok(self)
+    }
+
+    /// Key of the database: the hash of what determines its rows. Analytic rows depend on
+    /// neither the inner friction nor the integrator, so those are left out of the key.
+    pub fn key(&self) -> String {
+        let mut k = self.clone();
+        if k.source == DatabaseSource::Analytic {
+            k.friction.inner = FrictionSpec::None;
+            k.integrator = IntegratorSpec::default();
+        }
+        spec::hash_json(&k)
+    }
+}
+
+/// One grid point.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Row {
+    /// Small and big magnitudes [m/s^2].
+    pub small: f64,
+    pub big: f64,
+    /// The forward profile's step magnitudes [m/s^2].
+    pub accelerations: Vec<f64>,
+    /// [s]
+    pub cycle_time: f64,
+    /// Shell displacement per forward cycle [m] (backward: the negative).
+    pub displacement: f64,
+    /// [m/s]
+    pub average_velocity: f64,
+    /// Largest |x_m - x_M| over the cycle [m].
+    pub relative_position_peak: f64,
+    pub feasible: bool,
+    /// Why not, when infeasible.
+    pub violations: Vec<String>,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Database {
+    /// Hash of the normalized [`DatabaseSpec`] parts that determine the rows.
+    pub key: String,
+    pub source: DatabaseSource,
+    pub design: DesignKind,
+    /// Utorque rows (A1 = A4 = small, A2 = A3 = big), small-major order.
+    pub utorque: Vec<Row>,
+    /// Contrarium rows (A1 = big, A2 = small), small-major order.
+    pub contrarium: Vec<Row>,
+}
+
+/// The closed-form inputs for a plant and its ground friction.
+pub fn design_plant(plant: &PlantSpec, ground: &FrictionSpec, actuator: Option<&ActuatorSpec>) -> DesignPlant {
+    let (mu, mu_static) = ground.coefficients();
+    DesignPlant {
+        shell_mass: plant.capsule_mass,
+        inner_mass: plant.inner_mass,
+        half_stroke: plant.half_stroke,
+        end_stop: plant.end_stop(),
+        ground_load: plant.ground_normal_load(),
+        mu,
+        mu_static,
+        max_acceleration: actuator.map(|a| a.max_acceleration),
+    }
+}
+
+/// Builds every row; simulated rows run in parallel and are collected in grid order, so the
+/// result does not depend on the thread count.
+pub fn build(spec: &DatabaseSpec) -> Result<Database> {
+    let dp = design_plant(&spec.plant, &spec.friction.ground, Some(&spec.actuator));
+    let grid = |g: &GridSpec, profile: ProfileKind| -> Vec<(f64, f64, Vec<f64>, ProfileKind)> {
+        let (ns, nb) = (spec::grid_count(g.small), spec::grid_count(g.big));
+        let mut out = Vec::with_capacity(ns * nb);
+        for i in 0..ns {
+            for j in 0..nb {
+                let (s, b) = (spec::grid_value(g.small, i), spec::grid_value(g.big, j));
+                let acc = if profile.is_utorque() { vec![s, b, b, s] } else { vec![b, s] };
+                out.push((s, b, acc, profile));
+            }
+        }
+        out
+    };
+    let mut points = grid(&spec.utorque_grid, ProfileKind::UtorqueForward);
+    let n_u = points.len();
+    points.extend(grid(&spec.contrarium_grid, ProfileKind::ContrariumForward));
+    let rows: Vec<Row> = match spec.source {
+        DatabaseSource::Analytic => points.iter().map(|(s, b, acc, p)| analytic_row(&dp, spec.design, *s, *b, acc, *p)).collect(),
+        DatabaseSource::Simulated => {
+            points.par_iter().map(|(s, b, acc, p)| simulated_row(spec, &dp, *s, *b, acc, *p)).collect::<Result<Vec<_>>>()?
+        }
+    };
+    let mut rows = rows;
+    let contrarium = rows.split_off(n_u);
+    Ok(Database { key: spec.key(), source: spec.source, design: spec.design, utorque: rows, contrarium })
+}
+
+fn analytic_row(dp: &DesignPlant, kind: DesignKind, small: f64, big: f64, acc: &[f64], p: ProfileKind) -> Row {
+    let d = profile::design(dp, p, acc, kind, None);
+    Row {
+        small,
+        big,
+        accelerations: acc.to_vec(),
+        cycle_time: d.cycle_time,
+        displacement: d.displacement,
+        average_velocity: d.average_velocity,
+        relative_position_peak: d.relative_position_max.abs().max(d.relative_position_min.abs()),
+        feasible: d.feasible,
+        violations: d.violations,
+    }
+}
+
+/// One cycle with the spec's friction models, ideal drive, from rest.
+fn simulated_row(spec: &DatabaseSpec, dp: &DesignPlant, small: f64, big: f64, acc: &[f64], p: ProfileKind) -> Result<Row> {
+    let mut row = analytic_row(dp, spec.design, small, big, acc, p);
+    if !(row.cycle_time > 0.0) {
+        return Ok(row);
+    }
+    let job = JobSpec {
+        name: String::new(),
+        plant: spec.plant.clone(),
+        friction: spec.friction.clone(),
+        actuator: spec.actuator.clone(),
+        path: None,
+        motion: Some(vec![MotionBlock { profile: p, accelerations: acc.to_vec(), cycles: 1, design: Some(spec.design) }]),
+        duration: None,
+        planner: PlannerSpec { design: spec.design, ..PlannerSpec::default() },
+        controller: ControllerSpec { law: ControlLaw::Ideal, ..ControllerSpec::default() },
+        integrator: IntegratorSpec { output_dt: row.cycle_time, ..spec.integrator.clone() },
+    }
+    .normalize()?;
+    let r = crate::simulate::simulate(&job)?;
+    let disp = r.summary.final_state.capsule_position;
+    let peak = r.summary.relative_position_max.abs().max(r.summary.relative_position_min.abs());
+    row.displacement = disp;
+    row.average_velocity = disp / row.cycle_time;
+    row.relative_position_peak = peak;
+    if peak > spec.plant.end_stop() * (1.0 + 1e-9) {
+        row.violations.push(format!("simulated: the IM reaches the end stop ({peak:.6e} m)"));
+    }
+    if disp <= 0.0 {
+        row.violations.push(format!("simulated: the shell does not move forward ({disp:.6e} m)"));
+    }
+    row.feasible = row.violations.is_empty();
+    Ok(row)
+}

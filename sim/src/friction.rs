@@ -1,0 +1,130 @@
+//! Friction laws of one contact, with forces resolved from the contact's normal load.
+//!
+//! Coulomb and Stribeck are used as hybrid laws: the force below is the *sliding* force,
+//! and the integrator keeps a separate stick mode in which the force is whatever keeps the
+//! sliding velocity exactly zero (up to the break-away level F_s). That is why no sgn
+//! function appears here: the sliding direction comes from the mode, not from the sign of a
+//! velocity that is zero up to rounding. LuGre is smooth and carries a bristle state z.
+
+use crate::spec::FrictionSpec;
+
+/// A contact's friction law in forces [N] (levels already multiplied by the normal load).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Law {
+    None,
+    /// Kinetic level F_c [N], break-away level F_s [N].
+    Coulomb { fc: f64, fs: f64 },
+    /// F_c, F_s [N]; Stribeck velocity v_s [m/s]; exponent delta; viscous [N s/m].
+    Stribeck { fc: f64, fs: f64, vs: f64, delta: f64, viscous: f64 },
+    /// F_c, F_s [N]; v_s [m/s]; sigma0 [N/m], sigma1 [N s/m], sigma2 [N s/m].
+    Lugre { fc: f64, fs: f64, vs: f64, s0: f64, s1: f64, s2: f64 },
+}
+
+impl Law {
+    /// Resolves a (normalized) spec with the contact's normal load [N].
+    pub fn new(spec: &FrictionSpec, normal_load: f64) -> Law {
+        let (mu, mus) = spec.coefficients();
+        let (fc, fs) = (mu * normal_load, mus * normal_load);
+        match *spec {
+            FrictionSpec::None => Law::None,
+            FrictionSpec::Coulomb { .. } => Law::Coulomb { fc, fs },
+            FrictionSpec::Stribeck { stribeck_velocity, delta, viscous, .. } => {
+                Law::Stribeck { fc, fs, vs: stribeck_velocity, delta, viscous }
+            }
+            FrictionSpec::Lugre { stribeck_velocity, sigma0, sigma1, sigma2, .. } => {
+                Law::Lugre { fc, fs, vs: stribeck_velocity, s0: sigma0, s1: sigma1, s2: sigma2 }
+            }
+        }
+    }
+
+    /// True for the laws with a stick mode (Coulomb, Stribeck).
+    pub fn has_stick(&self) -> bool {
+        matches!(self, Law::Coulomb { .. } | Law::Stribeck { .. })
+    }
+
+    pub fn is_lugre(&self) -> bool {
+        matches!(self, Law::Lugre { .. })
+    }
+
+    /// Break-away level F_s [N] (0 for `none`).
+    pub fn static_level(&self) -> f64 {
+        match *self {
+            Law::None => 0.0,
+            Law::Coulomb { fs, .. } | Law::Stribeck { fs, .. } | Law::Lugre { fs, .. } => fs,
+        }
+    }
+
+    /// Kinetic level F_c [N] (0 for `none`).
+    pub fn kinetic_level(&self) -> f64 {
+        match *self {
+            Law::None => 0.0,
+            Law::Coulomb { fc, .. } | Law::Stribeck { fc, .. } | Law::Lugre { fc, .. } => fc,
+        }
+    }
+
+    /// Sliding force [N] of a Coulomb/Stribeck contact sliding in direction `dir` (+1/-1)
+    /// at velocity v [m/s]. The magnitude uses |v|, the sign comes from the mode.
+    pub fn sliding_force(&self, v: f64, dir: f64) -> f64 {
+        match *self {
+            Law::Coulomb { fc, .. } => dir * fc,
+            Law::Stribeck { fc, fs, vs, delta, viscous } => {
+                dir * (fc + (fs - fc) * (-(v.abs() / vs).powf(delta)).exp()) + viscous * v
+            }
+            Law::None | Law::Lugre { .. } => 0.0,
+        }
+    }
+
+    /// LuGre Stribeck level g(v) [N] = F_c + (F_s - F_c) exp(-(v/v_s)^2), always > 0.
+    ///
+    /// The thesis multiplies F_c by sgn(v) here ((3.13), (3.16), (3.21), (3.26)); that makes
+    /// g negative for v < 0 and the bristle state diverge. g is a level, not a signed force.
+    pub fn lugre_g(&self, v: f64) -> f64 {
+        match *self {
+            Law::Lugre { fc, fs, vs, .. } => fc + (fs - fc) * (-(v / vs) * (v / vs)).exp(),
+            _ => 0.0,
+        }
+    }
+
+    /// LuGre (force [N], dz/dt [m/s]) at sliding velocity v [m/s] and bristle deflection z [m]:
+    /// z' = v - sigma0 |v| z / g(v), f = sigma0 z + sigma1 z' + sigma2 v.
+    pub fn lugre(&self, v: f64, z: f64) -> (f64, f64) {
+        match *self {
+            Law::Lugre { s0, s1, s2, .. } => {
+                let zdot = v - s0 * v.abs() * z / self.lugre_g(v);
+                (s0 * z + s1 * zdot + s2 * v, zdot)
+            }
+            _ => (0.0, 0.0),
+        }
+    }
+
+    /// Steady-state (constant velocity) friction force [N] at velocity v [m/s]:
+    /// sgn(v) F(|v|) + viscous v; 0 at v = 0. For LuGre, z_ss = sgn(v) g(v) / sigma0 gives
+    /// f_ss = sgn(v) g(v) + sigma2 v.
+    pub fn steady_state(&self, v: f64) -> f64 {
+        if v == 0.0 {
+            return 0.0;
+        }
+        let s = v.signum();
+        match *self {
+            Law::None => 0.0,
+            Law::Coulomb { .. } | Law::Stribeck { .. } => self.sliding_force(v, s),
+            Law::Lugre { s2, .. } => s * self.lugre_g(v) + s2 * v,
+        }
+    }
+
+    /// Bristle deflection [m] at which a resting LuGre contact breaks away: F_s / sigma0.
+    pub fn lugre_breakaway_deflection(&self) -> Option<f64> {
+        match *self {
+            Law::Lugre { fs, s0, .. } => Some(fs / s0),
+            _ => None,
+        }
+    }
+
+    /// The fast eigenvalue magnitude [1/s] of a sliding LuGre contact, sigma0 |v| / F_c.
+    pub fn lugre_stiffness(&self, v: f64) -> f64 {
+        match *self {
+            Law::Lugre { fc, s0, .. } if fc > 0.0 => s0 * v.abs() / fc,
+            _ => 0.0,
+        }
+    }
+}

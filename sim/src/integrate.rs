@@ -1,0 +1,314 @@
+//! Deterministic one-step integrators with exact stops and event location.
+//!
+//! The caller drives: [`Integrator::advance`] integrates one smooth piece of the hybrid
+//! system up to `t_end` (an input breakpoint or an output time, hit exactly) and returns
+//! early at the first guard crossing, located by root finding on the step map itself (a
+//! shortened step from the step's start), so the state at an event has the method's full
+//! order, not that of an interpolant. Sign changes of a watched quantity (the relative
+//! velocity) are located the same way and recorded as extrema without stopping.
+
+use crate::error::{Result, SimError};
+use crate::model::{Guards, N, N_CONTROLLED, NG, State};
+
+/// A smooth right-hand side with guards, valid between two events.
+pub trait Ode {
+    fn rhs(&self, t: f64, y: &State) -> State;
+    fn guards(&self, t: f64, y: &State) -> Guards;
+    /// A quantity whose zero crossings are recorded (not events).
+    fn watch(&self, y: &State) -> f64;
+}
+
+/// Integration method and its parameters.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Method {
+    /// Classical RK4 with step `dt` [s] (shortened only to land on a stop).
+    Rk4 { dt: f64 },
+    /// Dormand-Prince 5(4), local extrapolation, elementary step-size controller.
+    Dopri5 { rtol: f64, atol: f64, max_step: f64 },
+}
+
+/// Work counters of one run.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub struct Stats {
+    pub steps: u64,
+    pub rejected: u64,
+    pub evaluations: u64,
+    pub events: u64,
+}
+
+/// Why `advance` returned.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Advance {
+    /// `t_end` reached exactly.
+    Reached,
+    /// Guard `j` crossed; the state is just past the crossing.
+    Guard(usize),
+}
+
+/// An integrator owns its step-size state, statistics and the extrema it located.
+#[derive(Debug, Clone)]
+pub struct Integrator {
+    method: Method,
+    /// Proposed next step of the adaptive method [s].
+    h: f64,
+    max_steps: u64,
+    pub stats: Stats,
+    /// (t, y) at each located zero of the watched quantity, in time order.
+    pub extrema: Vec<(f64, State)>,
+}
+
+const EPS: f64 = f64::EPSILON;
+
+impl Integrator {
+    pub fn new(method: Method, max_steps: u64) -> Integrator {
+        let h = match method {
+            Method::Rk4 { dt } => dt,
+            Method::Dopri5 { max_step, .. } => max_step.min(1e-4),
+        };
+        Integrator { method, h, max_steps, stats: Stats::default(), extrema: Vec::new() }
+    }
+
+    /// Integrates from (t, y) to `t_end`, or to the first armed guard crossing.
+    ///
+    /// A guard is armed once it has been > 0 at an accepted point of this call: a mode that
+    /// starts on its own boundary (sliding from zero velocity) cannot fire at once, which
+    /// keeps a freshly decided mode from chattering on rounding errors.
+    pub fn advance(&mut self, ode: &impl Ode, t: &mut f64, y: &mut State, t_end: f64) -> Result<Advance> {
+        let g0 = ode.guards(*t, y);
+        let mut armed = [false; NG];
+        for j in 0..NG {
+            armed[j] = g0[j] > 0.0;
+        }
+        let mut w0 = ode.watch(y);
+        while *t < t_end {
+            let remaining = t_end - *t;
+            let (h, y1) = self.step_accepted(ode, *t, y, remaining)?;
+            let last = h == remaining;
+            let t1 = if last { t_end } else { *t + h };
+            let g1 = ode.guards(t1, &y1);
+            let mut hit: Option<(f64, State, usize)> = None;
+            for j in 0..NG {
+                if armed[j] && g1[j] <= 0.0 {
+                    let (s, ys) = self.locate(ode, *t, y, h, |tt, yy| ode.guards(tt, yy)[j], g0[j], g1[j], &y1);
+                    if hit.as_ref().is_none_or(|(sb, _, _)| s < *sb) {
+                        hit = Some((s, ys, j));
+                    }
+                }
+            }
+            let (t_stop, y_stop, h_stop) = match &hit {
+                Some((s, ys, _)) => (*t + *s, *ys, *s),
+                None => (t1, y1, h),
+            };
+            let w1 = ode.watch(&y_stop);
+            if (w0 > 0.0 && w1 < 0.0) || (w0 < 0.0 && w1 > 0.0) {
+                let (s, ys) = self.locate(ode, *t, y, h_stop, |_, yy| ode.watch(yy) * w0.signum(), w0.abs(), w1 * w0.signum(), &y_stop);
+                self.extrema.push((*t + s, ys));
+            }
+            self.stats.steps += 1;
+            if self.stats.steps > self.max_steps {
+                return Err(SimError::StepLimit { t: *t, steps: self.stats.steps, limit: self.max_steps });
+            }
+            *t = t_stop;
+            *y = y_stop;
+            w0 = w1;
+            if let Some((_, _, j)) = hit {
+                self.stats.events += 1;
+                return Ok(Advance::Guard(j));
+            }
+            for j in 0..NG {
+                if g1[j] > 0.0 {
+                    armed[j] = true;
+                }
+            }
+        }
+        Ok(Advance::Reached)
+    }
+
+    /// One accepted step of at most `remaining` [s]; returns its length and end state.
+    fn step_accepted(&mut self, ode: &impl Ode, t: f64, y: &State, remaining: f64) -> Result<(f64, State)> {
+        match self.method {
+            Method::Rk4 { dt } => {
+                // Take the remainder whole when it is within a hair of one step.
+                let h = if remaining <= dt * (1.0 + 1e-9) { remaining } else { dt };
+                let y1 = self.rk4(ode, t, y, h);
+                check_finite(t, y, &y1)?;
+                Ok((h, y1))
+            }
+            Method::Dopri5 { rtol, atol, max_step } => loop {
+                let hp = self.h.min(max_step);
+                let truncated = remaining <= hp * (1.0 + 1e-9);
+                let h = if truncated { remaining } else { hp };
+                let (y1, err) = self.dopri5(ode, t, y, h, rtol, atol);
+                if !err.is_finite() || err > 1.0 {
+                    self.stats.rejected += 1;
+                    let factor = if err.is_finite() { (0.9 * err.powf(-0.2)).clamp(0.1, 0.9) } else { 0.1 };
+                    self.h = h * factor;
+                    let h_min = 16.0 * EPS * t.abs().max(1e-3);
+                    if self.h < h_min {
+                        return Err(SimError::StepSizeUnderflow { t, h: self.h, state: y.to_vec() });
+                    }
+                    continue;
+                }
+                check_finite(t, y, &y1)?;
+                let factor = if err == 0.0 { 5.0 } else { (0.9 * err.powf(-0.2)).clamp(0.2, 5.0) };
+                self.h = if truncated { self.h.max(h * factor) } else { h * factor };
+                return Ok((h, y1));
+            },
+        }
+    }
+
+    /// Root of `f(t + s, step(y, s))` in (0, h] by the Illinois method on the step map.
+    /// `f0 > 0` at s = 0 and `f1 <= 0` at s = h. Returns the bracket end where f <= 0.
+    #[allow(clippy::too_many_arguments)]
+    fn locate(
+        &mut self,
+        ode: &impl Ode,
+        t: f64,
+        y: &State,
+        h: f64,
+        f: impl Fn(f64, &State) -> f64,
+        f0: f64,
+        f1: f64,
+        y1: &State,
+    ) -> (f64, State) {
+        let (mut a, mut fa) = (0.0, f0);
+        let (mut b, mut fb, mut yb) = (h, f1, *y1);
+        let tol = 4.0 * EPS * (t.abs() + h);
+        let mut side = 0i8;
+        for _ in 0..200 {
+            if b - a <= tol || fb == 0.0 {
+                break;
+            }
+            let mut s = if fa.is_finite() && fb.is_finite() && fa != fb { (a * fb - b * fa) / (fb - fa) } else { 0.5 * (a + b) };
+            if !(s > a && s < b) {
+                s = 0.5 * (a + b);
+            }
+            let ys = self.single_step(ode, t, y, s);
+            let fs = f(t + s, &ys);
+            if fs <= 0.0 {
+                b = s;
+                fb = fs;
+                yb = ys;
+                if side == -1 {
+                    fa *= 0.5;
+                }
+                side = -1;
+            } else {
+                a = s;
+                fa = fs;
+                if side == 1 {
+                    fb *= 0.5;
+                }
+                side = 1;
+            }
+        }
+        (b, yb)
+    }
+
+    /// One step of the method without error control (used inside root finding).
+    fn single_step(&mut self, ode: &impl Ode, t: f64, y: &State, h: f64) -> State {
+        match self.method {
+            Method::Rk4 { .. } => self.rk4(ode, t, y, h),
+            Method::Dopri5 { rtol, atol, .. } => self.dopri5(ode, t, y, h, rtol, atol).0,
+        }
+    }
+
+    fn rk4(&mut self, ode: &impl Ode, t: f64, y: &State, h: f64) -> State {
+        let k1 = ode.rhs(t, y);
+        let k2 = ode.rhs(t + 0.5 * h, &axpy(y, 0.5 * h, &k1));
+        let k3 = ode.rhs(t + 0.5 * h, &axpy(y, 0.5 * h, &k2));
+        let k4 = ode.rhs(t + h, &axpy(y, h, &k3));
+        self.stats.evaluations += 4;
+        let mut out = *y;
+        for i in 0..N {
+            out[i] = y[i] + h / 6.0 * (k1[i] + 2.0 * k2[i] + 2.0 * k3[i] + k4[i]);
+        }
+        out
+    }
+
+    /// Dormand-Prince 5(4) step: (5th-order solution, scaled RMS error of the 4th-order
+    /// embedded estimate over the controlled states).
+    fn dopri5(&mut self, ode: &impl Ode, t: f64, y: &State, h: f64, rtol: f64, atol: f64) -> (State, f64) {
+        const C2: f64 = 1.0 / 5.0;
+        const C3: f64 = 3.0 / 10.0;
+        const C4: f64 = 4.0 / 5.0;
+        const C5: f64 = 8.0 / 9.0;
+        const A21: f64 = 1.0 / 5.0;
+        const A31: f64 = 3.0 / 40.0;
+        const A32: f64 = 9.0 / 40.0;
+        const A41: f64 = 44.0 / 45.0;
+        const A42: f64 = -56.0 / 15.0;
+        const A43: f64 = 32.0 / 9.0;
+        const A51: f64 = 19372.0 / 6561.0;
+        const A52: f64 = -25360.0 / 2187.0;
+        const A53: f64 = 64448.0 / 6561.0;
+        const A54: f64 = -212.0 / 729.0;
+        const A61: f64 = 9017.0 / 3168.0;
+        const A62: f64 = -355.0 / 33.0;
+        const A63: f64 = 46732.0 / 5247.0;
+        const A64: f64 = 49.0 / 176.0;
+        const A65: f64 = -5103.0 / 18656.0;
+        const B1: f64 = 35.0 / 384.0;
+        const B3: f64 = 500.0 / 1113.0;
+        const B4: f64 = 125.0 / 192.0;
+        const B5: f64 = -2187.0 / 6784.0;
+        const B6: f64 = 11.0 / 84.0;
+        const E1: f64 = 71.0 / 57600.0;
+        const E3: f64 = -71.0 / 16695.0;
+        const E4: f64 = 71.0 / 1920.0;
+        const E5: f64 = -17253.0 / 339200.0;
+        const E6: f64 = 22.0 / 525.0;
+        const E7: f64 = -1.0 / 40.0;
+
+        let k1 = ode.rhs(t, y);
+        let mut s = *y;
+        for i in 0..N {
+            s[i] = y[i] + h * A21 * k1[i];
+        }
+        let k2 = ode.rhs(t + C2 * h, &s);
+        for i in 0..N {
+            s[i] = y[i] + h * (A31 * k1[i] + A32 * k2[i]);
+        }
+        let k3 = ode.rhs(t + C3 * h, &s);
+        for i in 0..N {
+            s[i] = y[i] + h * (A41 * k1[i] + A42 * k2[i] + A43 * k3[i]);
+        }
+        let k4 = ode.rhs(t + C4 * h, &s);
+        for i in 0..N {
+            s[i] = y[i] + h * (A51 * k1[i] + A52 * k2[i] + A53 * k3[i] + A54 * k4[i]);
+        }
+        let k5 = ode.rhs(t + C5 * h, &s);
+        for i in 0..N {
+            s[i] = y[i] + h * (A61 * k1[i] + A62 * k2[i] + A63 * k3[i] + A64 * k4[i] + A65 * k5[i]);
+        }
+        let k6 = ode.rhs(t + h, &s);
+        let mut y1 = *y;
+        for i in 0..N {
+            y1[i] = y[i] + h * (B1 * k1[i] + B3 * k3[i] + B4 * k4[i] + B5 * k5[i] + B6 * k6[i]);
+        }
+        let k7 = ode.rhs(t + h, &y1);
+        self.stats.evaluations += 7;
+        let mut sum = 0.0;
+        for i in 0..N_CONTROLLED {
+            let e = h * (E1 * k1[i] + E3 * k3[i] + E4 * k4[i] + E5 * k5[i] + E6 * k6[i] + E7 * k7[i]);
+            let sc = atol + rtol * y[i].abs().max(y1[i].abs());
+            sum += (e / sc) * (e / sc);
+        }
+        (y1, (sum / N_CONTROLLED as f64).sqrt())
+    }
+}
+
+fn axpy(y: &State, h: f64, k: &State) -> State {
+    let mut out = *y;
+    for i in 0..N {
+        out[i] = y[i] + h * k[i];
+    }
+    out
+}
+
+fn check_finite(t: f64, y: &State, y1: &State) -> Result<()> {
+    if let Some(i) = y1.iter().position(|v| !v.is_finite()) {
+        return Err(SimError::NonFinite { t, state: y.to_vec(), what: format!("state component {i} became {}", y1[i]) });
+    }
+    Ok(())
+}

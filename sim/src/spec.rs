@@ -1,0 +1,815 @@
+//! The job spec: one JSON document, SI units, every optional field with a documented
+//! default. Parsing rejects unknown fields; [`JobSpec::normalize`] fills the defaults and
+//! validates every field, naming its JSON path in the error.
+
+use serde::{Deserialize, Serialize};
+use sha2::{Digest, Sha256};
+
+use crate::error::{Result, SimError};
+
+/// Standard gravity [m/s^2], the default of `plant.gravity`.
+pub const STANDARD_GRAVITY: f64 = 9.81;
+
+/// A trajectory-tracking or explicit-motion job.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct JobSpec {
+    /// Free-form label shown in listings. Default: empty.
+    #[serde(default)]
+    pub name: String,
+    pub plant: PlantSpec,
+    pub friction: FrictionPair,
+    #[serde(default)]
+    pub actuator: ActuatorSpec,
+    /// Desired capsule path (two-stage control). Exactly one of `path` and `motion`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub path: Option<PathSpec>,
+    /// Explicit motion blocks, run in order. Exactly one of `path` and `motion`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub motion: Option<Vec<MotionBlock>>,
+    /// Total simulated time [s] of a motion job. Default: the end of the last cycle.
+    /// Path jobs end at the last waypoint and reject this field.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub duration: Option<f64>,
+    #[serde(default)]
+    pub planner: PlannerSpec,
+    #[serde(default)]
+    pub controller: ControllerSpec,
+    #[serde(default)]
+    pub integrator: IntegratorSpec,
+}
+
+/// Masses, stroke and load convention.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PlantSpec {
+    /// Shell mass M [kg]: everything but the inner mass.
+    pub capsule_mass: f64,
+    /// Inner mass m [kg].
+    pub inner_mass: f64,
+    /// Half stroke k [m] used by the profile design: the IM travels between -k and +k.
+    pub half_stroke: f64,
+    /// Hard end stops at |x_m - x_M| = end_stop [m]. Default: half_stroke + 1 mm.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub end_stop: Option<f64>,
+    /// Gravitational acceleration [m/s^2]. Default 9.81.
+    #[serde(default = "default_gravity")]
+    pub gravity: f64,
+    /// Normal load of the ground contact. Default `total`.
+    #[serde(default)]
+    pub ground_load: GroundLoad,
+}
+
+fn default_gravity() -> f64 {
+    STANDARD_GRAVITY
+}
+
+/// Which weight presses the shell on the ground.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum GroundLoad {
+    /// (M + m) g: the IM's weight reaches the floor through the shell (physical).
+    #[default]
+    Total,
+    /// M g: the thesis's and Huda & Yu's convention, (3.4), (3.52), (3.60).
+    Shell,
+}
+
+/// Friction models of the two contacts, chosen independently.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct FrictionPair {
+    /// Shell against the ground; normal load from `plant.ground_load`.
+    pub ground: FrictionSpec,
+    /// Inner mass against the shell; normal load m g.
+    pub inner: FrictionSpec,
+}
+
+/// One contact's friction law. Coefficients are dimensionless (F_c = mu N, F_s = mu_static N);
+/// everything else is absolute.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(tag = "model", rename_all = "snake_case", deny_unknown_fields)]
+pub enum FrictionSpec {
+    /// Frictionless contact.
+    None,
+    /// Coulomb with a true stick state; break-away at mu_static N.
+    Coulomb {
+        /// Kinetic coefficient [-].
+        mu: f64,
+        /// Static coefficient [-]. Default: mu.
+        #[serde(default, skip_serializing_if = "Option::is_none")]
+        mu_static: Option<f64>,
+    },
+    /// Stribeck curve plus viscous term, with a true stick state.
+    Stribeck {
+        /// Kinetic coefficient [-].
+        mu: f64,
+        /// Static coefficient [-]. Default: mu.
+        #[serde(default, skip_serializing_if = "Option::is_none")]
+        mu_static: Option<f64>,
+        /// Stribeck velocity v_s [m/s]. Default 1e-3.
+        #[serde(default = "default_stribeck_velocity")]
+        stribeck_velocity: f64,
+        /// Shape exponent delta [-] (2 Gaussian, 1 Tustin). Default 2.
+        #[serde(default = "default_delta")]
+        delta: f64,
+        /// Viscous coefficient [N s/m]. Default 0.
+        #[serde(default)]
+        viscous: f64,
+    },
+    /// LuGre (Canudas de Wit et al. 1995): one bristle state per contact.
+    Lugre {
+        /// Kinetic coefficient [-].
+        mu: f64,
+        /// Static coefficient [-]. Default: mu.
+        #[serde(default, skip_serializing_if = "Option::is_none")]
+        mu_static: Option<f64>,
+        /// Stribeck velocity v_s [m/s]. Default 1e-3.
+        #[serde(default = "default_stribeck_velocity")]
+        stribeck_velocity: f64,
+        /// Bristle stiffness sigma0 [N/m]. Default 1e5.
+        #[serde(default = "default_sigma0")]
+        sigma0: f64,
+        /// Bristle damping sigma1 [N s/m]. Default sqrt(1e5).
+        #[serde(default = "default_sigma1")]
+        sigma1: f64,
+        /// Viscous coefficient sigma2 [N s/m]. Default 0.
+        #[serde(default)]
+        sigma2: f64,
+        /// Initial bristle deflection z(0) [m]. Default 0.
+        #[serde(default)]
+        z0: f64,
+    },
+}
+
+fn default_stribeck_velocity() -> f64 {
+    1e-3
+}
+fn default_delta() -> f64 {
+    2.0
+}
+fn default_sigma0() -> f64 {
+    1e5
+}
+fn default_sigma1() -> f64 {
+    1e5_f64.sqrt()
+}
+
+impl FrictionSpec {
+    /// Kinetic and static coefficients (mu, mu_static); (0, 0) for `none`.
+    pub fn coefficients(&self) -> (f64, f64) {
+        match *self {
+            FrictionSpec::None => (0.0, 0.0),
+            FrictionSpec::Coulomb { mu, mu_static }
+            | FrictionSpec::Stribeck { mu, mu_static, .. }
+            | FrictionSpec::Lugre { mu, mu_static, .. } => (mu, mu_static.unwrap_or(mu)),
+        }
+    }
+
+    /// Name of the model as written in the spec.
+    pub fn model_name(&self) -> &'static str {
+        match self {
+            FrictionSpec::None => "none",
+            FrictionSpec::Coulomb { .. } => "coulomb",
+            FrictionSpec::Stribeck { .. } => "stribeck",
+            FrictionSpec::Lugre { .. } => "lugre",
+        }
+    }
+
+    pub(crate) fn normalize(&mut self, path: &str) -> Result<()> {
+        match self {
+            FrictionSpec::None => {}
+            FrictionSpec::Coulomb { mu, mu_static } => {
+                check_nonneg(&format!("{path}.mu"), *mu)?;
+                let s = *mu_static.get_or_insert(*mu);
+                check_static(path, *mu, s)?;
+            }
+            FrictionSpec::Stribeck { mu, mu_static, stribeck_velocity, delta, viscous } => {
+                check_nonneg(&format!("{path}.mu"), *mu)?;
+                let s = *mu_static.get_or_insert(*mu);
+                check_static(path, *mu, s)?;
+                check_pos(&format!("{path}.stribeck_velocity"), *stribeck_velocity)?;
+                check_pos(&format!("{path}.delta"), *delta)?;
+                check_nonneg(&format!("{path}.viscous"), *viscous)?;
+            }
+            FrictionSpec::Lugre { mu, mu_static, stribeck_velocity, sigma0, sigma1, sigma2, z0 } => {
+                check_pos(&format!("{path}.mu"), *mu)?;
+                let s = *mu_static.get_or_insert(*mu);
+                check_static(path, *mu, s)?;
+                check_pos(&format!("{path}.stribeck_velocity"), *stribeck_velocity)?;
+                check_pos(&format!("{path}.sigma0"), *sigma0)?;
+                check_nonneg(&format!("{path}.sigma1"), *sigma1)?;
+                check_nonneg(&format!("{path}.sigma2"), *sigma2)?;
+                check_finite(&format!("{path}.z0"), *z0)?;
+            }
+        }
+        Ok(())
+    }
+}
+
+fn check_static(path: &str, mu: f64, mu_static: f64) -> Result<()> {
+    check_nonneg(&format!("{path}.mu_static"), mu_static)?;
+    if mu_static < mu {
+        return Err(SimError::invalid(
+            format!("{path}.mu_static"),
+            format!("must be >= mu ({mu}), got {mu_static}"),
+        ));
+    }
+    Ok(())
+}
+
+/// Actuator limits (thesis Table 5.3 defaults).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ActuatorSpec {
+    /// Peak actuator force [N]; controlled drives saturate at it. Default 9.26.
+    #[serde(default = "default_max_force")]
+    pub max_force: f64,
+    /// Largest IM acceleration magnitude a profile may command [m/s^2]. Default 30.
+    #[serde(default = "default_max_acceleration")]
+    pub max_acceleration: f64,
+}
+
+fn default_max_force() -> f64 {
+    9.26
+}
+fn default_max_acceleration() -> f64 {
+    30.0
+}
+
+impl Default for ActuatorSpec {
+    fn default() -> Self {
+        ActuatorSpec { max_force: default_max_force(), max_acceleration: default_max_acceleration() }
+    }
+}
+
+/// Desired capsule path: piecewise-linear waypoints `[t [s], x [m]]`, t strictly increasing.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PathSpec {
+    pub waypoints: Vec<[f64; 2]>,
+}
+
+impl PathSpec {
+    /// Desired capsule position [m] at time t [s] (held constant outside the waypoints).
+    pub fn position(&self, t: f64) -> f64 {
+        let w = &self.waypoints;
+        if t <= w[0][0] {
+            return w[0][1];
+        }
+        for pair in w.windows(2) {
+            let ([t0, x0], [t1, x1]) = (pair[0], pair[1]);
+            if t <= t1 {
+                return x0 + (x1 - x0) * (t - t0) / (t1 - t0);
+            }
+        }
+        w[w.len() - 1][1]
+    }
+
+    /// Last waypoint time [s].
+    pub fn end_time(&self) -> f64 {
+        self.waypoints[self.waypoints.len() - 1][0]
+    }
+}
+
+/// The four acceleration profiles (absolute IM accelerations).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum ProfileKind {
+    /// (+A1, -A2, -A3, +A4), IM from x_r = -k back to -k; shell moves forward.
+    UtorqueForward,
+    /// (-A1, +A2, +A3, -A4), IM from +k back to +k; shell moves backward.
+    UtorqueBackward,
+    /// (-A1, +A2), IM from +k to -k; shell moves forward.
+    ContrariumForward,
+    /// (+A1, -A2), IM from -k to +k; shell moves backward.
+    ContrariumBackward,
+}
+
+impl ProfileKind {
+    /// Number of constant-acceleration steps in one cycle.
+    pub fn steps(self) -> usize {
+        match self {
+            ProfileKind::UtorqueForward | ProfileKind::UtorqueBackward => 4,
+            ProfileKind::ContrariumForward | ProfileKind::ContrariumBackward => 2,
+        }
+    }
+
+    /// +1 for profiles that move the shell forward, -1 backward.
+    pub fn direction(self) -> f64 {
+        match self {
+            ProfileKind::UtorqueForward | ProfileKind::ContrariumForward => 1.0,
+            ProfileKind::UtorqueBackward | ProfileKind::ContrariumBackward => -1.0,
+        }
+    }
+
+    /// Relative IM position at the start of a cycle, in units of the half stroke.
+    pub fn start_end(self) -> f64 {
+        match self {
+            ProfileKind::UtorqueForward | ProfileKind::ContrariumBackward => -1.0,
+            ProfileKind::UtorqueBackward | ProfileKind::ContrariumForward => 1.0,
+        }
+    }
+
+    /// Relative IM position at the end of a cycle, in units of the half stroke.
+    pub fn finish_end(self) -> f64 {
+        match self {
+            ProfileKind::UtorqueForward | ProfileKind::ContrariumForward => -1.0,
+            ProfileKind::UtorqueBackward | ProfileKind::ContrariumBackward => 1.0,
+        }
+    }
+
+    pub fn is_utorque(self) -> bool {
+        matches!(self, ProfileKind::UtorqueForward | ProfileKind::UtorqueBackward)
+    }
+
+    pub fn name(self) -> &'static str {
+        match self {
+            ProfileKind::UtorqueForward => "utorque_forward",
+            ProfileKind::UtorqueBackward => "utorque_backward",
+            ProfileKind::ContrariumForward => "contrarium_forward",
+            ProfileKind::ContrariumBackward => "contrarium_backward",
+        }
+    }
+}
+
+/// How the step durations of a utorque cycle are designed.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum DesignKind {
+    /// The IM's relative position peaks exactly at +k (never exceeds the stroke).
+    #[default]
+    StrokeExact,
+    /// (3.51) as printed: x_r = +k at the end of step 2 (overshoots by up to ~30 um).
+    Thesis,
+}
+
+/// An explicit block of identical cycles.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct MotionBlock {
+    pub profile: ProfileKind,
+    /// Step acceleration magnitudes [m/s^2], all > 0: four for utorque, two for contrarium.
+    pub accelerations: Vec<f64>,
+    /// Number of cycles. Default 1.
+    #[serde(default = "default_cycles")]
+    pub cycles: u32,
+    /// Design of the step durations. Default: `planner.design`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub design: Option<DesignKind>,
+}
+
+fn default_cycles() -> u32 {
+    1
+}
+
+/// Segment-wise desired mean velocity (4.12) or (4.13).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Feedback {
+    /// (4.12): from the desired path only.
+    OpenLoop,
+    /// (4.13) corrected: from the simulated capsule position at the segment start.
+    #[default]
+    ClosedLoop,
+}
+
+/// Where the planner's average velocities come from.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum DatabaseSource {
+    /// Closed forms (4.1)-(4.9), which assume Coulomb ground friction.
+    #[default]
+    Analytic,
+    /// One cycle of every row simulated with the job's friction models (ideal drive).
+    Simulated,
+}
+
+/// How a row is chosen for a segment.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Selection {
+    /// (4.15): the row whose average velocity is nearest the desired one; then (4.17).
+    MeanVelocity,
+    /// The row whose whole number of cycles in the segment (4.17) lands nearest the
+    /// desired displacement. Default: it accounts for the time lost to (4.17)'s floor.
+    #[default]
+    Displacement,
+}
+
+/// An acceleration grid `[min, max, step]` [m/s^2] for the small and the big magnitudes.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct GridSpec {
+    /// Small magnitude: utorque A1 = A4, contrarium A2 (the shell sticks).
+    pub small: [f64; 3],
+    /// Big magnitude: utorque A2 = A3, contrarium A1 (the shell slides).
+    pub big: [f64; 3],
+}
+
+impl Default for GridSpec {
+    fn default() -> Self {
+        GridSpec { small: [1.0, 7.0, 0.5], big: [10.0, 30.0, 1.0] }
+    }
+}
+
+impl GridSpec {
+    pub(crate) fn normalize(&self, path: &str) -> Result<()> {
+        for (name, g) in [("small", self.small), ("big", self.big)] {
+            let p = format!("{path}.{name}");
+            for (i, v) in g.iter().enumerate() {
+                check_finite(&format!("{p}[{i}]"), *v)?;
+            }
+            check_pos(&format!("{p}[0]"), g[0])?;
+            if g[1] < g[0] {
+                return Err(SimError::invalid(format!("{p}[1]"), format!("must be >= min ({}), got {}", g[0], g[1])));
+            }
+            check_pos(&format!("{p}[2]"), g[2])?;
+            if grid_count(g) > 10_000 {
+                return Err(SimError::invalid(p, format!("more than 10000 values ({})", grid_count(g))));
+            }
+        }
+        Ok(())
+    }
+}
+
+/// Number of grid values (4.10)/(4.11), rounded with a tolerance: in floating point
+/// (0.5 - 0.2) / 0.1 is 2.9999999999999996, and a plain floor would lose the last value.
+pub fn grid_count(g: [f64; 3]) -> usize {
+    let n = (g[1] - g[0]) / g[2];
+    (n + 1e-9).floor() as usize + 1
+}
+
+/// The i-th grid value, computed as min + i step (never by repeated addition).
+pub fn grid_value(g: [f64; 3], i: usize) -> f64 {
+    g[0] + i as f64 * g[2]
+}
+
+/// Two-stage planner settings (ch. 4). The thesis gives none of these values.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PlannerSpec {
+    /// Segment length T [s]. Default 1.
+    #[serde(default = "default_segment_time")]
+    pub segment_time: f64,
+    /// Default `closed_loop`.
+    #[serde(default)]
+    pub feedback: Feedback,
+    /// Default `stroke_exact`.
+    #[serde(default)]
+    pub design: DesignKind,
+    /// Default `analytic`.
+    #[serde(default)]
+    pub database: DatabaseSource,
+    /// Default `displacement`.
+    #[serde(default)]
+    pub selection: Selection,
+    /// Default small [1, 7, 0.5], big [10, 30, 1] m/s^2.
+    #[serde(default)]
+    pub utorque_grid: GridSpec,
+    /// Default small [1, 7, 0.5], big [10, 30, 1] m/s^2.
+    #[serde(default)]
+    pub contrarium_grid: GridSpec,
+}
+
+fn default_segment_time() -> f64 {
+    1.0
+}
+
+impl Default for PlannerSpec {
+    fn default() -> Self {
+        PlannerSpec {
+            segment_time: default_segment_time(),
+            feedback: Feedback::default(),
+            design: DesignKind::default(),
+            database: DatabaseSource::default(),
+            selection: Selection::default(),
+            utorque_grid: GridSpec::default(),
+            contrarium_grid: GridSpec::default(),
+        }
+    }
+}
+
+/// Inner-mass drive.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum ControlLaw {
+    /// The IM's absolute acceleration equals the desired one (kinematic drive).
+    Ideal,
+    /// (4.18)/(4.19) feed-forward: F = m a_d + beta.
+    OpenLoop,
+    /// (4.20) with the corrected (4.21): F = m (a_d - k1 e' - k2 e) + beta.
+    #[default]
+    FeedbackLinearization,
+}
+
+/// Friction compensation beta of the controlled drives.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Compensation {
+    None,
+    /// (4.18): the inner contact's steady-state friction at the desired relative velocity.
+    #[default]
+    Feedforward,
+    /// (4.19): the model's own friction force, from its internal (unmeasurable) state.
+    Model,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ControllerSpec {
+    /// Default `feedback_linearization`.
+    #[serde(default)]
+    pub law: ControlLaw,
+    /// Velocity gain k1 [1/s]. Default 600.
+    #[serde(default = "default_k1")]
+    pub k1: f64,
+    /// Position gain k2 [1/s^2]. Default 9e4 (critically damped with k1 = 600).
+    #[serde(default = "default_k2")]
+    pub k2: f64,
+    /// Default `feedforward`.
+    #[serde(default)]
+    pub compensation: Compensation,
+}
+
+fn default_k1() -> f64 {
+    600.0
+}
+fn default_k2() -> f64 {
+    9e4
+}
+
+impl Default for ControllerSpec {
+    fn default() -> Self {
+        ControllerSpec { law: ControlLaw::default(), k1: default_k1(), k2: default_k2(), compensation: Compensation::default() }
+    }
+}
+
+/// Integration method.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Method {
+    /// Classical Runge-Kutta 4 with fixed step `dt`.
+    Rk4,
+    /// Dormand-Prince 5(4) with error control (`rtol`, `atol`, `max_step`).
+    #[default]
+    Dopri5,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct IntegratorSpec {
+    /// Default `dopri5` (chosen by the work-precision measurement in docs/integrator.md).
+    #[serde(default)]
+    pub method: Method,
+    /// RK4 step [s]. Default 1e-5.
+    #[serde(default = "default_dt")]
+    pub dt: f64,
+    /// Relative tolerance of dopri5 [-]. Default 1e-8.
+    #[serde(default = "default_rtol")]
+    pub rtol: f64,
+    /// Absolute tolerance of dopri5 [SI units of each state]. Default 1e-10.
+    #[serde(default = "default_atol")]
+    pub atol: f64,
+    /// Largest dopri5 step [s]. Default 1e-2.
+    #[serde(default = "default_max_step")]
+    pub max_step: f64,
+    /// Sampling interval of the stored series [s]. Default 1e-3.
+    #[serde(default = "default_output_dt")]
+    pub output_dt: f64,
+    /// Most integration steps one run may take. Default 2e7.
+    #[serde(default = "default_max_steps")]
+    pub max_steps: u64,
+}
+
+fn default_dt() -> f64 {
+    1e-5
+}
+fn default_rtol() -> f64 {
+    1e-8
+}
+fn default_atol() -> f64 {
+    1e-10
+}
+fn default_max_step() -> f64 {
+    1e-2
+}
+fn default_output_dt() -> f64 {
+    1e-3
+}
+fn default_max_steps() -> u64 {
+    20_000_000
+}
+
+impl Default for IntegratorSpec {
+    fn default() -> Self {
+        IntegratorSpec {
+            method: Method::default(),
+            dt: default_dt(),
+            rtol: default_rtol(),
+            atol: default_atol(),
+            max_step: default_max_step(),
+            output_dt: default_output_dt(),
+            max_steps: default_max_steps(),
+        }
+    }
+}
+
+impl IntegratorSpec {
+    pub(crate) fn normalize(&self, path: &str) -> Result<()> {
+        check_pos(&format!("{path}.dt"), self.dt)?;
+        check_pos(&format!("{path}.rtol"), self.rtol)?;
+        check_pos(&format!("{path}.atol"), self.atol)?;
+        check_pos(&format!("{path}.max_step"), self.max_step)?;
+        check_pos(&format!("{path}.output_dt"), self.output_dt)?;
+        if self.max_steps == 0 {
+            return Err(SimError::invalid(format!("{path}.max_steps"), "must be > 0, got 0"));
+        }
+        Ok(())
+    }
+}
+
+impl PlantSpec {
+    pub(crate) fn normalize(&mut self, path: &str) -> Result<()> {
+        check_pos(&format!("{path}.capsule_mass"), self.capsule_mass)?;
+        check_pos(&format!("{path}.inner_mass"), self.inner_mass)?;
+        check_pos(&format!("{path}.half_stroke"), self.half_stroke)?;
+        let e = *self.end_stop.get_or_insert(self.half_stroke + 1e-3);
+        check_finite(&format!("{path}.end_stop"), e)?;
+        if e < self.half_stroke {
+            return Err(SimError::invalid(
+                format!("{path}.end_stop"),
+                format!("must be >= half_stroke ({}), got {e}", self.half_stroke),
+            ));
+        }
+        check_nonneg(&format!("{path}.gravity"), self.gravity)?;
+        Ok(())
+    }
+
+    /// Ground normal load [N].
+    pub fn ground_normal_load(&self) -> f64 {
+        match self.ground_load {
+            GroundLoad::Total => (self.capsule_mass + self.inner_mass) * self.gravity,
+            GroundLoad::Shell => self.capsule_mass * self.gravity,
+        }
+    }
+
+    /// Inner contact normal load m g [N].
+    pub fn inner_normal_load(&self) -> f64 {
+        self.inner_mass * self.gravity
+    }
+
+    /// End stop [m] (after normalization).
+    pub fn end_stop(&self) -> f64 {
+        self.end_stop.unwrap_or(self.half_stroke + 1e-3)
+    }
+}
+
+impl ActuatorSpec {
+    pub(crate) fn normalize(&self, path: &str) -> Result<()> {
+        check_pos(&format!("{path}.max_force"), self.max_force)?;
+        check_pos(&format!("{path}.max_acceleration"), self.max_acceleration)?;
+        Ok(())
+    }
+}
+
+impl FrictionPair {
+    pub(crate) fn normalize(&mut self, path: &str) -> Result<()> {
+        self.ground.normalize(&format!("{path}.ground"))?;
+        self.inner.normalize(&format!("{path}.inner"))
+    }
+}
+
+/// Validates a profile's accelerations (count and sign), shared by jobs and design specs.
+pub(crate) fn check_accelerations(path: &str, profile: ProfileKind, acc: &[f64]) -> Result<()> {
+    if acc.len() != profile.steps() {
+        return Err(SimError::invalid(
+            path,
+            format!("{} needs {} accelerations, got {}", profile.name(), profile.steps(), acc.len()),
+        ));
+    }
+    for (i, a) in acc.iter().enumerate() {
+        check_pos(&format!("{path}[{i}]"), *a)?;
+    }
+    Ok(())
+}
+
+impl JobSpec {
+    /// Parses a JSON document, naming the JSON path of the first bad field.
+    pub fn from_json(text: &str) -> Result<JobSpec> {
+        parse_json(text)
+    }
+
+    /// Fills every default and validates every field. Idempotent.
+    pub fn normalize(mut self) -> Result<JobSpec> {
+        self.plant.normalize("plant")?;
+        self.friction.normalize("friction")?;
+        self.actuator.normalize("actuator")?;
+        let p = &self.planner;
+        check_pos("planner.segment_time", p.segment_time)?;
+        p.utorque_grid.normalize("planner.utorque_grid")?;
+        p.contrarium_grid.normalize("planner.contrarium_grid")?;
+        check_nonneg("controller.k1", self.controller.k1)?;
+        check_nonneg("controller.k2", self.controller.k2)?;
+        self.integrator.normalize("integrator")?;
+        match (&self.path, &mut self.motion) {
+            (Some(_), Some(_)) => return Err(SimError::invalid("motion", "give either path or motion, not both")),
+            (None, None) => return Err(SimError::invalid("path", "a job needs a path or a motion")),
+            (Some(path), None) => {
+                let w = &path.waypoints;
+                if w.len() < 2 {
+                    return Err(SimError::invalid("path.waypoints", format!("needs at least 2 waypoints, got {}", w.len())));
+                }
+                for (i, [t, x]) in w.iter().enumerate() {
+                    check_finite(&format!("path.waypoints[{i}][0]"), *t)?;
+                    check_finite(&format!("path.waypoints[{i}][1]"), *x)?;
+                }
+                if w[0][0] != 0.0 {
+                    return Err(SimError::invalid("path.waypoints[0][0]", format!("the path must start at t = 0, got {}", w[0][0])));
+                }
+                for i in 1..w.len() {
+                    if w[i][0] <= w[i - 1][0] {
+                        return Err(SimError::invalid(
+                            format!("path.waypoints[{i}][0]"),
+                            format!("times must increase strictly, got {} after {}", w[i][0], w[i - 1][0]),
+                        ));
+                    }
+                }
+                if self.duration.is_some() {
+                    return Err(SimError::invalid("duration", "a path job ends at its last waypoint; remove duration"));
+                }
+                let t_end = path.end_time();
+                if t_end > 1e5 {
+                    return Err(SimError::invalid("path.waypoints", format!("the path lasts {t_end} s, more than 1e5 s")));
+                }
+            }
+            (None, Some(blocks)) => {
+                if blocks.is_empty() {
+                    return Err(SimError::invalid("motion", "needs at least one block"));
+                }
+                for (i, b) in blocks.iter_mut().enumerate() {
+                    check_accelerations(&format!("motion[{i}].accelerations"), b.profile, &b.accelerations)?;
+                    if b.cycles == 0 {
+                        return Err(SimError::invalid(format!("motion[{i}].cycles"), "must be >= 1, got 0"));
+                    }
+                    b.design.get_or_insert(self.planner.design);
+                }
+                if let Some(d) = self.duration {
+                    check_pos("duration", d)?;
+                    if d > 1e5 {
+                        return Err(SimError::invalid("duration", format!("must be <= 1e5 s, got {d}")));
+                    }
+                }
+            }
+        }
+        Ok(self)
+    }
+
+    /// SHA-256 (hex) of the normalized spec's canonical JSON: equal specs, equal hashes.
+    pub fn hash(&self) -> String {
+        hash_json(self)
+    }
+}
+
+/// SHA-256 of a value's serde_json text (struct fields in declaration order, no maps).
+pub fn hash_json<T: Serialize>(value: &T) -> String {
+    let bytes = serde_json::to_vec(value).expect("specs always serialize");
+    let digest = Sha256::digest(&bytes);
+    digest.iter().map(|b| format!("{b:02x}")).collect()
+}
+
+/// Deserializes with the JSON path of the failing field in the error.
+pub fn parse_json<T: serde::de::DeserializeOwned>(text: &str) -> Result<T> {
+    let de = &mut serde_json::Deserializer::from_str(text);
+    serde_path_to_error::deserialize(de).map_err(|e| {
+        let path = e.path().to_string();
+        let path = if path == "." { "(document)".to_string() } else { path };
+        let inner = e.into_inner();
+        let msg = inner.to_string();
+        // serde_json appends " at line L column C"; keep it, it helps with files.
+        SimError::invalid(path, msg)
+    })
+}
+
+pub(crate) fn check_finite(path: &str, v: f64) -> Result<()> {
+    if !v.is_finite() {
+        return Err(SimError::invalid(path, format!("must be a finite number, got {v}")));
+    }
+    Ok(())
+}
+
+pub(crate) fn check_pos(path: &str, v: f64) -> Result<()> {
+    check_finite(path, v)?;
+    if v <= 0.0 {
+        return Err(SimError::invalid(path, format!("must be > 0, got {v}")));
+    }
+    Ok(())
+}
+
+pub(crate) fn check_nonneg(path: &str, v: f64) -> Result<()> {
+    check_finite(path, v)?;
+    if v < 0.0 {
+        return Err(SimError::invalid(path, format!("must be >= 0, got {v}")));
+    }
+    Ok(())
+}
