@@ -7,8 +7,9 @@ use serde::{Deserialize, Serialize};
 use crate::error::Result;
 use crate::profile::{self, DesignPlant};
 use crate::spec::{
-    self, ActuatorSpec, ControlLaw, ControllerSpec, DatabaseSource, DesignKind, FrictionPair, FrictionSpec, GridSpec,
-    IntegratorSpec, JobSpec, MotionBlock, PlannerSpec, PlantSpec, ProfileKind,
+    self, ActuatorSpec, ControlLaw, ControllerSpec, DatabaseSource, DesignKind, FrictionPair,
+    FrictionSpec, GridSpec, IntegratorSpec, JobSpec, MotionBlock, PlannerSpec, PlantSpec,
+    ProfileKind,
 };
 
 /// What determines a database. A job's database is derived from the job's fields.
@@ -109,7 +110,11 @@ pub struct Database {
 }
 
 /// The closed-form inputs for a plant and its ground friction.
-pub fn design_plant(plant: &PlantSpec, ground: &FrictionSpec, actuator: Option<&ActuatorSpec>) -> DesignPlant {
+pub fn design_plant(
+    plant: &PlantSpec,
+    ground: &FrictionSpec,
+    actuator: Option<&ActuatorSpec>,
+) -> DesignPlant {
     let (mu, mu_static) = ground.coefficients();
     DesignPlant {
         shell_mass: plant.capsule_mass,
@@ -133,7 +138,11 @@ pub fn build(spec: &DatabaseSpec) -> Result<Database> {
         for i in 0..ns {
             for j in 0..nb {
                 let (s, b) = (spec::grid_value(g.small, i), spec::grid_value(g.big, j));
-                let acc = if profile.is_utorque() { vec![s, b, b, s] } else { vec![b, s] };
+                let acc = if profile.is_utorque() {
+                    vec![s, b, b, s]
+                } else {
+                    vec![b, s]
+                };
                 out.push((s, b, acc, profile));
             }
         }
@@ -143,17 +152,34 @@ pub fn build(spec: &DatabaseSpec) -> Result<Database> {
     let n_u = points.len();
     points.extend(grid(&spec.contrarium_grid, ProfileKind::ContrariumForward));
     let rows: Vec<Row> = match spec.source {
-        DatabaseSource::Analytic => points.iter().map(|(s, b, acc, p)| analytic_row(&dp, spec.design, *s, *b, acc, *p)).collect(),
-        DatabaseSource::Simulated => {
-            points.par_iter().map(|(s, b, acc, p)| simulated_row(spec, &dp, *s, *b, acc, *p)).collect::<Result<Vec<_>>>()?
-        }
+        DatabaseSource::Analytic => points
+            .iter()
+            .map(|(s, b, acc, p)| analytic_row(&dp, spec.design, *s, *b, acc, *p))
+            .collect(),
+        DatabaseSource::Simulated => points
+            .par_iter()
+            .map(|(s, b, acc, p)| simulated_row(spec, &dp, *s, *b, acc, *p))
+            .collect::<Result<Vec<_>>>()?,
     };
     let mut rows = rows;
     let contrarium = rows.split_off(n_u);
-    Ok(Database { key: spec.key(), source: spec.source, design: spec.design, utorque: rows, contrarium })
+    Ok(Database {
+        key: spec.key(),
+        source: spec.source,
+        design: spec.design,
+        utorque: rows,
+        contrarium,
+    })
 }
 
-fn analytic_row(dp: &DesignPlant, kind: DesignKind, small: f64, big: f64, acc: &[f64], p: ProfileKind) -> Row {
+fn analytic_row(
+    dp: &DesignPlant,
+    kind: DesignKind,
+    small: f64,
+    big: f64,
+    acc: &[f64],
+    p: ProfileKind,
+) -> Row {
     let d = profile::design(dp, p, acc, kind, None);
     Row {
         small,
@@ -162,16 +188,26 @@ fn analytic_row(dp: &DesignPlant, kind: DesignKind, small: f64, big: f64, acc: &
         cycle_time: d.cycle_time,
         displacement: d.displacement,
         average_velocity: d.average_velocity,
-        relative_position_peak: d.relative_position_max.abs().max(d.relative_position_min.abs()),
+        relative_position_peak: d
+            .relative_position_max
+            .abs()
+            .max(d.relative_position_min.abs()),
         feasible: d.feasible,
         violations: d.violations,
     }
 }
 
 /// One cycle with the spec's friction models, ideal drive, from rest.
-fn simulated_row(spec: &DatabaseSpec, dp: &DesignPlant, small: f64, big: f64, acc: &[f64], p: ProfileKind) -> Result<Row> {
+fn simulated_row(
+    spec: &DatabaseSpec,
+    dp: &DesignPlant,
+    small: f64,
+    big: f64,
+    acc: &[f64],
+    p: ProfileKind,
+) -> Result<Row> {
     let mut row = analytic_row(dp, spec.design, small, big, acc, p);
-    if !(row.cycle_time > 0.0) {
+    if row.cycle_time.is_nan() || row.cycle_time <= 0.0 {
         return Ok(row);
     }
     let job = JobSpec {
@@ -180,24 +216,46 @@ fn simulated_row(spec: &DatabaseSpec, dp: &DesignPlant, small: f64, big: f64, ac
         friction: spec.friction.clone(),
         actuator: spec.actuator.clone(),
         path: None,
-        motion: Some(vec![MotionBlock { profile: p, accelerations: acc.to_vec(), cycles: 1, design: Some(spec.design) }]),
+        motion: Some(vec![MotionBlock {
+            profile: p,
+            accelerations: acc.to_vec(),
+            cycles: 1,
+            design: Some(spec.design),
+        }]),
         duration: None,
-        planner: PlannerSpec { design: spec.design, ..PlannerSpec::default() },
-        controller: ControllerSpec { law: ControlLaw::Ideal, ..ControllerSpec::default() },
-        integrator: IntegratorSpec { output_dt: row.cycle_time, ..spec.integrator.clone() },
+        planner: PlannerSpec {
+            design: spec.design,
+            ..PlannerSpec::default()
+        },
+        controller: ControllerSpec {
+            law: ControlLaw::Ideal,
+            ..ControllerSpec::default()
+        },
+        integrator: IntegratorSpec {
+            output_dt: row.cycle_time,
+            ..spec.integrator.clone()
+        },
     }
     .normalize()?;
     let r = crate::simulate::simulate(&job)?;
     let disp = r.summary.final_state.capsule_position;
-    let peak = r.summary.relative_position_max.abs().max(r.summary.relative_position_min.abs());
+    let peak = r
+        .summary
+        .relative_position_max
+        .abs()
+        .max(r.summary.relative_position_min.abs());
     row.displacement = disp;
     row.average_velocity = disp / row.cycle_time;
     row.relative_position_peak = peak;
     if peak > spec.plant.end_stop() * (1.0 + 1e-9) {
-        row.violations.push(format!("simulated: the IM reaches the end stop ({peak:.6e} m)"));
+        row.violations.push(format!(
+            "simulated: the IM reaches the end stop ({peak:.6e} m)"
+        ));
     }
     if disp <= 0.0 {
-        row.violations.push(format!("simulated: the shell does not move forward ({disp:.6e} m)"));
+        row.violations.push(format!(
+            "simulated: the shell does not move forward ({disp:.6e} m)"
+        ));
     }
     row.feasible = row.violations.is_empty();
     Ok(row)

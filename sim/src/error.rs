@@ -14,11 +14,19 @@ pub enum SimError {
     InvalidSpec { path: String, reason: String },
 
     /// A state or derivative became NaN or infinite.
-    #[error("non-finite value at t = {t} s (state [x_M, v_M, x_m, v_m, z_g, z_i] = {state:?}): {what}")]
-    NonFinite { t: f64, state: Vec<f64>, what: String },
+    #[error(
+        "non-finite value at t = {t} s (state [x_M, v_M, x_m, v_m, z_g, z_i] = {state:?}): {what}"
+    )]
+    NonFinite {
+        t: f64,
+        state: Vec<f64>,
+        what: String,
+    },
 
     /// The adaptive step size fell below the smallest step allowed at this time.
-    #[error("step size underflow at t = {t} s: h = {h} s (state {state:?}); loosen rtol/atol or use a fixed step")]
+    #[error(
+        "step size underflow at t = {t} s: h = {h} s (state {state:?}); loosen rtol/atol or use a fixed step"
+    )]
     StepSizeUnderflow { t: f64, h: f64, state: Vec<f64> },
 
     /// More integration steps were needed than `integrator.max_steps` allows.
@@ -26,8 +34,14 @@ pub enum SimError {
     StepLimit { t: f64, steps: u64, limit: u64 },
 
     /// Too many mode switches at one instant (a Zeno-like chatter of the hybrid model).
-    #[error("mode switching did not settle at t = {t} s after {switches} switches (state {state:?})")]
-    ModeChatter { t: f64, switches: u32, state: Vec<f64> },
+    #[error(
+        "mode switching did not settle at t = {t} s after {switches} switches (state {state:?})"
+    )]
+    ModeChatter {
+        t: f64,
+        switches: u32,
+        state: Vec<f64>,
+    },
 
     /// The observer asked the run to stop (the job was cancelled).
     #[error("cancelled at t = {t} s")]
@@ -37,7 +51,10 @@ pub enum SimError {
 impl SimError {
     /// Shorthand used by validation code.
     pub fn invalid(path: impl Into<String>, reason: impl Into<String>) -> Self {
-        SimError::InvalidSpec { path: path.into(), reason: reason.into() }
+        SimError::InvalidSpec {
+            path: path.into(),
+            reason: reason.into(),
+        }
     }
 
     /// True for errors caused by the input (the caller should answer "bad request").

@@ -13,11 +13,27 @@ use crate::spec::FrictionSpec;
 pub enum Law {
     None,
     /// Kinetic level F_c [N], break-away level F_s [N].
-    Coulomb { fc: f64, fs: f64 },
+    Coulomb {
+        fc: f64,
+        fs: f64,
+    },
     /// F_c, F_s [N]; Stribeck velocity v_s [m/s]; exponent delta; viscous [N s/m].
-    Stribeck { fc: f64, fs: f64, vs: f64, delta: f64, viscous: f64 },
+    Stribeck {
+        fc: f64,
+        fs: f64,
+        vs: f64,
+        delta: f64,
+        viscous: f64,
+    },
     /// F_c, F_s [N]; v_s [m/s]; sigma0 [N/m], sigma1 [N s/m], sigma2 [N s/m].
-    Lugre { fc: f64, fs: f64, vs: f64, s0: f64, s1: f64, s2: f64 },
+    Lugre {
+        fc: f64,
+        fs: f64,
+        vs: f64,
+        s0: f64,
+        s1: f64,
+        s2: f64,
+    },
 }
 
 impl Law {
@@ -28,12 +44,32 @@ impl Law {
         match *spec {
             FrictionSpec::None => Law::None,
             FrictionSpec::Coulomb { .. } => Law::Coulomb { fc, fs },
-            FrictionSpec::Stribeck { stribeck_velocity, delta, viscous, .. } => {
-                Law::Stribeck { fc, fs, vs: stribeck_velocity, delta, viscous }
-            }
-            FrictionSpec::Lugre { stribeck_velocity, sigma0, sigma1, sigma2, .. } => {
-                Law::Lugre { fc, fs, vs: stribeck_velocity, s0: sigma0, s1: sigma1, s2: sigma2 }
-            }
+            FrictionSpec::Stribeck {
+                stribeck_velocity,
+                delta,
+                viscous,
+                ..
+            } => Law::Stribeck {
+                fc,
+                fs,
+                vs: stribeck_velocity,
+                delta,
+                viscous,
+            },
+            FrictionSpec::Lugre {
+                stribeck_velocity,
+                sigma0,
+                sigma1,
+                sigma2,
+                ..
+            } => Law::Lugre {
+                fc,
+                fs,
+                vs: stribeck_velocity,
+                s0: sigma0,
+                s1: sigma1,
+                s2: sigma2,
+            },
         }
     }
 
@@ -67,9 +103,13 @@ impl Law {
     pub fn sliding_force(&self, v: f64, dir: f64) -> f64 {
         match *self {
             Law::Coulomb { fc, .. } => dir * fc,
-            Law::Stribeck { fc, fs, vs, delta, viscous } => {
-                dir * (fc + (fs - fc) * (-(v.abs() / vs).powf(delta)).exp()) + viscous * v
-            }
+            Law::Stribeck {
+                fc,
+                fs,
+                vs,
+                delta,
+                viscous,
+            } => dir * (fc + (fs - fc) * (-(v.abs() / vs).powf(delta)).exp()) + viscous * v,
             Law::None | Law::Lugre { .. } => 0.0,
         }
     }

@@ -65,7 +65,13 @@ impl Integrator {
             Method::Rk4 { dt } => dt,
             Method::Dopri5 { max_step, .. } => max_step.min(1e-4),
         };
-        Integrator { method, h, max_steps, stats: Stats::default(), extrema: Vec::new() }
+        Integrator {
+            method,
+            h,
+            max_steps,
+            stats: Stats::default(),
+            extrema: Vec::new(),
+        }
     }
 
     /// Integrates from (t, y) to `t_end`, or to the first armed guard crossing.
@@ -73,7 +79,13 @@ impl Integrator {
     /// A guard is armed once it has been > 0 at an accepted point of this call: a mode that
     /// starts on its own boundary (sliding from zero velocity) cannot fire at once, which
     /// keeps a freshly decided mode from chattering on rounding errors.
-    pub fn advance(&mut self, ode: &impl Ode, t: &mut f64, y: &mut State, t_end: f64) -> Result<Advance> {
+    pub fn advance(
+        &mut self,
+        ode: &impl Ode,
+        t: &mut f64,
+        y: &mut State,
+        t_end: f64,
+    ) -> Result<Advance> {
         let g0 = ode.guards(*t, y);
         let mut armed = [false; NG];
         for j in 0..NG {
@@ -89,7 +101,16 @@ impl Integrator {
             let mut hit: Option<(f64, State, usize)> = None;
             for j in 0..NG {
                 if armed[j] && g1[j] <= 0.0 {
-                    let (s, ys) = self.locate(ode, *t, y, h, |tt, yy| ode.guards(tt, yy)[j], g0[j], g1[j], &y1);
+                    let (s, ys) = self.locate(
+                        ode,
+                        *t,
+                        y,
+                        h,
+                        |tt, yy| ode.guards(tt, yy)[j],
+                        g0[j],
+                        g1[j],
+                        &y1,
+                    );
                     if hit.as_ref().is_none_or(|(sb, _, _)| s < *sb) {
                         hit = Some((s, ys, j));
                     }
@@ -101,12 +122,25 @@ impl Integrator {
             };
             let w1 = ode.watch(&y_stop);
             if (w0 > 0.0 && w1 < 0.0) || (w0 < 0.0 && w1 > 0.0) {
-                let (s, ys) = self.locate(ode, *t, y, h_stop, |_, yy| ode.watch(yy) * w0.signum(), w0.abs(), w1 * w0.signum(), &y_stop);
+                let (s, ys) = self.locate(
+                    ode,
+                    *t,
+                    y,
+                    h_stop,
+                    |_, yy| ode.watch(yy) * w0.signum(),
+                    w0.abs(),
+                    w1 * w0.signum(),
+                    &y_stop,
+                );
                 self.extrema.push((*t + s, ys));
             }
             self.stats.steps += 1;
             if self.stats.steps > self.max_steps {
-                return Err(SimError::StepLimit { t: *t, steps: self.stats.steps, limit: self.max_steps });
+                return Err(SimError::StepLimit {
+                    t: *t,
+                    steps: self.stats.steps,
+                    limit: self.max_steps,
+                });
             }
             *t = t_stop;
             *y = y_stop;
@@ -125,33 +159,63 @@ impl Integrator {
     }
 
     /// One accepted step of at most `remaining` [s]; returns its length and end state.
-    fn step_accepted(&mut self, ode: &impl Ode, t: f64, y: &State, remaining: f64) -> Result<(f64, State)> {
+    fn step_accepted(
+        &mut self,
+        ode: &impl Ode,
+        t: f64,
+        y: &State,
+        remaining: f64,
+    ) -> Result<(f64, State)> {
         match self.method {
             Method::Rk4 { dt } => {
                 // Take the remainder whole when it is within a hair of one step.
-                let h = if remaining <= dt * (1.0 + 1e-9) { remaining } else { dt };
+                let h = if remaining <= dt * (1.0 + 1e-9) {
+                    remaining
+                } else {
+                    dt
+                };
                 let y1 = self.rk4(ode, t, y, h);
                 check_finite(t, y, &y1)?;
                 Ok((h, y1))
             }
-            Method::Dopri5 { rtol, atol, max_step } => loop {
+            Method::Dopri5 {
+                rtol,
+                atol,
+                max_step,
+            } => loop {
                 let hp = self.h.min(max_step);
                 let truncated = remaining <= hp * (1.0 + 1e-9);
                 let h = if truncated { remaining } else { hp };
                 let (y1, err) = self.dopri5(ode, t, y, h, rtol, atol);
                 if !err.is_finite() || err > 1.0 {
                     self.stats.rejected += 1;
-                    let factor = if err.is_finite() { (0.9 * err.powf(-0.2)).clamp(0.1, 0.9) } else { 0.1 };
+                    let factor = if err.is_finite() {
+                        (0.9 * err.powf(-0.2)).clamp(0.1, 0.9)
+                    } else {
+                        0.1
+                    };
                     self.h = h * factor;
                     let h_min = 16.0 * EPS * t.abs().max(1e-3);
                     if self.h < h_min {
-                        return Err(SimError::StepSizeUnderflow { t, h: self.h, state: y.to_vec() });
+                        return Err(SimError::StepSizeUnderflow {
+                            t,
+                            h: self.h,
+                            state: y.to_vec(),
+                        });
                     }
                     continue;
                 }
                 check_finite(t, y, &y1)?;
-                let factor = if err == 0.0 { 5.0 } else { (0.9 * err.powf(-0.2)).clamp(0.2, 5.0) };
-                self.h = if truncated { self.h.max(h * factor) } else { h * factor };
+                let factor = if err == 0.0 {
+                    5.0
+                } else {
+                    (0.9 * err.powf(-0.2)).clamp(0.2, 5.0)
+                };
+                self.h = if truncated {
+                    self.h.max(h * factor)
+                } else {
+                    h * factor
+                };
                 return Ok((h, y1));
             },
         }
@@ -179,7 +243,11 @@ impl Integrator {
             if b - a <= tol || fb == 0.0 {
                 break;
             }
-            let mut s = if fa.is_finite() && fb.is_finite() && fa != fb { (a * fb - b * fa) / (fb - fa) } else { 0.5 * (a + b) };
+            let mut s = if fa.is_finite() && fb.is_finite() && fa != fb {
+                (a * fb - b * fa) / (fb - fa)
+            } else {
+                0.5 * (a + b)
+            };
             if !(s > a && s < b) {
                 s = 0.5 * (a + b);
             }
@@ -228,7 +296,15 @@ impl Integrator {
 
     /// Dormand-Prince 5(4) step: (5th-order solution, scaled RMS error of the 4th-order
     /// embedded estimate over the controlled states).
-    fn dopri5(&mut self, ode: &impl Ode, t: f64, y: &State, h: f64, rtol: f64, atol: f64) -> (State, f64) {
+    fn dopri5(
+        &mut self,
+        ode: &impl Ode,
+        t: f64,
+        y: &State,
+        h: f64,
+        rtol: f64,
+        atol: f64,
+    ) -> (State, f64) {
         const C2: f64 = 1.0 / 5.0;
         const C3: f64 = 3.0 / 10.0;
         const C4: f64 = 4.0 / 5.0;
@@ -290,7 +366,8 @@ impl Integrator {
         self.stats.evaluations += 7;
         let mut sum = 0.0;
         for i in 0..N_CONTROLLED {
-            let e = h * (E1 * k1[i] + E3 * k3[i] + E4 * k4[i] + E5 * k5[i] + E6 * k6[i] + E7 * k7[i]);
+            let e =
+                h * (E1 * k1[i] + E3 * k3[i] + E4 * k4[i] + E5 * k5[i] + E6 * k6[i] + E7 * k7[i]);
             let sc = atol + rtol * y[i].abs().max(y1[i].abs());
             sum += (e / sc) * (e / sc);
         }
@@ -308,7 +385,11 @@ fn axpy(y: &State, h: f64, k: &State) -> State {
 
 fn check_finite(t: f64, y: &State, y1: &State) -> Result<()> {
     if let Some(i) = y1.iter().position(|v| !v.is_finite()) {
-        return Err(SimError::NonFinite { t, state: y.to_vec(), what: format!("state component {i} became {}", y1[i]) });
+        return Err(SimError::NonFinite {
+            t,
+            state: y.to_vec(),
+            what: format!("state component {i} became {}", y1[i]),
+        });
     }
     Ok(())
 }

@@ -92,7 +92,12 @@ pub enum Drive {
     /// F = m a_d + f_i is what the actuator has to deliver for that.
     Ideal,
     /// Force-controlled: F = m tau + beta, tau = a_d - k1 e' - k2 e (feedback) or a_d.
-    Force { feedback: bool, k1: f64, k2: f64, compensation: Compensation },
+    Force {
+        feedback: bool,
+        k1: f64,
+        k2: f64,
+        compensation: Compensation,
+    },
 }
 
 /// Desired IM trajectory and nominal shell trajectory over one interval of constant
@@ -116,13 +121,20 @@ impl Input {
     /// Desired IM (position, velocity, acceleration) at t.
     pub fn inner(&self, t: f64) -> (f64, f64, f64) {
         let s = t - self.t0;
-        (self.x + self.v * s + 0.5 * self.a * s * s, self.v + self.a * s, self.a)
+        (
+            self.x + self.v * s + 0.5 * self.a * s * s,
+            self.v + self.a * s,
+            self.a,
+        )
     }
 
     /// Nominal shell (position, velocity) at t.
     pub fn shell(&self, t: f64) -> (f64, f64) {
         let s = t - self.t0;
-        (self.shell_x + self.shell_v * s + 0.5 * self.shell_a * s * s, self.shell_v + self.shell_a * s)
+        (
+            self.shell_x + self.shell_v * s + 0.5 * self.shell_a * s * s,
+            self.shell_v + self.shell_a * s,
+        )
     }
 }
 
@@ -194,7 +206,13 @@ impl Plant {
 
     /// Unsaturated control force [N] of a force drive.
     fn control_force(&self, t: f64, y: &State, input: &Input, f_inner_model: f64) -> f64 {
-        let Drive::Force { feedback, k1, k2, compensation } = self.drive else {
+        let Drive::Force {
+            feedback,
+            k1,
+            k2,
+            compensation,
+        } = self.drive
+        else {
             return 0.0;
         };
         let (xd, vd, ad) = input.inner(t);
@@ -206,7 +224,11 @@ impl Plant {
             }
             Compensation::Model => f_inner_model,
         };
-        let tau = if feedback { ad - k1 * (y[VI] - vd) - k2 * (y[XI] - xd) } else { ad };
+        let tau = if feedback {
+            ad - k1 * (y[VI] - vd) - k2 * (y[XI] - xd)
+        } else {
+            ad
+        };
         self.inner_mass * tau + beta
     }
 
@@ -215,7 +237,13 @@ impl Plant {
         let (mm, m) = (self.shell_mass, self.inner_mass);
         let (fg, zg_dot, fi, zi_dot) = self.state_frictions(y, modes);
         let ground_stuck = modes.ground == Contact::Stick;
-        let mut ev = Eval { f_inner: fi, f_ground: fg, zg_dot, zi_dot, ..Eval::default() };
+        let mut ev = Eval {
+            f_inner: fi,
+            f_ground: fg,
+            zg_dot,
+            zi_dot,
+            ..Eval::default()
+        };
         match self.drive {
             Drive::Ideal => {
                 let ad = input.a;
@@ -273,7 +301,16 @@ impl Plant {
     pub fn rhs(&self, t: f64, y: &State, modes: &Modes, input: &Input) -> (State, Eval) {
         let ev = self.evaluate(t, y, modes, input);
         let power = ev.force * (y[VI] - y[VM]);
-        let dy = [y[VM], ev.a_shell, y[VI], ev.a_inner, ev.zg_dot, ev.zi_dot, power, power.abs()];
+        let dy = [
+            y[VM],
+            ev.a_shell,
+            y[VI],
+            ev.a_inner,
+            ev.zg_dot,
+            ev.zi_dot,
+            power,
+            power.abs(),
+        ];
         (dy, ev)
     }
 
@@ -291,7 +328,9 @@ impl Plant {
         let force_drive = matches!(self.drive, Drive::Force { .. });
         match modes.inner {
             Contact::Slide(d) => g[G_INNER] = f64::from(d) * vr,
-            Contact::Stick if force_drive && modes.stop == 0 => g[G_INNER] = self.inner.static_level() - ev.q.abs(),
+            Contact::Stick if force_drive && modes.stop == 0 => {
+                g[G_INNER] = self.inner.static_level() - ev.q.abs()
+            }
             _ => {}
         }
         match modes.stop {
@@ -315,8 +354,16 @@ impl Plant {
     /// Modes at the start of the run: at rest every stick contact sticks if it can.
     pub fn initial_modes(&self, t: f64, y: &mut State, input: &Input) -> Modes {
         let start = Modes {
-            ground: if self.ground.has_stick() { Contact::Stick } else { Contact::Smooth },
-            inner: if self.inner.has_stick() { Contact::Stick } else { Contact::Smooth },
+            ground: if self.ground.has_stick() {
+                Contact::Stick
+            } else {
+                Contact::Smooth
+            },
+            inner: if self.inner.has_stick() {
+                Contact::Stick
+            } else {
+                Contact::Smooth
+            },
             stop: 0,
             sat: 0,
         };
@@ -330,7 +377,14 @@ impl Plant {
     /// Candidate modes are tried in order of preference (locked before free, stick before
     /// slide) and the first one whose force balance is consistent wins; for two contacts and
     /// one stop this small enumeration is an exact solution of the 1D complementarity problem.
-    pub fn resolve(&self, t: f64, y: &mut State, old: Modes, input: &Input, trigger: Option<usize>) -> (Modes, Option<f64>) {
+    pub fn resolve(
+        &self,
+        t: f64,
+        y: &mut State,
+        old: Modes,
+        input: &Input,
+        trigger: Option<usize>,
+    ) -> (Modes, Option<f64>) {
         let (mm, m) = (self.shell_mass, self.inner_mass);
         let force_drive = matches!(self.drive, Drive::Force { .. });
         let mut impact = None;
@@ -410,7 +464,12 @@ impl Plant {
                     if stop != 0 && self.inner.has_stick() && inner != Contact::Stick {
                         continue;
                     }
-                    let mut modes = Modes { ground, inner, stop, sat: sat_fixed.unwrap_or(0) };
+                    let mut modes = Modes {
+                        ground,
+                        inner,
+                        stop,
+                        sat: sat_fixed.unwrap_or(0),
+                    };
                     let mut ev = self.evaluate(t, y, &modes, input);
                     if force_drive && sat_fixed.is_none() && ev.raw_force.abs() > self.max_force {
                         modes.sat = sign(ev.raw_force);
@@ -430,19 +489,30 @@ impl Plant {
     }
 
     /// How far [N] a candidate's force balance is from consistent (0 = consistent).
-    fn violation(&self, modes: &Modes, ev: &Eval, ground_zero: bool, inner_zero: bool, stop_side: i8) -> f64 {
+    fn violation(
+        &self,
+        modes: &Modes,
+        ev: &Eval,
+        ground_zero: bool,
+        inner_zero: bool,
+        stop_side: i8,
+    ) -> f64 {
         let (mm, m) = (self.shell_mass, self.inner_mass);
         let force_drive = matches!(self.drive, Drive::Force { .. });
         let a_rel = ev.a_inner - ev.a_shell;
         let mut v = 0.0;
         match modes.ground {
-            Contact::Stick => v += (ev.f_ground.abs() - self.ground.static_level() * (1.0 + 1e-12)).max(0.0),
+            Contact::Stick => {
+                v += (ev.f_ground.abs() - self.ground.static_level() * (1.0 + 1e-12)).max(0.0)
+            }
             Contact::Slide(d) if ground_zero => v += (-f64::from(d) * ev.a_shell * mm).max(0.0),
             _ => {}
         }
         if modes.stop == 0 {
             match modes.inner {
-                Contact::Stick if force_drive => v += (ev.q.abs() - self.inner.static_level() * (1.0 + 1e-12)).max(0.0),
+                Contact::Stick if force_drive => {
+                    v += (ev.q.abs() - self.inner.static_level() * (1.0 + 1e-12)).max(0.0)
+                }
                 Contact::Stick => v += (a_rel * m).abs(),
                 Contact::Slide(d) if inner_zero => v += (-f64::from(d) * a_rel * m).max(0.0),
                 _ => {}

@@ -20,7 +20,7 @@ pub struct SegmentPlan {
 /// Whole number of cycles of length `cycle` [s] that fit in `time` [s], (4.17), with a
 /// tolerance so that a cycle that fits exactly is not lost to rounding.
 pub fn cycles_in(time: f64, cycle: f64) -> u32 {
-    if !(cycle > 0.0) || time <= 0.0 {
+    if cycle.is_nan() || cycle <= 0.0 || time <= 0.0 {
         return 0;
     }
     let n = (time / cycle * (1.0 + 1e-12)).floor();
@@ -36,9 +36,20 @@ pub fn cycles_in(time: f64, cycle: f64) -> u32 {
 ///
 /// A contrarium cycle is inserted when the direction needs the IM at the other end; the
 /// plan with it is compared against holding still, and the better nominal end error wins.
-pub fn plan_segment(db: &Database, selection: Selection, desired: f64, time: f64, side: f64) -> SegmentPlan {
+pub fn plan_segment(
+    db: &Database,
+    selection: Selection,
+    desired: f64,
+    time: f64,
+    side: f64,
+) -> SegmentPlan {
     let desired_velocity = if time > 0.0 { desired / time } else { 0.0 };
-    let hold = SegmentPlan { desired_velocity, chosen_velocity: 0.0, contrarium: None, utorque: None };
+    let hold = SegmentPlan {
+        desired_velocity,
+        chosen_velocity: 0.0,
+        contrarium: None,
+        utorque: None,
+    };
     if desired == 0.0 || time <= 0.0 {
         return hold;
     }
@@ -46,7 +57,10 @@ pub fn plan_segment(db: &Database, selection: Selection, desired: f64, time: f64
     let (utorque, contrarium) = if dir > 0.0 {
         (ProfileKind::UtorqueForward, ProfileKind::ContrariumForward)
     } else {
-        (ProfileKind::UtorqueBackward, ProfileKind::ContrariumBackward)
+        (
+            ProfileKind::UtorqueBackward,
+            ProfileKind::ContrariumBackward,
+        )
     };
     let needed_side = -dir;
     let mut left = desired;
@@ -80,11 +94,18 @@ pub fn plan_segment(db: &Database, selection: Selection, desired: f64, time: f64
     if c_choice.is_some() && (desired - achieved).abs() >= desired.abs() {
         return hold;
     }
-    SegmentPlan { desired_velocity, chosen_velocity: achieved / time, contrarium: c_choice, utorque: u_choice }
+    SegmentPlan {
+        desired_velocity,
+        chosen_velocity: achieved / time,
+        contrarium: c_choice,
+        utorque: u_choice,
+    }
 }
 
 fn feasible(rows: &[Row]) -> impl Iterator<Item = (usize, &Row)> {
-    rows.iter().enumerate().filter(|(_, r)| r.feasible && r.cycle_time > 0.0)
+    rows.iter()
+        .enumerate()
+        .filter(|(_, r)| r.feasible && r.cycle_time > 0.0)
 }
 
 /// Feasible row whose average velocity is nearest `v` (first on ties).
@@ -102,7 +123,11 @@ fn nearest_velocity(rows: &[Row], v: f64) -> Option<usize> {
 /// (4.15): nearest average velocity, where holding still (0 m/s) is a candidate too.
 fn nearest_velocity_or_hold(rows: &[Row], v: f64) -> Option<usize> {
     let j = nearest_velocity(rows, v)?;
-    if v.abs() < (v - rows[j].average_velocity).abs() { None } else { Some(j) }
+    if v.abs() < (v - rows[j].average_velocity).abs() {
+        None
+    } else {
+        Some(j)
+    }
 }
 
 /// The row whose whole cycles in `time` land nearest the displacement `d` (> 0); holding

@@ -76,7 +76,11 @@ impl Design {
         let mut out = Vec::with_capacity(self.durations.len() + 1);
         let mut t = 0.0;
         for i in 0..self.durations.len() {
-            let (d, a, s) = (self.durations[i], self.inner_accelerations[i], self.capsule_accelerations[i]);
+            let (d, a, s) = (
+                self.durations[i],
+                self.inner_accelerations[i],
+                self.capsule_accelerations[i],
+            );
             let t_end = t + d;
             if s != 0.0 && self.shell_stop_time > t && self.shell_stop_time < t_end {
                 out.push((self.shell_stop_time - t, a, s));
@@ -93,19 +97,37 @@ impl Design {
 /// Designs one cycle. `start` is the relative IM position at the cycle start [m]; `None`
 /// means the profile's nominal end (-k for utorque forward). The return always ends at the
 /// profile's nominal finishing end, so a cycle started off its end corrects the offset.
-pub fn design(p: &DesignPlant, profile: ProfileKind, acc: &[f64], kind: DesignKind, start: Option<f64>) -> Design {
+pub fn design(
+    p: &DesignPlant,
+    profile: ProfileKind,
+    acc: &[f64],
+    kind: DesignKind,
+    start: Option<f64>,
+) -> Design {
     let dir = profile.direction();
     let k = p.half_stroke;
     let start = start.unwrap_or(profile.start_end() * k);
     // Forward frame: mirror a backward profile's relative position.
     let x0 = dir * start;
-    let mut d = if profile.is_utorque() { utorque(p, acc, kind, x0) } else { contrarium(p, acc, x0) };
+    let mut d = if profile.is_utorque() {
+        utorque(p, acc, kind, x0)
+    } else {
+        contrarium(p, acc, x0)
+    };
     d.profile = profile;
     if dir < 0.0 {
-        for v in d.inner_accelerations.iter_mut().chain(d.capsule_accelerations.iter_mut()) {
+        for v in d
+            .inner_accelerations
+            .iter_mut()
+            .chain(d.capsule_accelerations.iter_mut())
+        {
             *v = -*v;
         }
-        for v in d.inner_velocities.iter_mut().chain(d.capsule_velocities.iter_mut()) {
+        for v in d
+            .inner_velocities
+            .iter_mut()
+            .chain(d.capsule_velocities.iter_mut())
+        {
             *v = -*v;
         }
         d.displacement = -d.displacement;
@@ -179,9 +201,16 @@ fn utorque(p: &DesignPlant, acc: &[f64], kind: DesignKind, x0: f64) -> Design {
     let beta = u / a3 + u * c3 / am4m;
     let d_rel = -k - x0;
     let gamma = 0.5 * v12sq * (1.0 / a1 + 1.0 / a2) - p2 - u * u / (2.0 * am4m) - d_rel;
-    let s = if gamma > 0.0 && alpha > 0.0 { 2.0 * gamma / (beta + (beta * beta + 4.0 * alpha * gamma).sqrt()) } else { 0.0 };
+    let s = if gamma > 0.0 && alpha > 0.0 {
+        2.0 * gamma / (beta + (beta * beta + 4.0 * alpha * gamma).sqrt())
+    } else {
+        0.0
+    };
     if !(gamma > 0.0 && alpha > 0.0) {
-        d.violations.push("the return journey cannot close the cycle (no positive root of the (3.55) closure)".into());
+        d.violations.push(
+            "the return journey cannot close the cycle (no positive root of the (3.55) closure)"
+                .into(),
+        );
     }
     let t3 = s / a3;
     let t4 = s / a4;
@@ -190,7 +219,11 @@ fn utorque(p: &DesignPlant, acc: &[f64], kind: DesignKind, x0: f64) -> Design {
     let t_us = t1 + t2 + t3 + stop_after;
     let cycle = t1 + t2 + t3 + t4;
     let disp34 = u * t3 + 0.5 * am3 * t3 * t3;
-    let disp4 = if stop_after <= t4 { vm34 * vm34 / (2.0 * am4m) } else { vm34 * t4 + 0.5 * am4 * t4 * t4 };
+    let disp4 = if stop_after <= t4 {
+        vm34 * vm34 / (2.0 * am4m)
+    } else {
+        vm34 * t4 + 0.5 * am4 * t4 * t4
+    };
     d.displacement = p2 + disp34 + disp4; // (4.2)
     d.durations = vec![t1, t2, t3, t4];
     d.cycle_time = cycle;
@@ -199,7 +232,11 @@ fn utorque(p: &DesignPlant, acc: &[f64], kind: DesignKind, x0: f64) -> Design {
     d.capsule_accelerations = vec![0.0, am2e, am3, am4];
     d.inner_velocities = vec![v12, -s];
     d.capsule_velocities = vec![u, vm34];
-    d.average_velocity = if cycle > 0.0 { d.displacement / cycle } else { 0.0 };
+    d.average_velocity = if cycle > 0.0 {
+        d.displacement / cycle
+    } else {
+        0.0
+    };
     let peak = x0 + 0.5 * v12sq * (1.0 / a1 + 1.0 / (a2 + am2e));
     d.relative_position_max = peak;
     d.relative_position_min = x0.min(-k);
@@ -210,7 +247,10 @@ fn utorque(p: &DesignPlant, acc: &[f64], kind: DesignKind, x0: f64) -> Design {
         d.violations.push(format!("step 2: m A2 = {:.6} N does not exceed mu_static N_g = {fs:.6} N (the shell does not break away)", m * a2));
     }
     if m * a3 <= fc {
-        d.violations.push(format!("step 3: m A3 = {:.6} N does not exceed mu N_g = {fc:.6} N (the shell stops sliding)", m * a3));
+        d.violations.push(format!(
+            "step 3: m A3 = {:.6} N does not exceed mu N_g = {fc:.6} N (the shell stops sliding)",
+            m * a3
+        ));
     }
     if m * a4 > fs {
         d.violations.push(format!("step 4: m A4 = {:.6} N exceeds mu_static N_g = {fs:.6} N (the shell would slide backward after stopping)", m * a4));
@@ -247,9 +287,17 @@ fn contrarium(p: &DesignPlant, acc: &[f64], x0: f64) -> Design {
     d.capsule_accelerations = vec![am1e, am2];
     d.inner_velocities = vec![-v];
     d.capsule_velocities = vec![vm];
-    let disp2 = if stop_after <= t2 { vm * vm / (2.0 * am2m) } else { vm * t2 + 0.5 * am2 * t2 * t2 };
+    let disp2 = if stop_after <= t2 {
+        vm * vm / (2.0 * am2m)
+    } else {
+        vm * t2 + 0.5 * am2 * t2 * t2
+    };
     d.displacement = 0.5 * am1e * t1 * t1 + disp2; // (4.8)
-    d.average_velocity = if d.cycle_time > 0.0 { d.displacement / d.cycle_time } else { 0.0 };
+    d.average_velocity = if d.cycle_time > 0.0 {
+        d.displacement / d.cycle_time
+    } else {
+        0.0
+    };
     d.relative_position_max = x0.max(-k);
     d.relative_position_min = -k;
     if m * a1 <= fs {
@@ -265,7 +313,10 @@ fn contrarium(p: &DesignPlant, acc: &[f64], x0: f64) -> Design {
 }
 
 fn check_common(p: &DesignPlant, d: &mut Design) {
-    let peak = d.relative_position_max.abs().max(d.relative_position_min.abs());
+    let peak = d
+        .relative_position_max
+        .abs()
+        .max(d.relative_position_min.abs());
     if peak > p.end_stop * (1.0 + 1e-12) {
         d.violations.push(format!(
             "the IM's relative position reaches {peak:.6e} m, beyond the end stop {:.6e} m",
@@ -285,6 +336,85 @@ fn check_common(p: &DesignPlant, d: &mut Design) {
         }
     }
     if p.mu == 0.0 {
-        d.violations.push("the ground is frictionless: the closed forms need mu > 0".into());
+        d.violations
+            .push("the ground is frictionless: the closed forms need mu > 0".into());
+    }
+}
+
+/// Input of a stand-alone design (`capsubot design`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct DesignSpec {
+    pub plant: crate::spec::PlantSpec,
+    /// The job's friction block; only `ground` enters the closed forms.
+    pub friction: DesignFriction,
+    #[serde(default)]
+    pub actuator: crate::spec::ActuatorSpec,
+    pub profile: ProfileKind,
+    /// Step magnitudes [m/s^2]: four for utorque, two for contrarium.
+    pub accelerations: Vec<f64>,
+    /// Default `stroke_exact`.
+    #[serde(default)]
+    pub design: DesignKind,
+    /// Relative IM position at the cycle start [m]. Default: the profile's nominal end.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub start_relative_position: Option<f64>,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct DesignFriction {
+    pub ground: crate::spec::FrictionSpec,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub inner: Option<crate::spec::FrictionSpec>,
+}
+
+impl DesignSpec {
+    pub fn from_json(text: &str) -> crate::Result<DesignSpec> {
+        crate::spec::parse_json(text)
+    }
+
+    pub fn normalize(mut self) -> crate::Result<DesignSpec> {
+        self.plant.normalize("plant")?;
+        self.friction.ground.normalize("friction.ground")?;
+        if let Some(inner) = &mut self.friction.inner {
+            inner.normalize("friction.inner")?;
+        }
+        self.actuator.normalize("actuator")?;
+        crate::spec::check_accelerations("accelerations", self.profile, &self.accelerations)?;
+        if let Some(x) = self.start_relative_position {
+            crate::spec::check_finite("start_relative_position", x)?;
+            let e = self.plant.end_stop();
+            if x.abs() > e {
+                return Err(crate::SimError::invalid(
+                    "start_relative_position",
+                    format!("must lie within the end stops (|x| <= {e}), got {x}"),
+                ));
+            }
+        }
+        Ok(self)
+    }
+
+    /// Designs the cycle of a normalized spec.
+    pub fn run(&self) -> Design {
+        let dp =
+            crate::database::design_plant(&self.plant, &self.friction.ground, Some(&self.actuator));
+        let mut d = design(
+            &dp,
+            self.profile,
+            &self.accelerations,
+            self.design,
+            self.start_relative_position,
+        );
+        if !matches!(
+            self.friction.ground,
+            crate::spec::FrictionSpec::Coulomb { .. }
+        ) {
+            d.warnings.push(format!(
+                "the closed forms assume Coulomb ground friction; mu and mu_static of the {} law were used",
+                self.friction.ground.model_name()
+            ));
+        }
+        d
     }
 }

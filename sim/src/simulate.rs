@@ -8,11 +8,16 @@ use crate::database::{self, Database, DatabaseSpec};
 use crate::error::{Result, SimError};
 use crate::friction::Law;
 use crate::integrate::{Advance, Integrator, Method as IntegratorMethod, Ode};
-use crate::model::{self, Contact, Drive, G_BACK, G_FRONT, G_GROUND, G_INNER, G_SAT, Guards, Input, Modes, Plant, State};
+use crate::model::{self, Contact, Drive, Guards, Input, Modes, Plant, State};
 use crate::planner;
 use crate::profile::{self, DesignPlant};
-use crate::result::{CycleRecord, EventRecord, FinalState, InnerTracking, SegmentRecord, Series, SimResult, Summary, Tracking};
-use crate::spec::{ControlLaw, DesignKind, Feedback, FrictionSpec, JobSpec, Method, PathSpec, ProfileKind};
+use crate::result::{
+    CycleRecord, EventRecord, FinalState, InnerTracking, SegmentRecord, Series, SimResult, Summary,
+    Tracking,
+};
+use crate::spec::{
+    ControlLaw, DesignKind, Feedback, FrictionSpec, JobSpec, Method, PathSpec, ProfileKind,
+};
 
 /// Progress of a running job, reported at every output sample.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -55,10 +60,16 @@ pub fn simulate_with(spec: &JobSpec, observer: &mut dyn Observer) -> Result<SimR
 }
 
 /// Runs a normalized job with a database already built (path jobs need one).
-pub fn simulate_planned(spec: &JobSpec, db: Option<&Database>, observer: &mut dyn Observer) -> Result<SimResult> {
+pub fn simulate_planned(
+    spec: &JobSpec,
+    db: Option<&Database>,
+    observer: &mut dyn Observer,
+) -> Result<SimResult> {
     let mut r = Runner::new(spec, observer);
     if let Some(path) = &spec.path {
-        let db = db.ok_or_else(|| SimError::invalid("planner.database", "a path job needs a profile database"))?;
+        let db = db.ok_or_else(|| {
+            SimError::invalid("planner.database", "a path job needs a profile database")
+        })?;
         r.run_path(path, db)?;
     } else if let Some(blocks) = &spec.motion {
         for b in blocks {
@@ -66,7 +77,12 @@ pub fn simulate_planned(spec: &JobSpec, db: Option<&Database>, observer: &mut dy
                 if r.done() {
                     break;
                 }
-                r.run_cycle(b.profile, &b.accelerations, b.design.unwrap_or(spec.planner.design), None)?;
+                r.run_cycle(
+                    b.profile,
+                    &b.accelerations,
+                    b.design.unwrap_or(spec.planner.design),
+                    None,
+                )?;
             }
         }
         let t_end = r.t_end;
@@ -80,8 +96,18 @@ pub fn plant_of(spec: &JobSpec) -> Plant {
     let c = &spec.controller;
     let drive = match c.law {
         ControlLaw::Ideal => Drive::Ideal,
-        ControlLaw::OpenLoop => Drive::Force { feedback: false, k1: 0.0, k2: 0.0, compensation: c.compensation },
-        ControlLaw::FeedbackLinearization => Drive::Force { feedback: true, k1: c.k1, k2: c.k2, compensation: c.compensation },
+        ControlLaw::OpenLoop => Drive::Force {
+            feedback: false,
+            k1: 0.0,
+            k2: 0.0,
+            compensation: c.compensation,
+        },
+        ControlLaw::FeedbackLinearization => Drive::Force {
+            feedback: true,
+            k1: c.k1,
+            k2: c.k2,
+            compensation: c.compensation,
+        },
     };
     Plant {
         shell_mass: spec.plant.capsule_mass,
@@ -155,33 +181,52 @@ struct Runner<'a> {
 impl<'a> Runner<'a> {
     fn new(spec: &'a JobSpec, observer: &'a mut dyn Observer) -> Runner<'a> {
         let plant = plant_of(spec);
-        let dplant = database::design_plant(&spec.plant, &spec.friction.ground, Some(&spec.actuator));
+        let dplant =
+            database::design_plant(&spec.plant, &spec.friction.ground, Some(&spec.actuator));
         let k = spec.plant.half_stroke;
         let (side, t_end) = match (&spec.path, &spec.motion) {
             (Some(p), _) => {
-                let first = p.position(spec.planner.segment_time.min(p.end_time())) - p.position(0.0);
+                let first =
+                    p.position(spec.planner.segment_time.min(p.end_time())) - p.position(0.0);
                 (if first < 0.0 { 1.0 } else { -1.0 }, p.end_time())
             }
             (None, Some(blocks)) => {
                 let cycles: f64 = blocks
                     .iter()
                     .map(|b| {
-                        let d = profile::design(&dplant, b.profile, &b.accelerations, b.design.unwrap_or(DesignKind::StrokeExact), None);
+                        let d = profile::design(
+                            &dplant,
+                            b.profile,
+                            &b.accelerations,
+                            b.design.unwrap_or(DesignKind::StrokeExact),
+                            None,
+                        );
                         d.cycle_time * f64::from(b.cycles)
                     })
                     .sum();
-                (blocks[0].profile.start_end(), spec.duration.unwrap_or(cycles))
+                (
+                    blocks[0].profile.start_end(),
+                    spec.duration.unwrap_or(cycles),
+                )
             }
             (None, None) => (-1.0, 0.0),
         };
-        let z0 = |f: &FrictionSpec| if let FrictionSpec::Lugre { z0, .. } = f { *z0 } else { 0.0 };
+        let z0 = |f: &FrictionSpec| {
+            if let FrictionSpec::Lugre { z0, .. } = f {
+                *z0
+            } else {
+                0.0
+            }
+        };
         let mut y = [0.0; model::N];
         y[model::XI] = side * k;
         y[model::ZG] = z0(&spec.friction.ground);
         y[model::ZI] = z0(&spec.friction.inner);
         let integ = Integrator::new(
             match spec.integrator.method {
-                Method::Rk4 => IntegratorMethod::Rk4 { dt: spec.integrator.dt },
+                Method::Rk4 => IntegratorMethod::Rk4 {
+                    dt: spec.integrator.dt,
+                },
                 Method::Dopri5 => IntegratorMethod::Dopri5 {
                     rtol: spec.integrator.rtol,
                     atol: spec.integrator.atol,
@@ -224,7 +269,12 @@ impl<'a> Runner<'a> {
             side,
             switches_here: (f64::NAN, 0),
             observer,
-            modes: Modes { ground: Contact::Smooth, inner: Contact::Smooth, stop: 0, sat: 0 },
+            modes: Modes {
+                ground: Contact::Smooth,
+                inner: Contact::Smooth,
+                stop: 0,
+                sat: 0,
+            },
             y,
             plant,
         };
@@ -257,18 +307,39 @@ impl<'a> Runner<'a> {
         let vr0 = self.vd - self.sv;
         let vr_mid = vr0 + (a - shell_a) * 0.5 * dur;
         let ff = if dur > 0.0 { vr_mid } else { vr0 };
-        Input { t0: self.t, x: self.xd, v: self.vd, a, shell_x: self.sx, shell_v: self.sv, shell_a, ff_dir: ff.signum() * f64::from(ff != 0.0) }
+        Input {
+            t0: self.t,
+            x: self.xd,
+            v: self.vd,
+            a,
+            shell_x: self.sx,
+            shell_v: self.sv,
+            shell_a,
+            ff_dir: ff.signum() * f64::from(ff != 0.0),
+        }
     }
 
     /// Runs one designed cycle from the current state; the design starts from the current
     /// desired relative position so that an offset left by the previous cycle is corrected.
-    fn run_cycle(&mut self, profile: ProfileKind, acc: &[f64], kind: DesignKind, row_disp: Option<f64>) -> Result<()> {
+    fn run_cycle(
+        &mut self,
+        profile: ProfileKind,
+        acc: &[f64],
+        kind: DesignKind,
+        row_disp: Option<f64>,
+    ) -> Result<()> {
         let start_rel = self.xd - self.y[model::XM];
         let d = profile::design(&self.dplant, profile, acc, kind, Some(start_rel));
         if !d.feasible {
             self.infeasible_cycles += 1;
             if self.first_infeasible.is_none() {
-                self.first_infeasible = Some(format!("{} {:?} at t = {} s: {}", profile.name(), acc, self.t, d.violations.join("; ")));
+                self.first_infeasible = Some(format!(
+                    "{} {:?} at t = {} s: {}",
+                    profile.name(),
+                    acc,
+                    self.t,
+                    d.violations.join("; ")
+                ));
             }
         }
         let (t0, x0) = (self.t, self.y[model::XM]);
@@ -301,7 +372,9 @@ impl<'a> Runner<'a> {
         let until = until.min(self.t_end);
         if until > self.t {
             self.run_interval(until - self.t, 0.0, 0.0)?;
-        } else if self.next_sample as f64 * self.spec.integrator.output_dt <= self.t && self.t >= self.t_end {
+        } else if self.next_sample as f64 * self.spec.integrator.output_dt <= self.t
+            && self.t >= self.t_end
+        {
             self.sample();
         }
         Ok(())
@@ -349,8 +422,14 @@ impl<'a> Runner<'a> {
                 break;
             }
             let target = t_stop.min(t_out);
-            let phase = Phase { plant: &self.plant, modes: self.modes, input: *input };
-            let adv = self.integ.advance(&phase, &mut self.t, &mut self.y, target)?;
+            let phase = Phase {
+                plant: &self.plant,
+                modes: self.modes,
+                input: *input,
+            };
+            let adv = self
+                .integ
+                .advance(&phase, &mut self.t, &mut self.y, target)?;
             for (_, ye) in self.integ.extrema.drain(..) {
                 let xr = ye[model::XI] - ye[model::XM];
                 self.xr_min = self.xr_min.min(xr);
@@ -361,16 +440,17 @@ impl<'a> Runner<'a> {
                 if self.switches_here.0 == self.t {
                     self.switches_here.1 += 1;
                     if self.switches_here.1 > MAX_SWITCHES_AT_ONCE {
-                        return Err(SimError::ModeChatter { t: self.t, switches: self.switches_here.1, state: self.y.to_vec() });
+                        return Err(SimError::ModeChatter {
+                            t: self.t,
+                            switches: self.switches_here.1,
+                            state: self.y.to_vec(),
+                        });
                     }
                 } else {
                     self.switches_here = (self.t, 1);
                 }
                 let old = self.modes;
                 let (m, imp) = self.plant.resolve(self.t, &mut self.y, old, input, Some(j));
-                if m == old && imp.is_none() && matches!(j, G_GROUND | G_INNER | G_SAT) {
-                    // The guard fired but no other mode is consistent: stay, it re-arms once positive.
-                }
                 self.switch(old, m, imp);
                 self.track_boundary(input);
             }
@@ -390,13 +470,28 @@ impl<'a> Runner<'a> {
         let t = self.t;
         if let Some(speed) = impact {
             self.impacts += 1;
-            self.events.push(EventRecord { t, contact: "end_stop".into(), mode: "impact".into(), speed: Some(speed) });
+            self.events.push(EventRecord {
+                t,
+                contact: "end_stop".into(),
+                mode: "impact".into(),
+                speed: Some(speed),
+            });
         }
         if old.ground != new.ground {
-            self.events.push(EventRecord { t, contact: "ground".into(), mode: new.ground.name().into(), speed: None });
+            self.events.push(EventRecord {
+                t,
+                contact: "ground".into(),
+                mode: new.ground.name().into(),
+                speed: None,
+            });
         }
         if old.inner != new.inner {
-            self.events.push(EventRecord { t, contact: "inner".into(), mode: new.inner.name().into(), speed: None });
+            self.events.push(EventRecord {
+                t,
+                contact: "inner".into(),
+                mode: new.inner.name().into(),
+                speed: None,
+            });
         }
         if old.stop != new.stop {
             let mode = match new.stop {
@@ -404,7 +499,12 @@ impl<'a> Runner<'a> {
                 -1 => "locked_back",
                 _ => "free",
             };
-            self.events.push(EventRecord { t, contact: "end_stop".into(), mode: mode.into(), speed: None });
+            self.events.push(EventRecord {
+                t,
+                contact: "end_stop".into(),
+                mode: mode.into(),
+                speed: None,
+            });
         }
         if old.sat != new.sat {
             let mode = match new.sat {
@@ -412,7 +512,12 @@ impl<'a> Runner<'a> {
                 -1 => "saturated-",
                 _ => "unsaturated",
             };
-            self.events.push(EventRecord { t, contact: "actuator".into(), mode: mode.into(), speed: None });
+            self.events.push(EventRecord {
+                t,
+                contact: "actuator".into(),
+                mode: mode.into(),
+                speed: None,
+            });
             match (old.sat, new.sat) {
                 (0, _) => self.sat_since = Some(t),
                 (_, 0) => {
@@ -461,7 +566,11 @@ impl<'a> Runner<'a> {
         let p = Progress {
             t,
             duration: self.t_end,
-            fraction: if self.t_end > 0.0 { (t / self.t_end).min(1.0) } else { 1.0 },
+            fraction: if self.t_end > 0.0 {
+                (t / self.t_end).min(1.0)
+            } else {
+                1.0
+            },
             segment: self.segment,
             tracking_error: self.spec.path.as_ref().map(|_| self.y[model::XM] - desired),
             steps: self.integ.stats.steps,
@@ -476,7 +585,12 @@ impl<'a> Runner<'a> {
         let big_t = self.spec.planner.segment_time;
         let t_end = self.t_end;
         let n_seg = ((t_end / big_t) * (1.0 - 1e-12)).ceil().max(1.0) as usize;
-        let fastest = db.utorque.iter().filter(|r| r.feasible).map(|r| r.average_velocity.abs()).fold(0.0, f64::max);
+        let fastest = db
+            .utorque
+            .iter()
+            .filter(|r| r.feasible)
+            .map(|r| r.average_velocity.abs())
+            .fold(0.0, f64::max);
         let mut too_fast = 0u32;
         for i in 0..n_seg {
             let seg_end = (((i + 1) as f64) * big_t).min(t_end);
@@ -491,7 +605,8 @@ impl<'a> Runner<'a> {
                 Feedback::ClosedLoop => path.position(seg_end) - x_start,
             };
             let time = seg_end - self.t;
-            let plan = planner::plan_segment(db, self.spec.planner.selection, desired, time, self.side);
+            let plan =
+                planner::plan_segment(db, self.spec.planner.selection, desired, time, self.side);
             if plan.desired_velocity.abs() > fastest * (1.0 + 1e-9) {
                 too_fast += 1;
             }
@@ -499,7 +614,12 @@ impl<'a> Runner<'a> {
             let kind = self.spec.planner.design;
             if let Some((p, j)) = plan.contrarium {
                 let row = &db.contrarium[j];
-                self.run_cycle(p, &row.accelerations.clone(), kind, Some(p.direction() * row.displacement))?;
+                self.run_cycle(
+                    p,
+                    &row.accelerations.clone(),
+                    kind,
+                    Some(p.direction() * row.displacement),
+                )?;
             }
             if let Some((p, j, n)) = plan.utorque {
                 let row = db.utorque[j].clone();
@@ -507,7 +627,12 @@ impl<'a> Runner<'a> {
                     if self.t >= seg_end * (1.0 + 1e-12) || self.done() {
                         break;
                     }
-                    self.run_cycle(p, &row.accelerations, kind, Some(p.direction() * row.displacement))?;
+                    self.run_cycle(
+                        p,
+                        &row.accelerations,
+                        kind,
+                        Some(p.direction() * row.displacement),
+                    )?;
                 }
             }
             self.run_hold(seg_end)?;
@@ -525,7 +650,17 @@ impl<'a> Runner<'a> {
                 capsule_end: self.y[model::XM],
             });
         }
-        if too_fast > 0 {
+        if fastest == 0.0 {
+            let why = db
+                .utorque
+                .first()
+                .and_then(|r| r.violations.first())
+                .cloned()
+                .unwrap_or_default();
+            self.warnings.push(format!(
+                "the profile database has no feasible utorque row, so the capsule held still (first row: {why})"
+            ));
+        } else if too_fast > 0 {
             self.warnings.push(format!(
                 "{too_fast} segment(s) asked for more than the fastest feasible row ({fastest:.6e} m/s); widen the grids or slow the path"
             ));
@@ -538,8 +673,15 @@ impl<'a> Runner<'a> {
             self.sat_time += self.t - s;
         }
         if self.impacts > 0 {
-            let first = self.events.iter().find(|e| e.mode == "impact").map_or(0.0, |e| e.t);
-            self.warnings.push(format!("{} end-stop impact(s), the first at t = {first} s", self.impacts));
+            let first = self
+                .events
+                .iter()
+                .find(|e| e.mode == "impact")
+                .map_or(0.0, |e| e.t);
+            self.warnings.push(format!(
+                "{} end-stop impact(s), the first at t = {first} s",
+                self.impacts
+            ));
         }
         if self.infeasible_cycles > 0 {
             self.warnings.push(format!(
@@ -550,23 +692,46 @@ impl<'a> Runner<'a> {
         }
         let max_f = self.spec.actuator.max_force;
         if matches!(self.plant.drive, Drive::Ideal) && self.peak_force > max_f {
-            self.warnings.push(format!("the ideal drive needed {:.6} N, more than the actuator's max_force {max_f} N", self.peak_force));
+            self.warnings.push(format!(
+                "the ideal drive needed {:.6} N, more than the actuator's max_force {max_f} N",
+                self.peak_force
+            ));
         }
         if self.sat_time > 0.0 {
-            self.warnings.push(format!("the actuator force saturated at {max_f} N for {:.6} s", self.sat_time));
+            self.warnings.push(format!(
+                "the actuator force saturated at {max_f} N for {:.6} s",
+                self.sat_time
+            ));
         }
         let s = &self.series;
         let tracking = self.spec.path.as_ref().map(|_| {
-            let (rms, max) = rms_max(s.capsule_position.iter().zip(&s.capsule_position_desired).map(|(a, b)| a - b));
+            let (rms, max) = rms_max(
+                s.capsule_position
+                    .iter()
+                    .zip(&s.capsule_position_desired)
+                    .map(|(a, b)| a - b),
+            );
             let final_error = match (s.capsule_position.last(), s.capsule_position_desired.last()) {
                 (Some(a), Some(b)) => a - b,
                 _ => 0.0,
             };
-            Tracking { rms_error: rms, max_abs_error: max, final_error }
+            Tracking {
+                rms_error: rms,
+                max_abs_error: max,
+                final_error,
+            }
         });
         let inner_tracking = (!matches!(self.plant.drive, Drive::Ideal)).then(|| {
-            let (rms, max) = rms_max(s.inner_position.iter().zip(&s.inner_position_desired).map(|(a, b)| a - b));
-            InnerTracking { rms_error: rms, max_abs_error: max }
+            let (rms, max) = rms_max(
+                s.inner_position
+                    .iter()
+                    .zip(&s.inner_position_desired)
+                    .map(|(a, b)| a - b),
+            );
+            InnerTracking {
+                rms_error: rms,
+                max_abs_error: max,
+            }
         });
         let st = self.integ.stats;
         let summary = Summary {
@@ -612,13 +777,44 @@ fn rms_max(errs: impl Iterator<Item = f64>) -> (f64, f64) {
     (if n > 0 { (sum / n as f64).sqrt() } else { 0.0 }, max)
 }
 
-#[allow(dead_code)]
-fn guard_name(j: usize) -> &'static str {
-    match j {
-        G_GROUND => "ground",
-        G_INNER => "inner",
-        G_FRONT => "front stop",
-        G_BACK => "back stop",
-        _ => "actuator",
+/// One recorded point of [`run_rig`].
+#[derive(Debug, Clone, PartialEq)]
+pub struct RigSample {
+    pub t: f64,
+    pub y: State,
+    pub modes: Modes,
+}
+
+/// Integrates a plant under one constant-acceleration input from `y` until `t_end` [s],
+/// recording every `output_dt` [s] and every mode switch (after the switch). The runner's
+/// inner loop without the planner: for friction test rigs (stick-slip, presliding).
+pub fn run_rig(
+    plant: &Plant,
+    mut y: State,
+    input: &Input,
+    t_end: f64,
+    method: IntegratorMethod,
+    output_dt: f64,
+) -> Result<Vec<RigSample>> {
+    let mut integ = Integrator::new(method, u64::MAX);
+    let mut t = input.t0;
+    let mut modes = plant.initial_modes(t, &mut y, input);
+    let mut out = vec![RigSample { t, y, modes }];
+    let mut k = 1u64;
+    while t < t_end {
+        let target = (input.t0 + k as f64 * output_dt).min(t_end);
+        let phase = Phase {
+            plant,
+            modes,
+            input: *input,
+        };
+        match integ.advance(&phase, &mut t, &mut y, target)? {
+            Advance::Reached => k += 1,
+            Advance::Guard(j) => {
+                modes = plant.resolve(t, &mut y, modes, input, Some(j)).0;
+            }
+        }
+        out.push(RigSample { t, y, modes });
     }
+    Ok(out)
 }

@@ -176,7 +176,7 @@ impl FrictionSpec {
         }
     }
 
-    pub(crate) fn normalize(&mut self, path: &str) -> Result<()> {
+    pub fn normalize(&mut self, path: &str) -> Result<()> {
         match self {
             FrictionSpec::None => {}
             FrictionSpec::Coulomb { mu, mu_static } => {
@@ -184,7 +184,13 @@ impl FrictionSpec {
                 let s = *mu_static.get_or_insert(*mu);
                 check_static(path, *mu, s)?;
             }
-            FrictionSpec::Stribeck { mu, mu_static, stribeck_velocity, delta, viscous } => {
+            FrictionSpec::Stribeck {
+                mu,
+                mu_static,
+                stribeck_velocity,
+                delta,
+                viscous,
+            } => {
                 check_nonneg(&format!("{path}.mu"), *mu)?;
                 let s = *mu_static.get_or_insert(*mu);
                 check_static(path, *mu, s)?;
@@ -192,7 +198,15 @@ impl FrictionSpec {
                 check_pos(&format!("{path}.delta"), *delta)?;
                 check_nonneg(&format!("{path}.viscous"), *viscous)?;
             }
-            FrictionSpec::Lugre { mu, mu_static, stribeck_velocity, sigma0, sigma1, sigma2, z0 } => {
+            FrictionSpec::Lugre {
+                mu,
+                mu_static,
+                stribeck_velocity,
+                sigma0,
+                sigma1,
+                sigma2,
+                z0,
+            } => {
                 check_pos(&format!("{path}.mu"), *mu)?;
                 let s = *mu_static.get_or_insert(*mu);
                 check_static(path, *mu, s)?;
@@ -239,7 +253,10 @@ fn default_max_acceleration() -> f64 {
 
 impl Default for ActuatorSpec {
     fn default() -> Self {
-        ActuatorSpec { max_force: default_max_force(), max_acceleration: default_max_acceleration() }
+        ActuatorSpec {
+            max_force: default_max_force(),
+            max_acceleration: default_max_acceleration(),
+        }
     }
 }
 
@@ -320,7 +337,10 @@ impl ProfileKind {
     }
 
     pub fn is_utorque(self) -> bool {
-        matches!(self, ProfileKind::UtorqueForward | ProfileKind::UtorqueBackward)
+        matches!(
+            self,
+            ProfileKind::UtorqueForward | ProfileKind::UtorqueBackward
+        )
     }
 
     pub fn name(self) -> &'static str {
@@ -409,12 +429,15 @@ pub struct GridSpec {
 
 impl Default for GridSpec {
     fn default() -> Self {
-        GridSpec { small: [1.0, 7.0, 0.5], big: [10.0, 30.0, 1.0] }
+        GridSpec {
+            small: [1.0, 7.0, 0.5],
+            big: [10.0, 30.0, 1.0],
+        }
     }
 }
 
 impl GridSpec {
-    pub(crate) fn normalize(&self, path: &str) -> Result<()> {
+    pub fn normalize(&self, path: &str) -> Result<()> {
         for (name, g) in [("small", self.small), ("big", self.big)] {
             let p = format!("{path}.{name}");
             for (i, v) in g.iter().enumerate() {
@@ -422,11 +445,17 @@ impl GridSpec {
             }
             check_pos(&format!("{p}[0]"), g[0])?;
             if g[1] < g[0] {
-                return Err(SimError::invalid(format!("{p}[1]"), format!("must be >= min ({}), got {}", g[0], g[1])));
+                return Err(SimError::invalid(
+                    format!("{p}[1]"),
+                    format!("must be >= min ({}), got {}", g[0], g[1]),
+                ));
             }
             check_pos(&format!("{p}[2]"), g[2])?;
             if grid_count(g) > 10_000 {
-                return Err(SimError::invalid(p, format!("more than 10000 values ({})", grid_count(g))));
+                return Err(SimError::invalid(
+                    p,
+                    format!("more than 10000 values ({})", grid_count(g)),
+                ));
             }
         }
         Ok(())
@@ -541,7 +570,12 @@ fn default_k2() -> f64 {
 
 impl Default for ControllerSpec {
     fn default() -> Self {
-        ControllerSpec { law: ControlLaw::default(), k1: default_k1(), k2: default_k2(), compensation: Compensation::default() }
+        ControllerSpec {
+            law: ControlLaw::default(),
+            k1: default_k1(),
+            k2: default_k2(),
+            compensation: Compensation::default(),
+        }
     }
 }
 
@@ -616,21 +650,24 @@ impl Default for IntegratorSpec {
 }
 
 impl IntegratorSpec {
-    pub(crate) fn normalize(&self, path: &str) -> Result<()> {
+    pub fn normalize(&self, path: &str) -> Result<()> {
         check_pos(&format!("{path}.dt"), self.dt)?;
         check_pos(&format!("{path}.rtol"), self.rtol)?;
         check_pos(&format!("{path}.atol"), self.atol)?;
         check_pos(&format!("{path}.max_step"), self.max_step)?;
         check_pos(&format!("{path}.output_dt"), self.output_dt)?;
         if self.max_steps == 0 {
-            return Err(SimError::invalid(format!("{path}.max_steps"), "must be > 0, got 0"));
+            return Err(SimError::invalid(
+                format!("{path}.max_steps"),
+                "must be > 0, got 0",
+            ));
         }
         Ok(())
     }
 }
 
 impl PlantSpec {
-    pub(crate) fn normalize(&mut self, path: &str) -> Result<()> {
+    pub fn normalize(&mut self, path: &str) -> Result<()> {
         check_pos(&format!("{path}.capsule_mass"), self.capsule_mass)?;
         check_pos(&format!("{path}.inner_mass"), self.inner_mass)?;
         check_pos(&format!("{path}.half_stroke"), self.half_stroke)?;
@@ -666,7 +703,7 @@ impl PlantSpec {
 }
 
 impl ActuatorSpec {
-    pub(crate) fn normalize(&self, path: &str) -> Result<()> {
+    pub fn normalize(&self, path: &str) -> Result<()> {
         check_pos(&format!("{path}.max_force"), self.max_force)?;
         check_pos(&format!("{path}.max_acceleration"), self.max_acceleration)?;
         Ok(())
@@ -674,7 +711,7 @@ impl ActuatorSpec {
 }
 
 impl FrictionPair {
-    pub(crate) fn normalize(&mut self, path: &str) -> Result<()> {
+    pub fn normalize(&mut self, path: &str) -> Result<()> {
         self.ground.normalize(&format!("{path}.ground"))?;
         self.inner.normalize(&format!("{path}.inner"))
     }
@@ -685,7 +722,12 @@ pub(crate) fn check_accelerations(path: &str, profile: ProfileKind, acc: &[f64])
     if acc.len() != profile.steps() {
         return Err(SimError::invalid(
             path,
-            format!("{} needs {} accelerations, got {}", profile.name(), profile.steps(), acc.len()),
+            format!(
+                "{} needs {} accelerations, got {}",
+                profile.name(),
+                profile.steps(),
+                acc.len()
+            ),
         ));
     }
     for (i, a) in acc.iter().enumerate() {
@@ -713,34 +755,57 @@ impl JobSpec {
         check_nonneg("controller.k2", self.controller.k2)?;
         self.integrator.normalize("integrator")?;
         match (&self.path, &mut self.motion) {
-            (Some(_), Some(_)) => return Err(SimError::invalid("motion", "give either path or motion, not both")),
-            (None, None) => return Err(SimError::invalid("path", "a job needs a path or a motion")),
+            (Some(_), Some(_)) => {
+                return Err(SimError::invalid(
+                    "motion",
+                    "give either path or motion, not both",
+                ));
+            }
+            (None, None) => {
+                return Err(SimError::invalid("path", "a job needs a path or a motion"));
+            }
             (Some(path), None) => {
                 let w = &path.waypoints;
                 if w.len() < 2 {
-                    return Err(SimError::invalid("path.waypoints", format!("needs at least 2 waypoints, got {}", w.len())));
+                    return Err(SimError::invalid(
+                        "path.waypoints",
+                        format!("needs at least 2 waypoints, got {}", w.len()),
+                    ));
                 }
                 for (i, [t, x]) in w.iter().enumerate() {
                     check_finite(&format!("path.waypoints[{i}][0]"), *t)?;
                     check_finite(&format!("path.waypoints[{i}][1]"), *x)?;
                 }
                 if w[0][0] != 0.0 {
-                    return Err(SimError::invalid("path.waypoints[0][0]", format!("the path must start at t = 0, got {}", w[0][0])));
+                    return Err(SimError::invalid(
+                        "path.waypoints[0][0]",
+                        format!("the path must start at t = 0, got {}", w[0][0]),
+                    ));
                 }
                 for i in 1..w.len() {
                     if w[i][0] <= w[i - 1][0] {
                         return Err(SimError::invalid(
                             format!("path.waypoints[{i}][0]"),
-                            format!("times must increase strictly, got {} after {}", w[i][0], w[i - 1][0]),
+                            format!(
+                                "times must increase strictly, got {} after {}",
+                                w[i][0],
+                                w[i - 1][0]
+                            ),
                         ));
                     }
                 }
                 if self.duration.is_some() {
-                    return Err(SimError::invalid("duration", "a path job ends at its last waypoint; remove duration"));
+                    return Err(SimError::invalid(
+                        "duration",
+                        "a path job ends at its last waypoint; remove duration",
+                    ));
                 }
                 let t_end = path.end_time();
                 if t_end > 1e5 {
-                    return Err(SimError::invalid("path.waypoints", format!("the path lasts {t_end} s, more than 1e5 s")));
+                    return Err(SimError::invalid(
+                        "path.waypoints",
+                        format!("the path lasts {t_end} s, more than 1e5 s"),
+                    ));
                 }
             }
             (None, Some(blocks)) => {
@@ -748,16 +813,26 @@ impl JobSpec {
                     return Err(SimError::invalid("motion", "needs at least one block"));
                 }
                 for (i, b) in blocks.iter_mut().enumerate() {
-                    check_accelerations(&format!("motion[{i}].accelerations"), b.profile, &b.accelerations)?;
+                    check_accelerations(
+                        &format!("motion[{i}].accelerations"),
+                        b.profile,
+                        &b.accelerations,
+                    )?;
                     if b.cycles == 0 {
-                        return Err(SimError::invalid(format!("motion[{i}].cycles"), "must be >= 1, got 0"));
+                        return Err(SimError::invalid(
+                            format!("motion[{i}].cycles"),
+                            "must be >= 1, got 0",
+                        ));
                     }
                     b.design.get_or_insert(self.planner.design);
                 }
                 if let Some(d) = self.duration {
                     check_pos("duration", d)?;
                     if d > 1e5 {
-                        return Err(SimError::invalid("duration", format!("must be <= 1e5 s, got {d}")));
+                        return Err(SimError::invalid(
+                            "duration",
+                            format!("must be <= 1e5 s, got {d}"),
+                        ));
                     }
                 }
             }
@@ -783,7 +858,11 @@ pub fn parse_json<T: serde::de::DeserializeOwned>(text: &str) -> Result<T> {
     let de = &mut serde_json::Deserializer::from_str(text);
     serde_path_to_error::deserialize(de).map_err(|e| {
         let path = e.path().to_string();
-        let path = if path == "." { "(document)".to_string() } else { path };
+        let path = if path == "." {
+            "(document)".to_string()
+        } else {
+            path
+        };
         let inner = e.into_inner();
         let msg = inner.to_string();
         // serde_json appends " at line L column C"; keep it, it helps with files.
@@ -793,7 +872,10 @@ pub fn parse_json<T: serde::de::DeserializeOwned>(text: &str) -> Result<T> {
 
 pub(crate) fn check_finite(path: &str, v: f64) -> Result<()> {
     if !v.is_finite() {
-        return Err(SimError::invalid(path, format!("must be a finite number, got {v}")));
+        return Err(SimError::invalid(
+            path,
+            format!("must be a finite number, got {v}"),
+        ));
     }
     Ok(())
 }

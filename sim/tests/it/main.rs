@@ -1,0 +1,13 @@
+//! The physics and API tests of capsubot-sim, in one test binary.
+//!
+//! Every physics test compares the simulator against an independent computation (a closed
+//! form, a second method, a conservation law) with the tolerance stated next to it.
+
+mod common;
+mod determinism;
+mod friction;
+mod linearization;
+mod planning;
+mod profiles;
+mod rigs;
+mod validation;
