@@ -89,6 +89,8 @@ pub struct CycleRecord {
     pub start: f64,
     /// Designed duration [s].
     pub duration: f64,
+    /// Step durations actually run [s] (designed from the relative position at the start).
+    pub step_durations: Vec<f64>,
     /// Simulated shell displacement over the cycle [m].
     pub capsule_displacement: f64,
     /// Displacement the design predicted [m].

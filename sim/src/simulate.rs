@@ -360,6 +360,7 @@ impl<'a> Runner<'a> {
             accelerations: acc.to_vec(),
             start: t0,
             duration: d.cycle_time,
+            step_durations: d.durations.clone(),
             capsule_displacement: self.y[model::XM] - x0,
             nominal_displacement: row_disp.unwrap_or(d.displacement),
             relative_position_start: start_rel,

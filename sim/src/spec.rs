@@ -596,7 +596,7 @@ pub struct IntegratorSpec {
     /// Default `dopri5` (chosen by the work-precision measurement in docs/integrator.md).
     #[serde(default)]
     pub method: Method,
-    /// RK4 step [s]. Default 1e-5.
+    /// RK4 step [s]. Default 2e-5 (docs/integrator.md).
     #[serde(default = "default_dt")]
     pub dt: f64,
     /// Relative tolerance of dopri5 [-]. Default 1e-8.
@@ -617,7 +617,7 @@ pub struct IntegratorSpec {
 }
 
 fn default_dt() -> f64 {
-    1e-5
+    2e-5
 }
 fn default_rtol() -> f64 {
     1e-8

@@ -48,4 +48,4 @@ fn golden_result_hash() {
     assert_eq!(hex, GOLDEN);
 }
 
-const GOLDEN: &str = "6ee855dcd1e8ae26addc2e60d0837c74f1ff0ae8714852635c08d495fa733588";
+const GOLDEN: &str = "63f52e2cf930b4c7a84599672eed25343b47f14abcab8485cb99fe71193404d5";

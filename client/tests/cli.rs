@@ -1,0 +1,150 @@
+//! The `capsubot` binary, run as a user would.
+
+use std::io::Write;
+use std::process::{Command, Output, Stdio};
+
+use serde_json::Value;
+
+fn root() -> String {
+    format!("{}/..", env!("CARGO_MANIFEST_DIR"))
+}
+
+fn capsubot(args: &[&str], stdin: Option<&str>) -> Output {
+    let mut child = Command::new(env!("CARGO_BIN_EXE_capsubot"))
+        .args(args)
+        .current_dir(root())
+        .stdin(Stdio::piped())
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let mut input = child.stdin.take().unwrap();
+    if let Some(s) = stdin {
+        input.write_all(s.as_bytes()).unwrap();
+    }
+    drop(input);
+    child.wait_with_output().unwrap()
+}
+
+fn stderr(o: &Output) -> String {
+    String::from_utf8_lossy(&o.stderr).into_owned()
+}
+
+#[test]
+fn simulate_prints_the_same_result_as_the_core() {
+    let o = capsubot(&["simulate", "examples/utorque_forward_cycle.json"], None);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let text =
+        std::fs::read_to_string(format!("{}/examples/utorque_forward_cycle.json", root())).unwrap();
+    let spec = capsubot_sim::JobSpec::from_json(&text).unwrap();
+    let core = serde_json::to_string(&capsubot_sim::simulate(&spec).unwrap()).unwrap();
+    assert_eq!(String::from_utf8(o.stdout).unwrap().trim_end(), core);
+}
+
+#[test]
+fn simulate_writes_csv_series() {
+    let out = std::env::temp_dir().join(format!("capsubot-cli-{}.csv", std::process::id()));
+    let o = capsubot(
+        &[
+            "simulate",
+            "examples/canonical_lugre_triangle.json",
+            "--format",
+            "csv",
+            "-o",
+            out.to_str().unwrap(),
+        ],
+        None,
+    );
+    assert!(o.status.success(), "{}", stderr(&o));
+    let csv = std::fs::read_to_string(&out).unwrap();
+    std::fs::remove_file(&out).ok();
+    let mut lines = csv.lines();
+    assert_eq!(
+        lines.next().unwrap(),
+        "t,capsule_position,capsule_velocity,capsule_acceleration,inner_position,inner_velocity,inner_acceleration,\
+         capsule_position_desired,inner_position_desired,force,ground_bristle,inner_bristle"
+    );
+    // 16 s at 1 ms: samples 0 ..= 16000.
+    assert_eq!(lines.count(), 16001);
+}
+
+#[test]
+fn bad_spec_exits_2_naming_the_field() {
+    let text = std::fs::read_to_string(format!("{}/examples/thesis_triangle_coulomb.json", root()))
+        .unwrap();
+    let mut v: Value = serde_json::from_str(&text).unwrap();
+    v["plant"]["capsule_mass"] = Value::from(-1);
+    let o = capsubot(&["simulate", "-"], Some(&v.to_string()));
+    assert_eq!(o.status.code(), Some(2));
+    let err = stderr(&o);
+    assert!(
+        err.contains("plant.capsule_mass: must be > 0, got -1"),
+        "{err}"
+    );
+    assert_eq!(err.trim_end().lines().count(), 1, "one clear line: {err}");
+    assert!(o.stdout.is_empty());
+}
+
+#[test]
+fn unreadable_and_malformed_input_exit_2() {
+    let o = capsubot(&["simulate", "no/such/spec.json"], None);
+    assert_eq!(o.status.code(), Some(2));
+    assert!(stderr(&o).contains("no/such/spec.json"), "{}", stderr(&o));
+    let o = capsubot(&["design", "-"], Some("{\"plant\": "));
+    assert_eq!(o.status.code(), Some(2));
+    let o = capsubot(
+        &["linearize", "-"],
+        Some("{\"plant\": {}, \"friction\": {}}"),
+    );
+    assert_eq!(o.status.code(), Some(2));
+    assert!(stderr(&o).contains("missing field"), "{}", stderr(&o));
+}
+
+#[test]
+fn design_prints_the_promised_fields() {
+    let o = capsubot(&["design", "examples/design_utorque.json"], None);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let v: Value = serde_json::from_slice(&o.stdout).unwrap();
+    for k in [
+        "durations",
+        "cycle_time",
+        "shell_stop_time",
+        "displacement",
+        "average_velocity",
+        "relative_position_max",
+        "feasible",
+        "violations",
+    ] {
+        assert!(v.get(k).is_some(), "missing {k}");
+    }
+    assert_eq!(v["feasible"], Value::Bool(true));
+    assert_eq!(v["durations"].as_array().unwrap().len(), 4);
+}
+
+#[test]
+fn database_has_every_grid_row() {
+    let o = capsubot(&["database", "examples/database_coulomb.json"], None);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let v: Value = serde_json::from_slice(&o.stdout).unwrap();
+    // small [1, 7, 0.5] has 13 values, big [10, 30, 1] has 21.
+    assert_eq!(v["utorque"].as_array().unwrap().len(), 13 * 21);
+    assert_eq!(v["contrarium"].as_array().unwrap().len(), 13 * 21);
+    assert_eq!(v["key"].as_str().unwrap().len(), 64);
+}
+
+#[test]
+fn linearize_reports_names_and_matrices() {
+    let o = capsubot(&["linearize", "examples/linearize_lugre.json"], None);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let v: Value = serde_json::from_slice(&o.stdout).unwrap();
+    let names: Vec<&str> = v["state_names"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|s| s.as_str().unwrap())
+        .collect();
+    assert_eq!(names, ["x_M", "v_M", "z_g", "x_m", "v_m", "z_i"]);
+    assert_eq!(v["a"].as_array().unwrap().len(), 6);
+    assert_eq!(v["eigenvalues"].as_array().unwrap().len(), 6);
+    assert_eq!(v["controllability_rank"], Value::from(4));
+}
