@@ -373,10 +373,6 @@ impl<'a> Runner<'a> {
         let until = until.min(self.t_end);
         if until > self.t {
             self.run_interval(until - self.t, 0.0, 0.0)?;
-        } else if self.next_sample as f64 * self.spec.integrator.output_dt <= self.t
-            && self.t >= self.t_end
-        {
-            self.sample();
         }
         Ok(())
     }
@@ -530,11 +526,6 @@ impl<'a> Runner<'a> {
             }
         }
         self.modes = new;
-    }
-
-    fn sample(&mut self) {
-        let input = self.input(0.0, 0.0, 0.0);
-        let _ = self.sample_with(&input);
     }
 
     fn sample_with(&mut self, input: &Input) -> Result<()> {

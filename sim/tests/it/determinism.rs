@@ -49,3 +49,76 @@ fn golden_result_hash() {
 }
 
 const GOLDEN: &str = "63f52e2cf930b4c7a84599672eed25343b47f14abcab8485cb99fe71193404d5";
+
+/// Numerical breakdown is an error that says where: y' = y^2 from y(0) = 1 blows up at t = 1.
+#[test]
+fn blow_up_and_step_underflow_report_time_and_state() {
+    use capsubot_sim::SimError;
+    use capsubot_sim::integrate::{Integrator, Method, Ode};
+    use capsubot_sim::model::{Guards, NG, State};
+    struct BlowUp;
+    impl Ode for BlowUp {
+        fn rhs(&self, _t: f64, y: &State) -> State {
+            let mut d = [0.0; 8];
+            d[0] = y[0] * y[0];
+            d
+        }
+        fn guards(&self, _t: f64, _y: &State) -> Guards {
+            [f64::INFINITY; NG]
+        }
+        fn watch(&self, _y: &State) -> f64 {
+            1.0
+        }
+    }
+    let mut y = [1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0];
+    let mut t = 0.0;
+    let e = Integrator::new(Method::Rk4 { dt: 0.01 }, 1_000_000)
+        .advance(&BlowUp, &mut t, &mut y, 2.0)
+        .unwrap_err();
+    match e {
+        SimError::NonFinite { t, ref state, .. } => {
+            assert!(t > 0.9 && t < 1.1, "{e}");
+            assert!(state[0] > 10.0, "{e}");
+        }
+        other => panic!("expected NonFinite, got {other}"),
+    }
+    let mut y = [1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0];
+    let mut t = 0.0;
+    let e = Integrator::new(
+        Method::Dopri5 {
+            rtol: 1e-10,
+            atol: 1e-12,
+            max_step: 0.1,
+        },
+        1_000_000,
+    )
+    .advance(&BlowUp, &mut t, &mut y, 2.0)
+    .unwrap_err();
+    assert!(
+        matches!(e, SimError::StepSizeUnderflow { t, .. } | SimError::NonFinite { t, .. } if t > 0.99 && t < 1.0 + 1e-9),
+        "{e}"
+    );
+    assert!(e.to_string().contains("t = 0.99"), "{e}");
+}
+
+/// Table 5.2's LuGre values are flagged, and (as docs/equations.md derives from the momentum
+/// balance) the capsule cannot crawl with them: it stays within 2 mm of the start (it only
+/// drifts as the initial bristle deflections z0 relax), against the 25 mm the path asks for.
+#[test]
+fn thesis_lugre_parameters_are_flagged_and_do_not_crawl() {
+    let spec = JobSpec::from_json(&example("thesis_triangle_lugre.json")).unwrap();
+    let r = simulate(&spec).unwrap();
+    assert!(
+        r.warnings
+            .iter()
+            .any(|w| w.contains("implausible LuGre parameters")),
+        "{:?}",
+        r.warnings
+    );
+    let far = r
+        .series
+        .capsule_position
+        .iter()
+        .fold(0.0f64, |a, x| a.max(x.abs()));
+    assert!(far < 2e-3, "{far}");
+}

@@ -282,3 +282,41 @@ fn actuator_saturation_is_enforced_and_reported() {
     );
     assert!(r.warnings.iter().any(|w| w.contains("saturated")));
 }
+
+/// Without ground friction only internal forces act, so the centre of mass
+/// (M x_M + m x_m) / (M + m) never moves: not during the cycles, and not through the end-stop
+/// impacts, whose map conserves momentum (tolerance 1e-15 m). Here e = k and the thesis
+/// design overshoots, so the IM hits the front stop every cycle.
+#[test]
+fn frictionless_centre_of_mass_is_fixed_through_impacts() {
+    let mut p = plant(GroundLoad::Total);
+    p.end_stop = Some(p.half_stroke);
+    let mut blk = block(
+        ProfileKind::UtorqueForward,
+        &[4.0, 22.0, 22.0, 4.0],
+        DesignKind::Thesis,
+    );
+    blk.cycles = 3;
+    let mut job = motion_job(p, FrictionSpec::None, coulomb(0.2), vec![blk]);
+    job.integrator.output_dt = 1e-4;
+    let r = simulate::simulate(&job).unwrap();
+    assert!(
+        r.events.iter().filter(|e| e.mode == "impact").count() >= 1,
+        "{:?}",
+        r.events
+    );
+    let (mm, m) = (0.396, 0.05);
+    let com0 = m * -0.009 / (mm + m);
+    for (xm, xi) in r
+        .series
+        .capsule_position
+        .iter()
+        .zip(&r.series.inner_position)
+    {
+        let com = (mm * xm + m * xi) / (mm + m);
+        assert!(
+            (com - com0).abs() < 1e-15,
+            "centre of mass moved to {com:e}"
+        );
+    }
+}

@@ -367,3 +367,67 @@ fn motion_fields_are_validated() {
     );
     check(remove("", "path"), "path", "needs a path or a motion");
 }
+
+#[test]
+fn design_database_and_linearize_specs_are_validated() {
+    use capsubot_sim::database::DatabaseSpec;
+    use capsubot_sim::linearize::LinearizeSpec;
+    use capsubot_sim::profile::DesignSpec;
+    let err =
+        |r: Result<(), capsubot_sim::SimError>| r.expect_err("should be rejected").to_string();
+    let design = |edit: &dyn Fn(&mut Value)| {
+        let mut v: Value = serde_json::from_str(&example("design_utorque.json")).unwrap();
+        edit(&mut v);
+        err(DesignSpec::from_json(&v.to_string())
+            .and_then(DesignSpec::normalize)
+            .map(|_| ()))
+    };
+    assert!(
+        design(&|v| v["accelerations"] = json!([5, 20]))
+            .starts_with("accelerations: utorque_forward needs 4")
+    );
+    assert!(
+        design(&|v| v["accelerations"] = json!([5, 20, 0, 5]))
+            .starts_with("accelerations[2]: must be > 0")
+    );
+    assert!(
+        design(&|v| v["start_relative_position"] = json!(0.5))
+            .starts_with("start_relative_position: must lie within")
+    );
+    assert!(design(&|v| v["profile"] = json!("sideways")).starts_with("profile: unknown variant"));
+    assert!(
+        design(&|v| v["friction"]["ground"]["mu"] = json!(-1))
+            .starts_with("friction.ground.mu: must be >= 0")
+    );
+    let db = |edit: &dyn Fn(&mut Value)| {
+        let mut v: Value = serde_json::from_str(&example("database_coulomb.json")).unwrap();
+        edit(&mut v);
+        err(DatabaseSpec::from_json(&v.to_string())
+            .and_then(DatabaseSpec::normalize)
+            .map(|_| ()))
+    };
+    assert!(db(&|v| v["source"] = json!("guess")).starts_with("source: unknown variant"));
+    assert!(
+        db(&|v| v["utorque_grid"]["big"] = json!([10, 30, -1]))
+            .starts_with("utorque_grid.big[2]: must be > 0")
+    );
+    assert!(
+        db(&|v| v["plant"]["inner_mass"] = json!(-1)).starts_with("plant.inner_mass: must be > 0")
+    );
+    let lin = |edit: &dyn Fn(&mut Value)| {
+        let mut v: Value = serde_json::from_str(&example("linearize_coulomb.json")).unwrap();
+        edit(&mut v);
+        err(LinearizeSpec::from_json(&v.to_string())
+            .and_then(LinearizeSpec::normalize)
+            .map(|_| ()))
+    };
+    assert!(lin(&|v| v["sharpness"] = json!(0)).starts_with("sharpness: must be > 0"));
+    assert!(
+        lin(&|v| v["operating_point"] = json!({"speed": 1}))
+            .starts_with("operating_point.speed: unknown field")
+    );
+    assert!(
+        lin(&|v| v["friction"]["ground"] = json!({"model": "stribeck", "mu": 0.1, "delta": 0.5}))
+            .starts_with("friction.ground.delta: must be >= 1 to linearize")
+    );
+}
