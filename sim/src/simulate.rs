@@ -85,8 +85,12 @@ pub fn simulate_planned(
                 )?;
             }
         }
+        if spec.duration.is_none() {
+            r.t_end = r.t;
+        }
         let t_end = r.t_end;
         r.run_hold(t_end)?;
+        r.sample_due()?;
     }
     Ok(r.finish())
 }
@@ -156,7 +160,10 @@ struct Runner<'a> {
     /// Nominal shell position [m] and velocity [m/s] at `t`.
     sx: f64,
     sv: f64,
+    /// End of the run [s]; infinite while a motion job without `duration` runs its cycles.
     t_end: f64,
+    /// Expected end [s], for progress fractions.
+    t_nominal: f64,
     next_sample: u64,
     series: Series,
     events: Vec<EventRecord>,
@@ -184,11 +191,12 @@ impl<'a> Runner<'a> {
         let dplant =
             database::design_plant(&spec.plant, &spec.friction.ground, Some(&spec.actuator));
         let k = spec.plant.half_stroke;
-        let (side, t_end) = match (&spec.path, &spec.motion) {
+        let (side, (t_end, t_nominal)) = match (&spec.path, &spec.motion) {
             (Some(p), _) => {
                 let first =
                     p.position(spec.planner.segment_time.min(p.end_time())) - p.position(0.0);
-                (if first < 0.0 { 1.0 } else { -1.0 }, p.end_time())
+                let side = if first < 0.0 { 1.0 } else { -1.0 };
+                (side, (p.end_time(), p.end_time()))
             }
             (None, Some(blocks)) => {
                 let cycles: f64 = blocks
@@ -204,12 +212,13 @@ impl<'a> Runner<'a> {
                         d.cycle_time * f64::from(b.cycles)
                     })
                     .sum();
+                let end = spec.duration.unwrap_or(f64::INFINITY);
                 (
                     blocks[0].profile.start_end(),
-                    spec.duration.unwrap_or(cycles),
+                    (end, spec.duration.unwrap_or(cycles)),
                 )
             }
-            (None, None) => (-1.0, 0.0),
+            (None, None) => (-1.0, (0.0, 0.0)),
         };
         let z0 = |f: &FrictionSpec| {
             if let FrictionSpec::Lugre { z0, .. } = f {
@@ -251,6 +260,7 @@ impl<'a> Runner<'a> {
             sx: 0.0,
             sv: 0.0,
             t_end,
+            t_nominal,
             next_sample: 0,
             series,
             events: Vec::new(),
@@ -328,6 +338,12 @@ impl<'a> Runner<'a> {
         kind: DesignKind,
         row_disp: Option<f64>,
     ) -> Result<()> {
+        if matches!(self.plant.drive, Drive::Ideal) {
+            // An acceleration source cannot correct position: plan from where the IM is
+            // (where it was meant to be, unless an end stop overrode the drive).
+            self.xd = self.y[model::XI];
+            self.vd = self.y[model::VI];
+        }
         let start_rel = self.xd - self.y[model::XM];
         let d = profile::design(&self.dplant, profile, acc, kind, Some(start_rel));
         if !d.feasible {
@@ -528,6 +544,15 @@ impl<'a> Runner<'a> {
         self.modes = new;
     }
 
+    /// Takes the sample due at the current time, if any (a run that ends on the grid).
+    fn sample_due(&mut self) -> Result<()> {
+        if self.next_sample as f64 * self.spec.integrator.output_dt <= self.t {
+            let input = self.input(0.0, 0.0, 0.0);
+            self.sample_with(&input)?;
+        }
+        Ok(())
+    }
+
     fn sample_with(&mut self, input: &Input) -> Result<()> {
         let t = self.t;
         let (dy, ev) = self.plant.rhs(t, &self.y, &self.modes, input);
@@ -557,9 +582,9 @@ impl<'a> Runner<'a> {
         self.next_sample += 1;
         let p = Progress {
             t,
-            duration: self.t_end,
-            fraction: if self.t_end > 0.0 {
-                (t / self.t_end).min(1.0)
+            duration: self.t_nominal,
+            fraction: if self.t_nominal > 0.0 {
+                (t / self.t_nominal).min(1.0)
             } else {
                 1.0
             },
@@ -703,10 +728,8 @@ impl<'a> Runner<'a> {
                     .zip(&s.capsule_position_desired)
                     .map(|(a, b)| a - b),
             );
-            let final_error = match (s.capsule_position.last(), s.capsule_position_desired.last()) {
-                (Some(a), Some(b)) => a - b,
-                _ => 0.0,
-            };
+            let desired_end = self.spec.path.as_ref().map_or(0.0, |p| p.position(self.t));
+            let final_error = self.y[model::XM] - desired_end;
             Tracking {
                 rms_error: rms,
                 max_abs_error: max,
