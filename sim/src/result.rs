@@ -190,6 +190,30 @@ impl Series {
         cols
     }
 
+    /// Rebuilds a series from named columns (the inverse of [`Series::columns`]).
+    pub fn from_columns(cols: Vec<(String, Vec<f64>)>) -> Result<Series, String> {
+        let mut s = Series::default();
+        for (name, col) in cols {
+            let slot = match name.as_str() {
+                "t" => &mut s.t,
+                "capsule_position" => &mut s.capsule_position,
+                "capsule_velocity" => &mut s.capsule_velocity,
+                "capsule_acceleration" => &mut s.capsule_acceleration,
+                "inner_position" => &mut s.inner_position,
+                "inner_velocity" => &mut s.inner_velocity,
+                "inner_acceleration" => &mut s.inner_acceleration,
+                "capsule_position_desired" => &mut s.capsule_position_desired,
+                "inner_position_desired" => &mut s.inner_position_desired,
+                "force" => &mut s.force,
+                "ground_bristle" => s.ground_bristle.get_or_insert_with(Vec::new),
+                "inner_bristle" => s.inner_bristle.get_or_insert_with(Vec::new),
+                other => return Err(format!("unknown series column {other}")),
+            };
+            *slot = col;
+        }
+        Ok(s)
+    }
+
     /// The series as CSV: a header line, then one line per sample (shortest round-trip floats).
     pub fn to_csv(&self) -> String {
         let cols = self.columns();

@@ -95,6 +95,44 @@ pub fn simulate_planned(
     Ok(r.finish())
 }
 
+/// Simulated time [s] a normalized job is expected to cover: the last waypoint, the
+/// `duration`, or the sum of the motion blocks' nominal cycle times.
+pub fn nominal_duration(spec: &JobSpec) -> f64 {
+    match (&spec.path, &spec.motion) {
+        (Some(p), _) => p.end_time(),
+        (None, Some(blocks)) => spec.duration.unwrap_or_else(|| {
+            let dp =
+                database::design_plant(&spec.plant, &spec.friction.ground, Some(&spec.actuator));
+            blocks
+                .iter()
+                .map(|b| {
+                    let kind = b.design.unwrap_or(spec.planner.design);
+                    profile::design(&dp, b.profile, &b.accelerations, kind, None).cycle_time
+                        * f64::from(b.cycles)
+                })
+                .sum()
+        }),
+        (None, None) => 0.0,
+    }
+}
+
+/// A lower bound of the integration steps a normalized job takes: the integrator stops at
+/// every output sample, and RK4 takes at least one step per dt. (Events and step-size
+/// control only add steps.) The server rejects jobs whose bound exceeds its limit.
+pub fn estimate_min_steps(spec: &JobSpec) -> u64 {
+    let i = &spec.integrator;
+    let per_step = match i.method {
+        Method::Rk4 => i.dt.min(i.output_dt),
+        Method::Dopri5 => i.max_step.min(i.output_dt),
+    };
+    let n = (nominal_duration(spec) / per_step).ceil();
+    if n.is_finite() {
+        n.clamp(0.0, u64::MAX as f64) as u64
+    } else {
+        u64::MAX
+    }
+}
+
 /// Builds the integrable plant of a normalized job.
 pub fn plant_of(spec: &JobSpec) -> Plant {
     let c = &spec.controller;
@@ -199,24 +237,8 @@ impl<'a> Runner<'a> {
                 (side, (p.end_time(), p.end_time()))
             }
             (None, Some(blocks)) => {
-                let cycles: f64 = blocks
-                    .iter()
-                    .map(|b| {
-                        let d = profile::design(
-                            &dplant,
-                            b.profile,
-                            &b.accelerations,
-                            b.design.unwrap_or(DesignKind::StrokeExact),
-                            None,
-                        );
-                        d.cycle_time * f64::from(b.cycles)
-                    })
-                    .sum();
                 let end = spec.duration.unwrap_or(f64::INFINITY);
-                (
-                    blocks[0].profile.start_end(),
-                    (end, spec.duration.unwrap_or(cycles)),
-                )
+                (blocks[0].profile.start_end(), (end, nominal_duration(spec)))
             }
             (None, None) => (-1.0, (0.0, 0.0)),
         };

@@ -1,0 +1,125 @@
+//! The server's error type, and the one place where it maps to HTTP statuses and gRPC codes.
+//! 5xx answers stay generic; the real error is logged inside the request's span.
+
+use axum::Json;
+use axum::http::StatusCode;
+use axum::response::{IntoResponse, Response};
+use capsubot_sim::SimError;
+use serde_json::json;
+
+#[derive(Debug, thiserror::Error)]
+pub enum ApiError {
+    /// Bad input: the field (JSON path) and the reason.
+    #[error("{field}: {reason}")]
+    InvalidArgument { field: String, reason: String },
+    #[error("{0} not found")]
+    NotFound(String),
+    #[error("queue full: {queued} jobs are queued (limit {limit}); retry later")]
+    QueueFull { queued: u64, limit: u64 },
+    #[error("missing or wrong bearer token")]
+    Unauthenticated,
+    #[error("{0}")]
+    Conflict(String),
+    #[error("the server is shutting down")]
+    Unavailable,
+    #[error("internal error: {0}")]
+    Internal(String),
+}
+
+impl From<SimError> for ApiError {
+    fn from(e: SimError) -> Self {
+        match e {
+            SimError::InvalidSpec { path, reason } => ApiError::InvalidArgument {
+                field: path,
+                reason,
+            },
+            other => ApiError::Internal(other.to_string()),
+        }
+    }
+}
+
+impl From<sqlx::Error> for ApiError {
+    fn from(e: sqlx::Error) -> Self {
+        ApiError::Internal(format!("database: {e}"))
+    }
+}
+
+impl From<serde_json::Error> for ApiError {
+    fn from(e: serde_json::Error) -> Self {
+        ApiError::Internal(format!("json: {e}"))
+    }
+}
+
+impl ApiError {
+    pub fn invalid(field: impl Into<String>, reason: impl Into<String>) -> Self {
+        ApiError::InvalidArgument {
+            field: field.into(),
+            reason: reason.into(),
+        }
+    }
+
+    fn status(&self) -> StatusCode {
+        match self {
+            ApiError::InvalidArgument { .. } => StatusCode::BAD_REQUEST,
+            ApiError::NotFound(_) => StatusCode::NOT_FOUND,
+            ApiError::QueueFull { .. } => StatusCode::TOO_MANY_REQUESTS,
+            ApiError::Unauthenticated => StatusCode::UNAUTHORIZED,
+            ApiError::Conflict(_) => StatusCode::CONFLICT,
+            ApiError::Unavailable => StatusCode::SERVICE_UNAVAILABLE,
+            ApiError::Internal(_) => StatusCode::INTERNAL_SERVER_ERROR,
+        }
+    }
+
+    /// What the client may see: everything but internal details.
+    fn public_message(&self) -> String {
+        match self {
+            ApiError::Internal(_) => "internal error".to_string(),
+            other => other.to_string(),
+        }
+    }
+
+    fn log(&self) {
+        if let ApiError::Internal(msg) = self {
+            tracing::error!(error = %msg, "request failed");
+        }
+    }
+}
+
+impl IntoResponse for ApiError {
+    fn into_response(self) -> Response {
+        self.log();
+        let status = self.status();
+        let mut body =
+            json!({ "error": { "code": status.as_u16(), "message": self.public_message() } });
+        if let ApiError::InvalidArgument { field, reason } = &self {
+            body["error"]["field"] = json!(field);
+            body["error"]["reason"] = json!(reason);
+        }
+        let mut resp = (status, Json(body)).into_response();
+        if matches!(self, ApiError::Unauthenticated) {
+            resp.headers_mut().insert(
+                "www-authenticate",
+                axum::http::HeaderValue::from_static("Bearer"),
+            );
+        }
+        resp
+    }
+}
+
+impl From<ApiError> for tonic::Status {
+    fn from(e: ApiError) -> Self {
+        e.log();
+        let msg = e.public_message();
+        match e {
+            ApiError::InvalidArgument { .. } => tonic::Status::invalid_argument(msg),
+            ApiError::NotFound(_) => tonic::Status::not_found(msg),
+            ApiError::QueueFull { .. } => tonic::Status::resource_exhausted(msg),
+            ApiError::Unauthenticated => tonic::Status::unauthenticated(msg),
+            ApiError::Conflict(_) => tonic::Status::failed_precondition(msg),
+            ApiError::Unavailable => tonic::Status::unavailable(msg),
+            ApiError::Internal(_) => tonic::Status::internal(msg),
+        }
+    }
+}
+
+pub type ApiResult<T> = Result<T, ApiError>;

@@ -1,0 +1,213 @@
+//! The gRPC `Simulation` service: the same operations as HTTP, specs and results as JSON text.
+
+use std::pin::Pin;
+
+use capsubot_proto::v1 as pb;
+use futures::{Stream, StreamExt};
+use tonic::{Request, Response, Status};
+
+use crate::error::ApiError;
+use crate::hub::{self, JobEvent};
+use crate::service::{AppState, JobView, SubmitOptions};
+
+#[derive(Debug, Clone)]
+pub struct GrpcService {
+    pub state: AppState,
+}
+
+fn job_pb(j: JobView) -> pb::Job {
+    pb::Job {
+        id: j.id,
+        state: j.state,
+        spec_hash: j.spec_hash,
+        name: j.name,
+        priority: j.priority as i32,
+        created_at: j.created_at,
+        started_at: j.started_at.unwrap_or_default(),
+        finished_at: j.finished_at.unwrap_or_default(),
+        worker: j.worker.unwrap_or_default(),
+        attempts: j.attempts as i32,
+        error: j.error.unwrap_or_default(),
+        ground_friction: j.ground_friction,
+        inner_friction: j.inner_friction,
+        summary_json: j.summary.map(|s| s.to_string()).unwrap_or_default(),
+    }
+}
+
+fn event_pb(ev: JobEvent) -> pb::JobEvent {
+    use pb::job_event::Event;
+    let event = match ev {
+        JobEvent::Snapshot(j) => Event::Snapshot(job_pb(j)),
+        JobEvent::Started { worker, attempt } => Event::Started(pb::Started {
+            worker,
+            attempt: attempt as i32,
+        }),
+        JobEvent::Progress(p) => Event::Progress(pb::Progress {
+            fraction: p.fraction,
+            simulated_time: p.simulated_time,
+            segment: p.segment.map_or(-1, |s| s as i32),
+            tracking_error: p.tracking_error.unwrap_or(0.0),
+            steps_per_second: p.steps_per_second,
+            steps: p.steps,
+        }),
+        JobEvent::Finished {
+            state,
+            summary,
+            error,
+        } => Event::Finished(pb::Finished {
+            state,
+            summary_json: summary.map(|s| s.to_string()).unwrap_or_default(),
+            error: error.unwrap_or_default(),
+        }),
+    };
+    pb::JobEvent { event: Some(event) }
+}
+
+impl GrpcService {
+    /// Mutating calls need `authorization: Bearer <token>` metadata when a token is set.
+    fn authorize<T>(&self, req: &Request<T>) -> Result<(), Status> {
+        let Some(token) = &self.state.config.auth_token else {
+            return Ok(());
+        };
+        let ok = req
+            .metadata()
+            .get("authorization")
+            .and_then(|v| v.to_str().ok())
+            .and_then(|v| v.strip_prefix("Bearer "))
+            .is_some_and(|t| t == token);
+        if ok {
+            Ok(())
+        } else {
+            Err(ApiError::Unauthenticated.into())
+        }
+    }
+}
+
+type EventStream = Pin<Box<dyn Stream<Item = Result<pb::JobEvent, Status>> + Send + 'static>>;
+
+#[tonic::async_trait]
+impl pb::simulation_server::Simulation for GrpcService {
+    async fn submit_job(
+        &self,
+        req: Request<pb::SubmitJobRequest>,
+    ) -> Result<Response<pb::SubmitJobResponse>, Status> {
+        self.authorize(&req)?;
+        let r = req.into_inner();
+        let key = (!r.idempotency_key.is_empty()).then_some(r.idempotency_key);
+        let (job, existing) = self
+            .state
+            .submit(
+                &r.spec_json,
+                SubmitOptions {
+                    priority: i64::from(r.priority),
+                    idempotency_key: key,
+                    dedupe: r.dedupe,
+                },
+            )
+            .await?;
+        Ok(Response::new(pb::SubmitJobResponse {
+            job: Some(job_pb(job)),
+            existing,
+        }))
+    }
+
+    async fn get_job(&self, req: Request<pb::GetJobRequest>) -> Result<Response<pb::Job>, Status> {
+        Ok(Response::new(job_pb(
+            self.state.job_view(&req.into_inner().id).await?,
+        )))
+    }
+
+    async fn list_jobs(
+        &self,
+        req: Request<pb::ListJobsRequest>,
+    ) -> Result<Response<pb::ListJobsResponse>, Status> {
+        let r = req.into_inner();
+        let state = (!r.state.is_empty()).then_some(r.state);
+        let limit = (r.limit != 0).then_some(i64::from(r.limit));
+        let cursor = (!r.page_token.is_empty()).then_some(r.page_token);
+        let page = self
+            .state
+            .list(state.as_deref(), limit, cursor.as_deref())
+            .await?;
+        Ok(Response::new(pb::ListJobsResponse {
+            jobs: page.jobs.into_iter().map(job_pb).collect(),
+            next_page_token: page.next_cursor.unwrap_or_default(),
+        }))
+    }
+
+    async fn cancel_job(
+        &self,
+        req: Request<pb::CancelJobRequest>,
+    ) -> Result<Response<pb::Job>, Status> {
+        self.authorize(&req)?;
+        Ok(Response::new(job_pb(
+            self.state.cancel(&req.into_inner().id).await?,
+        )))
+    }
+
+    type WatchJobStream = EventStream;
+
+    async fn watch_job(
+        &self,
+        req: Request<pb::WatchJobRequest>,
+    ) -> Result<Response<Self::WatchJobStream>, Status> {
+        let id = req.into_inner().id;
+        self.state.store.get_job(&id).await?;
+        let stream = hub::watch(self.state.clone(), id).map(|ev| Ok(event_pb(ev)));
+        Ok(Response::new(Box::pin(stream)))
+    }
+
+    async fn get_result(
+        &self,
+        req: Request<pb::GetResultRequest>,
+    ) -> Result<Response<pb::GetResultResponse>, Status> {
+        let r = req.into_inner();
+        let result = self.state.result(&r.id).await?;
+        let (content_type, body) = match r.format.as_str() {
+            "" | "json" => (
+                "application/json",
+                serde_json::to_vec(&result).map_err(ApiError::from)?,
+            ),
+            "csv" => ("text/csv", result.series.to_csv().into_bytes()),
+            other => {
+                return Err(ApiError::invalid(
+                    "format",
+                    format!("must be json or csv, got {other:?}"),
+                )
+                .into());
+            }
+        };
+        Ok(Response::new(pb::GetResultResponse {
+            content_type: content_type.into(),
+            body,
+        }))
+    }
+
+    async fn design(
+        &self,
+        req: Request<pb::JsonRequest>,
+    ) -> Result<Response<pb::JsonResponse>, Status> {
+        Ok(Response::new(pb::JsonResponse {
+            json: self.state.design(&req.into_inner().json).await?,
+        }))
+    }
+
+    async fn build_database(
+        &self,
+        req: Request<pb::JsonRequest>,
+    ) -> Result<Response<pb::JsonResponse>, Status> {
+        self.authorize(&req)?;
+        Ok(Response::new(pb::JsonResponse {
+            json: self.state.database(&req.into_inner().json).await?,
+        }))
+    }
+
+    async fn linearize(
+        &self,
+        req: Request<pb::JsonRequest>,
+    ) -> Result<Response<pb::JsonResponse>, Status> {
+        Ok(Response::new(pb::JsonResponse {
+            json: self.state.linearize(&req.into_inner().json).await?,
+        }))
+    }
+}

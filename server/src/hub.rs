@@ -1,0 +1,144 @@
+//! Live job events. Streams are lossy views: the database holds the truth. A watcher first
+//! gets a snapshot from the store, then live events from a broadcast channel, then the
+//! terminal event; a lagging watcher skips progress ticks but never the terminal event.
+
+use std::collections::HashMap;
+use std::sync::Mutex;
+
+use serde::Serialize;
+use tokio::sync::{broadcast, mpsc};
+use tokio_stream::wrappers::ReceiverStream;
+
+use crate::service::{AppState, JobView};
+use crate::store;
+
+/// One event of a job's life, as sent over SSE (`event:` = the variant) and gRPC.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum JobEvent {
+    Snapshot(JobView),
+    Started {
+        worker: String,
+        attempt: i64,
+    },
+    Progress(ProgressView),
+    Finished {
+        state: String,
+        summary: Option<serde_json::Value>,
+        error: Option<String>,
+    },
+}
+
+impl JobEvent {
+    pub fn name(&self) -> &'static str {
+        match self {
+            JobEvent::Snapshot(_) => "snapshot",
+            JobEvent::Started { .. } => "started",
+            JobEvent::Progress(_) => "progress",
+            JobEvent::Finished { .. } => "finished",
+        }
+    }
+
+    /// The event's payload (without the variant name).
+    pub fn data(&self) -> serde_json::Value {
+        match serde_json::to_value(self) {
+            Ok(serde_json::Value::Object(mut m)) => m.remove(self.name()).unwrap_or_default(),
+            _ => serde_json::Value::Null,
+        }
+    }
+
+    pub fn finished_from(job: &JobView) -> JobEvent {
+        JobEvent::Finished {
+            state: job.state.clone(),
+            summary: job.summary.clone(),
+            error: job.error.clone(),
+        }
+    }
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct ProgressView {
+    /// 0..1 of the simulated duration.
+    pub fraction: f64,
+    /// [s]
+    pub simulated_time: f64,
+    pub segment: Option<usize>,
+    /// x_M - x_d [m] (path jobs).
+    pub tracking_error: Option<f64>,
+    /// Integration steps per wall-clock second.
+    pub steps_per_second: f64,
+    pub steps: u64,
+}
+
+/// Broadcast channels by job id.
+#[derive(Debug, Default)]
+pub struct Hub {
+    channels: Mutex<HashMap<String, broadcast::Sender<JobEvent>>>,
+}
+
+const CAPACITY: usize = 64;
+
+impl Hub {
+    fn sender(&self, id: &str) -> broadcast::Sender<JobEvent> {
+        let mut map = self.channels.lock().expect("hub lock");
+        map.entry(id.to_string())
+            .or_insert_with(|| broadcast::channel(CAPACITY).0)
+            .clone()
+    }
+
+    pub fn subscribe(&self, id: &str) -> broadcast::Receiver<JobEvent> {
+        self.sender(id).subscribe()
+    }
+
+    pub fn publish(&self, id: &str, event: JobEvent) {
+        let _ = self.sender(id).send(event);
+    }
+
+    /// Drops the channel after the terminal event; receivers still drain what was sent.
+    pub fn close(&self, id: &str) {
+        self.channels.lock().expect("hub lock").remove(id);
+    }
+}
+
+/// The event sequence for a job: snapshot, live events, terminal event. The job must exist.
+pub fn watch(state: AppState, id: String) -> ReceiverStream<JobEvent> {
+    let (tx, rx) = mpsc::channel(16);
+    tokio::spawn(async move {
+        let mut live = state.hub.subscribe(&id);
+        let Ok(snapshot) = state.job_view(&id).await else {
+            return;
+        };
+        let terminal = store::is_terminal(&snapshot.state);
+        let finished = JobEvent::finished_from(&snapshot);
+        if tx.send(JobEvent::Snapshot(snapshot)).await.is_err() {
+            return;
+        }
+        if terminal {
+            let _ = tx.send(finished).await;
+            return;
+        }
+        loop {
+            match live.recv().await {
+                Ok(ev) => {
+                    let done = matches!(ev, JobEvent::Finished { .. });
+                    if tx.send(ev).await.is_err() || done {
+                        return;
+                    }
+                }
+                Err(broadcast::error::RecvError::Lagged(_)) => continue,
+                Err(broadcast::error::RecvError::Closed) => {
+                    // The channel went away without our seeing the end: the store knows it.
+                    match state.job_view(&id).await {
+                        Ok(job) if store::is_terminal(&job.state) => {
+                            let _ = tx.send(JobEvent::finished_from(&job)).await;
+                            return;
+                        }
+                        Ok(_) => live = state.hub.subscribe(&id),
+                        Err(_) => return,
+                    }
+                }
+            }
+        }
+    });
+    ReceiverStream::new(rx)
+}

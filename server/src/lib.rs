@@ -1,0 +1,189 @@
+//! capsubot-server: the job service around capsubot-sim. HTTP/JSON (axum) and gRPC (tonic)
+//! share one port, routed by content type; jobs are queued in SQLite and run by a worker pool.
+
+pub mod config;
+pub mod error;
+pub mod grpc;
+pub mod http;
+pub mod hub;
+pub mod metrics;
+pub mod openapi;
+pub mod service;
+pub mod store;
+pub mod worker;
+
+use std::collections::HashMap;
+use std::net::SocketAddr;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::{Arc, Mutex};
+use std::time::Duration;
+
+use axum::Router;
+use axum::extract::Request;
+use axum::http::header::CONTENT_TYPE;
+use capsubot_proto::v1 as pb;
+use tokio::sync::{Notify, watch};
+use tower::ServiceExt;
+
+pub use config::Config;
+use service::{AppState, STOP_SHUTDOWN, Shared};
+
+/// A started server: its address, and the handle that stops it.
+#[derive(Debug)]
+pub struct RunningServer {
+    pub addr: SocketAddr,
+    pub state: AppState,
+    stop: watch::Sender<bool>,
+    done: tokio::task::JoinHandle<anyhow::Result<()>>,
+}
+
+impl RunningServer {
+    /// Graceful shutdown: stop accepting, let running jobs finish within the grace period,
+    /// requeue the rest, and wait until everything has stopped.
+    pub async fn shutdown(self) -> anyhow::Result<()> {
+        let _ = self.stop.send(true);
+        self.done.await?
+    }
+
+    /// Waits until the server stops by itself (it does not, unless shut down).
+    pub async fn wait(self) -> anyhow::Result<()> {
+        self.done.await?
+    }
+
+    pub fn stopper(&self) -> watch::Sender<bool> {
+        self.stop.clone()
+    }
+}
+
+/// The whole application as one router: gRPC requests (content-type application/grpc*) go
+/// to tonic's router, everything else to the HTTP router. (`Router::merge` does not work:
+/// tonic installs its own fallback.)
+pub fn app(state: AppState) -> Router {
+    let (health, health_svc) = tonic_health::server::health_reporter();
+    tokio::spawn(async move {
+        health
+            .set_serving::<pb::simulation_server::SimulationServer<grpc::GrpcService>>()
+            .await;
+    });
+    let reflection_v1 = tonic_reflection::server::Builder::configure()
+        .register_encoded_file_descriptor_set(pb::FILE_DESCRIPTOR_SET)
+        .build_v1()
+        .expect("valid descriptor set");
+    let reflection_v1alpha = tonic_reflection::server::Builder::configure()
+        .register_encoded_file_descriptor_set(pb::FILE_DESCRIPTOR_SET)
+        .build_v1alpha()
+        .expect("valid descriptor set");
+    let limit = state.config.body_limit;
+    let sim = pb::simulation_server::SimulationServer::new(grpc::GrpcService {
+        state: state.clone(),
+    })
+    .max_decoding_message_size(limit)
+    .max_encoding_message_size(256 * 1024 * 1024);
+    let grpc = tonic::service::Routes::new(sim)
+        .add_service(health_svc)
+        .add_service(reflection_v1)
+        .add_service(reflection_v1alpha)
+        .prepare()
+        .into_axum_router()
+        .layer(tower_http::trace::TraceLayer::new_for_grpc());
+    let rest = http::router(state);
+    Router::new().fallback_service(tower::service_fn(move |req: Request| {
+        let is_grpc = req
+            .headers()
+            .get(CONTENT_TYPE)
+            .is_some_and(|v| v.as_bytes().starts_with(b"application/grpc"));
+        let target = if is_grpc { grpc.clone() } else { rest.clone() };
+        target.oneshot(req)
+    }))
+}
+
+/// Opens the store, requeues expired leases, starts the workers and the listener.
+pub async fn start(config: Config) -> anyhow::Result<RunningServer> {
+    let store = store::Store::open(&config.database).await?;
+    let requeued = store.requeue_expired().await?;
+    if requeued > 0 {
+        tracing::warn!(requeued, "jobs whose lease expired were queued again");
+    }
+    let workers = config.worker_count();
+    let state: AppState = Arc::new(Shared {
+        store,
+        hub: hub::Hub::default(),
+        metrics: metrics::Metrics::default(),
+        instance: uuid::Uuid::now_v7().simple().to_string()[20..].to_string(),
+        wake: Notify::new(),
+        running: Mutex::new(HashMap::new()),
+        shutting_down: AtomicBool::new(false),
+        config,
+    });
+    let listener = tokio::net::TcpListener::bind(state.config.listen).await?;
+    let addr = listener.local_addr()?;
+    if let Some(f) = &state.config.addr_file {
+        std::fs::write(f, addr.to_string())?;
+    }
+    tracing::info!(%addr, workers, database = %state.config.database, "listening (HTTP and gRPC)");
+    let (stop_tx, stop_rx) = watch::channel(false);
+    let worker_handles = worker::spawn(&state, workers, stop_rx.clone());
+
+    let sweeper = {
+        let state = state.clone();
+        tokio::spawn(async move {
+            let mut tick = tokio::time::interval(state.config.lease() / 2);
+            loop {
+                tick.tick().await;
+                match state.store.requeue_expired().await {
+                    Ok(n) if n > 0 => tracing::warn!(requeued = n, "expired leases requeued"),
+                    Err(e) => tracing::error!(error = %e, "requeue sweep failed"),
+                    _ => {}
+                }
+            }
+        })
+    };
+
+    let app = app(state.clone());
+    let done = {
+        let state = state.clone();
+        let mut stop = stop_rx;
+        tokio::spawn(async move {
+            let mut stop_serve = stop.clone();
+            let server = axum::serve(listener, app).with_graceful_shutdown(async move {
+                let _ = stop_serve.wait_for(|s| *s).await;
+            });
+            let serve = tokio::spawn(async move { server.await });
+            let _ = stop.wait_for(|s| *s).await;
+            state.shutting_down.store(true, Ordering::SeqCst);
+            tracing::info!("shutting down: no new jobs; waiting for running jobs");
+            let grace = state.config.shutdown_grace();
+            let all = futures::future::join_all(worker_handles);
+            tokio::pin!(all);
+            if tokio::time::timeout(grace, &mut all).await.is_err() {
+                let flags: Vec<_> = state
+                    .running
+                    .lock()
+                    .expect("running lock")
+                    .values()
+                    .cloned()
+                    .collect();
+                tracing::warn!(
+                    jobs = flags.len(),
+                    "grace period over: requeueing running jobs"
+                );
+                for f in flags {
+                    let _ =
+                        f.compare_exchange(0, STOP_SHUTDOWN, Ordering::SeqCst, Ordering::SeqCst);
+                }
+                all.await;
+            }
+            sweeper.abort();
+            // Open streams (SSE, WatchJob) would hold the listener: give them a moment.
+            let _ = tokio::time::timeout(Duration::from_secs(5), serve).await;
+            tracing::info!("stopped");
+            Ok(())
+        })
+    };
+    Ok(RunningServer {
+        addr,
+        state,
+        stop: stop_tx,
+        done,
+    })
+}

@@ -1,0 +1,491 @@
+//! The SQLite store: the job queue (claim, lease, heartbeat, fenced updates, requeue of
+//! expired leases), results and profile databases.
+//!
+//! WAL mode, a busy timeout, and every write through one connection (SQLite has a single
+//! writer; funnelling writes avoids "database is locked"); reads use a pool of their own.
+
+use std::str::FromStr;
+use std::time::Duration;
+
+use capsubot_sim::SimResult;
+use capsubot_sim::database::Database;
+use capsubot_sim::result::Series;
+use serde::Serialize;
+use sqlx::sqlite::{
+    SqliteConnectOptions, SqliteJournalMode, SqlitePool, SqlitePoolOptions, SqliteSynchronous,
+};
+
+use crate::error::{ApiError, ApiResult};
+
+/// Job states. Terminal states never change.
+pub const QUEUED: &str = "queued";
+pub const RUNNING: &str = "running";
+pub const SUCCEEDED: &str = "succeeded";
+pub const FAILED: &str = "failed";
+pub const CANCELLED: &str = "cancelled";
+pub const STATES: [&str; 5] = [QUEUED, RUNNING, SUCCEEDED, FAILED, CANCELLED];
+
+pub fn is_terminal(state: &str) -> bool {
+    matches!(state, SUCCEEDED | FAILED | CANCELLED)
+}
+
+/// A job as stored (without its spec).
+#[derive(Debug, Clone, PartialEq, Serialize, sqlx::FromRow)]
+pub struct JobRow {
+    pub id: String,
+    pub name: String,
+    pub state: String,
+    pub priority: i64,
+    pub spec_hash: String,
+    pub idempotency_key: Option<String>,
+    pub ground_friction: String,
+    pub inner_friction: String,
+    /// Unix milliseconds.
+    pub created_at: i64,
+    pub started_at: Option<i64>,
+    pub finished_at: Option<i64>,
+    pub worker: Option<String>,
+    pub attempts: i64,
+    pub error: Option<String>,
+    pub summary: Option<String>,
+    pub cancel_requested: bool,
+}
+
+const JOB_COLUMNS: &str = "id, name, state, priority, spec_hash, idempotency_key, ground_friction, inner_friction, \
+     created_at, started_at, finished_at, worker, attempts, error, summary, cancel_requested";
+
+/// A validated job ready to insert.
+#[derive(Debug, Clone)]
+pub struct NewJob {
+    pub id: String,
+    pub name: String,
+    pub priority: i64,
+    pub spec_json: String,
+    pub spec_hash: String,
+    pub idempotency_key: Option<String>,
+    pub dedupe: bool,
+    pub ground_friction: String,
+    pub inner_friction: String,
+    pub created_at: i64,
+}
+
+/// A claimed job: its row and its normalized spec.
+#[derive(Debug, Clone)]
+pub struct Claimed {
+    pub job: JobRow,
+    pub spec_json: String,
+}
+
+#[derive(Debug, Clone, Serialize, sqlx::FromRow)]
+pub struct DatabaseInfo {
+    pub key: String,
+    pub source: String,
+    pub rows: i64,
+    pub created_at: i64,
+}
+
+#[derive(Debug, Clone)]
+pub struct Store {
+    write: SqlitePool,
+    read: SqlitePool,
+}
+
+pub fn now_ms() -> i64 {
+    std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map_or(0, |d| d.as_millis() as i64)
+}
+
+impl Store {
+    /// Opens (creating if needed) the database and runs the embedded migrations.
+    pub async fn open(url: &str) -> anyhow::Result<Store> {
+        let opts = SqliteConnectOptions::from_str(url)?
+            .create_if_missing(true)
+            .journal_mode(SqliteJournalMode::Wal)
+            .synchronous(SqliteSynchronous::Normal)
+            .busy_timeout(Duration::from_secs(10))
+            .foreign_keys(true);
+        let memory = url.contains(":memory:");
+        let write = SqlitePoolOptions::new()
+            .max_connections(1)
+            .connect_with(opts.clone())
+            .await?;
+        sqlx::migrate!("../migrations").run(&write).await?;
+        // An in-memory database exists once per connection: share the writer.
+        let read = if memory {
+            write.clone()
+        } else {
+            SqlitePoolOptions::new()
+                .max_connections(4)
+                .connect_with(opts.read_only(true))
+                .await?
+        };
+        Ok(Store { write, read })
+    }
+
+    pub async fn ping(&self) -> bool {
+        sqlx::query("SELECT 1").execute(&self.read).await.is_ok()
+    }
+
+    /// Inserts a job, or returns an existing one (same idempotency key, or same spec hash with
+    /// `dedupe`). The queue limit applies to new jobs only. Returns (job, existing).
+    pub async fn insert_job(&self, new: &NewJob, queue_limit: u64) -> ApiResult<(JobRow, bool)> {
+        let mut tx = self.write.begin().await?;
+        if let Some(key) = &new.idempotency_key {
+            let q = format!("SELECT {JOB_COLUMNS} FROM jobs WHERE idempotency_key = $1");
+            if let Some(row) = sqlx::query_as::<_, JobRow>(sqlx::AssertSqlSafe(q))
+                .bind(key)
+                .fetch_optional(&mut *tx)
+                .await?
+            {
+                if row.spec_hash != new.spec_hash {
+                    return Err(ApiError::Conflict(format!(
+                        "idempotency key {key:?} was used for job {} with a different spec (hash {})",
+                        row.id, row.spec_hash
+                    )));
+                }
+                return Ok((row, true));
+            }
+        }
+        if new.dedupe {
+            let q = format!(
+                "SELECT {JOB_COLUMNS} FROM jobs WHERE spec_hash = $1 AND state IN ('queued', 'running', 'succeeded') \
+                 ORDER BY id DESC LIMIT 1"
+            );
+            if let Some(row) = sqlx::query_as::<_, JobRow>(sqlx::AssertSqlSafe(q))
+                .bind(&new.spec_hash)
+                .fetch_optional(&mut *tx)
+                .await?
+            {
+                return Ok((row, true));
+            }
+        }
+        let queued: i64 = sqlx::query_scalar("SELECT COUNT(*) FROM jobs WHERE state = 'queued'")
+            .fetch_one(&mut *tx)
+            .await?;
+        if queued as u64 >= queue_limit {
+            return Err(ApiError::QueueFull {
+                queued: queued as u64,
+                limit: queue_limit,
+            });
+        }
+        sqlx::query(
+            "INSERT INTO jobs (id, name, state, priority, spec, spec_hash, idempotency_key, ground_friction, inner_friction, created_at) \
+             VALUES ($1, $2, 'queued', $3, $4, $5, $6, $7, $8, $9)",
+        )
+        .bind(&new.id)
+        .bind(&new.name)
+        .bind(new.priority)
+        .bind(&new.spec_json)
+        .bind(&new.spec_hash)
+        .bind(&new.idempotency_key)
+        .bind(&new.ground_friction)
+        .bind(&new.inner_friction)
+        .bind(new.created_at)
+        .execute(&mut *tx)
+        .await?;
+        let q = format!("SELECT {JOB_COLUMNS} FROM jobs WHERE id = $1");
+        let row = sqlx::query_as::<_, JobRow>(sqlx::AssertSqlSafe(q))
+            .bind(&new.id)
+            .fetch_one(&mut *tx)
+            .await?;
+        tx.commit().await?;
+        Ok((row, false))
+    }
+
+    pub async fn get_job(&self, id: &str) -> ApiResult<JobRow> {
+        let q = format!("SELECT {JOB_COLUMNS} FROM jobs WHERE id = $1");
+        sqlx::query_as::<_, JobRow>(sqlx::AssertSqlSafe(q))
+            .bind(id)
+            .fetch_optional(&self.read)
+            .await?
+            .ok_or_else(|| ApiError::NotFound(format!("job {id}")))
+    }
+
+    pub async fn get_spec(&self, id: &str) -> ApiResult<String> {
+        sqlx::query_scalar("SELECT spec FROM jobs WHERE id = $1")
+            .bind(id)
+            .fetch_optional(&self.read)
+            .await?
+            .ok_or_else(|| ApiError::NotFound(format!("job {id}")))
+    }
+
+    /// Newest first; `before` is the id of the last job of the previous page.
+    pub async fn list_jobs(
+        &self,
+        state: Option<&str>,
+        limit: i64,
+        before: Option<&str>,
+    ) -> ApiResult<Vec<JobRow>> {
+        let q = format!(
+            "SELECT {JOB_COLUMNS} FROM jobs WHERE ($1 IS NULL OR state = $1) AND ($2 IS NULL OR id < $2) ORDER BY id DESC LIMIT $3"
+        );
+        Ok(sqlx::query_as::<_, JobRow>(sqlx::AssertSqlSafe(q))
+            .bind(state)
+            .bind(before)
+            .bind(limit)
+            .fetch_all(&self.read)
+            .await?)
+    }
+
+    /// Atomically claims the best queued job (highest priority, then oldest) for `owner`.
+    pub async fn claim(&self, owner: &str, lease_ms: i64) -> ApiResult<Option<Claimed>> {
+        let now = now_ms();
+        let q = format!(
+            "UPDATE jobs SET state = 'running', lease_owner = $1, worker = $1, lease_expires_at = $2, \
+             started_at = COALESCE(started_at, $3), attempts = attempts + 1 \
+             WHERE id = (SELECT id FROM jobs WHERE state = 'queued' AND not_before <= $3 \
+                         ORDER BY priority DESC, created_at, id LIMIT 1) \
+             RETURNING {JOB_COLUMNS}, spec"
+        );
+        let row = sqlx::query(sqlx::AssertSqlSafe(q))
+            .bind(owner)
+            .bind(now + lease_ms)
+            .bind(now)
+            .fetch_optional(&self.write)
+            .await?;
+        let Some(row) = row else { return Ok(None) };
+        use sqlx::{FromRow, Row};
+        let job = JobRow::from_row(&row)?;
+        let spec_json: String = row.try_get("spec")?;
+        Ok(Some(Claimed { job, spec_json }))
+    }
+
+    /// Extends the lease; false when it is no longer ours (requeued after expiry).
+    pub async fn heartbeat(&self, id: &str, owner: &str, lease_ms: i64) -> ApiResult<bool> {
+        let r = sqlx::query("UPDATE jobs SET lease_expires_at = $1 WHERE id = $2 AND lease_owner = $3 AND state = 'running'")
+            .bind(now_ms() + lease_ms)
+            .bind(id)
+            .bind(owner)
+            .execute(&self.write)
+            .await?;
+        Ok(r.rows_affected() == 1)
+    }
+
+    pub async fn cancel_requested(&self, id: &str) -> ApiResult<bool> {
+        Ok(
+            sqlx::query_scalar::<_, bool>("SELECT cancel_requested FROM jobs WHERE id = $1")
+                .bind(id)
+                .fetch_optional(&self.read)
+                .await?
+                .unwrap_or(false),
+        )
+    }
+
+    /// Stores the result and marks the job succeeded, if the lease is still ours.
+    pub async fn finish_success(
+        &self,
+        id: &str,
+        owner: &str,
+        result: &SimResult,
+    ) -> ApiResult<bool> {
+        let summary = serde_json::to_string(&result.summary)?;
+        let (columns, len, blob) = encode_series(&result.series);
+        let mut rest = result.clone();
+        rest.series = Series::default();
+        let rest = serde_json::to_string(&rest)?;
+        let mut tx = self.write.begin().await?;
+        let r = sqlx::query(
+            "UPDATE jobs SET state = 'succeeded', finished_at = $1, summary = $2, error = NULL, lease_owner = NULL, lease_expires_at = NULL \
+             WHERE id = $3 AND lease_owner = $4 AND state = 'running'",
+        )
+        .bind(now_ms())
+        .bind(&summary)
+        .bind(id)
+        .bind(owner)
+        .execute(&mut *tx)
+        .await?;
+        if r.rows_affected() != 1 {
+            return Ok(false);
+        }
+        sqlx::query("INSERT OR REPLACE INTO results (job_id, result, series_columns, series_len, series) VALUES ($1, $2, $3, $4, $5)")
+            .bind(id)
+            .bind(&rest)
+            .bind(&columns)
+            .bind(len as i64)
+            .bind(&blob)
+            .execute(&mut *tx)
+            .await?;
+        tx.commit().await?;
+        Ok(true)
+    }
+
+    /// Ends a job as failed or cancelled, if the lease is still ours.
+    pub async fn finish_terminal(
+        &self,
+        id: &str,
+        owner: &str,
+        state: &str,
+        error: Option<&str>,
+    ) -> ApiResult<bool> {
+        let r = sqlx::query(
+            "UPDATE jobs SET state = $1, finished_at = $2, error = $3, lease_owner = NULL, lease_expires_at = NULL \
+             WHERE id = $4 AND lease_owner = $5 AND state = 'running'",
+        )
+        .bind(state)
+        .bind(now_ms())
+        .bind(error)
+        .bind(id)
+        .bind(owner)
+        .execute(&self.write)
+        .await?;
+        Ok(r.rows_affected() == 1)
+    }
+
+    /// Puts a running job back in the queue (infrastructure failure or shutdown), claimable
+    /// again from `not_before` [unix ms].
+    pub async fn requeue(
+        &self,
+        id: &str,
+        owner: &str,
+        not_before: i64,
+        error: Option<&str>,
+    ) -> ApiResult<bool> {
+        let r = sqlx::query(
+            "UPDATE jobs SET state = 'queued', not_before = $1, error = $2, lease_owner = NULL, lease_expires_at = NULL \
+             WHERE id = $3 AND lease_owner = $4 AND state = 'running'",
+        )
+        .bind(not_before)
+        .bind(error)
+        .bind(id)
+        .bind(owner)
+        .execute(&self.write)
+        .await?;
+        Ok(r.rows_affected() == 1)
+    }
+
+    /// Jobs whose lease expired (their server died) go back to the queue. Returns how many.
+    pub async fn requeue_expired(&self) -> ApiResult<u64> {
+        let r = sqlx::query(
+            "UPDATE jobs SET state = 'queued', lease_owner = NULL, lease_expires_at = NULL \
+             WHERE state = 'running' AND lease_expires_at < $1",
+        )
+        .bind(now_ms())
+        .execute(&self.write)
+        .await?;
+        Ok(r.rows_affected())
+    }
+
+    /// Cancels a queued job at once; flags a running one (its worker stops at the next check).
+    pub async fn cancel(&self, id: &str) -> ApiResult<JobRow> {
+        sqlx::query("UPDATE jobs SET state = 'cancelled', finished_at = $1, cancel_requested = 1 WHERE id = $2 AND state = 'queued'")
+            .bind(now_ms())
+            .bind(id)
+            .execute(&self.write)
+            .await?;
+        sqlx::query("UPDATE jobs SET cancel_requested = 1 WHERE id = $1 AND state = 'running'")
+            .bind(id)
+            .execute(&self.write)
+            .await?;
+        let q = format!("SELECT {JOB_COLUMNS} FROM jobs WHERE id = $1");
+        sqlx::query_as::<_, JobRow>(sqlx::AssertSqlSafe(q))
+            .bind(id)
+            .fetch_optional(&self.write)
+            .await?
+            .ok_or_else(|| ApiError::NotFound(format!("job {id}")))
+    }
+
+    pub async fn counts_by_state(&self) -> ApiResult<Vec<(String, i64)>> {
+        Ok(sqlx::query_as::<_, (String, i64)>(
+            "SELECT state, COUNT(*) FROM jobs GROUP BY state ORDER BY state",
+        )
+        .fetch_all(&self.read)
+        .await?)
+    }
+
+    /// The stored result of a succeeded job, rebuilt exactly (series decoded from the blob).
+    pub async fn get_result(&self, id: &str) -> ApiResult<Option<SimResult>> {
+        let row: Option<(String, String, i64, Vec<u8>)> = sqlx::query_as(
+            "SELECT result, series_columns, series_len, series FROM results WHERE job_id = $1",
+        )
+        .bind(id)
+        .fetch_optional(&self.read)
+        .await?;
+        let Some((rest, columns, len, blob)) = row else {
+            return Ok(None);
+        };
+        let mut result: SimResult = serde_json::from_str(&rest)?;
+        result.series = decode_series(&columns, len as usize, &blob).map_err(ApiError::Internal)?;
+        Ok(Some(result))
+    }
+
+    pub async fn get_database(&self, key: &str) -> ApiResult<Option<String>> {
+        Ok(
+            sqlx::query_scalar("SELECT body FROM databases WHERE key = $1")
+                .bind(key)
+                .fetch_optional(&self.read)
+                .await?,
+        )
+    }
+
+    /// Stores a database unless one with the key exists (rows are deterministic: equal keys,
+    /// equal bodies). Returns true if it was inserted.
+    pub async fn put_database(&self, spec_json: &str, db: &Database) -> ApiResult<bool> {
+        let body = serde_json::to_string(db)?;
+        let source = serde_json::to_value(db.source)?
+            .as_str()
+            .unwrap_or_default()
+            .to_string();
+        let r = sqlx::query("INSERT OR IGNORE INTO databases (key, spec, body, source, rows, created_at) VALUES ($1, $2, $3, $4, $5, $6)")
+            .bind(&db.key)
+            .bind(spec_json)
+            .bind(&body)
+            .bind(source)
+            .bind((db.utorque.len() + db.contrarium.len()) as i64)
+            .bind(now_ms())
+            .execute(&self.write)
+            .await?;
+        Ok(r.rows_affected() == 1)
+    }
+
+    pub async fn list_databases(&self) -> ApiResult<Vec<DatabaseInfo>> {
+        Ok(sqlx::query_as::<_, DatabaseInfo>(
+            "SELECT key, source, rows, created_at FROM databases ORDER BY created_at, key",
+        )
+        .fetch_all(&self.read)
+        .await?)
+    }
+}
+
+/// Series as (comma-separated column names, samples, little-endian f64 columns one after
+/// another): 8 bytes a value, no per-sample rows.
+pub fn encode_series(s: &Series) -> (String, usize, Vec<u8>) {
+    let cols = s.columns();
+    let len = s.t.len();
+    let mut blob = Vec::with_capacity(cols.len() * len * 8);
+    for (_, c) in &cols {
+        for v in c.iter() {
+            blob.extend_from_slice(&v.to_le_bytes());
+        }
+    }
+    (
+        cols.iter().map(|(n, _)| *n).collect::<Vec<_>>().join(","),
+        len,
+        blob,
+    )
+}
+
+pub fn decode_series(columns: &str, len: usize, blob: &[u8]) -> Result<Series, String> {
+    let names: Vec<&str> = if columns.is_empty() {
+        Vec::new()
+    } else {
+        columns.split(',').collect()
+    };
+    if blob.len() != names.len() * len * 8 {
+        return Err(format!(
+            "series blob has {} bytes, expected {}",
+            blob.len(),
+            names.len() * len * 8
+        ));
+    }
+    let mut cols = Vec::with_capacity(names.len());
+    for (i, n) in names.iter().enumerate() {
+        let chunk = &blob[i * len * 8..(i + 1) * len * 8];
+        let col = chunk
+            .chunks_exact(8)
+            .map(|b| f64::from_le_bytes(b.try_into().expect("8 bytes")))
+            .collect();
+        cols.push((n.to_string(), col));
+    }
+    Series::from_columns(cols)
+}

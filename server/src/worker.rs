@@ -1,0 +1,306 @@
+//! The worker pool: N async loops claim jobs from the store and run each simulation on a
+//! blocking thread (`spawn_blocking`), so the HTTP/gRPC side stays responsive while every
+//! worker is busy. A heartbeat keeps the lease; cancellation is cooperative, checked by the
+//! simulation's observer at every output sample.
+
+use std::ops::ControlFlow;
+use std::sync::Arc;
+use std::sync::atomic::{AtomicU8, Ordering};
+use std::time::{Duration, Instant};
+
+use capsubot_sim::database::{Database, DatabaseSpec};
+use capsubot_sim::{JobSpec, Observer, Progress, SimError, simulate};
+use tokio::sync::watch;
+use tracing::Instrument;
+
+use crate::hub::{JobEvent, ProgressView};
+use crate::service::{AppState, RUN, STOP_CANCEL, STOP_LEASE_LOST, STOP_SHUTDOWN, STOP_STEP_LIMIT};
+use crate::store::{self, Claimed};
+
+/// Most attempts of a job that keeps failing for infrastructure reasons.
+const MAX_ATTEMPTS: i64 = 5;
+
+/// Starts `n` workers; they stop claiming when `stop` turns true and return once idle.
+pub fn spawn(
+    state: &AppState,
+    n: usize,
+    stop: watch::Receiver<bool>,
+) -> Vec<tokio::task::JoinHandle<()>> {
+    (0..n)
+        .map(|i| {
+            let state = state.clone();
+            let stop = stop.clone();
+            tokio::spawn(async move { worker_loop(state, i, stop).await })
+        })
+        .collect()
+}
+
+async fn worker_loop(state: AppState, index: usize, mut stop: watch::Receiver<bool>) {
+    let owner = format!("{}/w{index}", state.instance);
+    let lease_ms = state.config.lease().as_millis() as i64;
+    loop {
+        if *stop.borrow() {
+            return;
+        }
+        match state.store.claim(&owner, lease_ms).await {
+            Ok(Some(claimed)) => {
+                let span = tracing::info_span!("job", id = %claimed.job.id, attempt = claimed.job.attempts, worker = %owner);
+                run_job(&state, &owner, claimed).instrument(span).await;
+            }
+            Ok(None) => {
+                tokio::select! {
+                    _ = state.wake.notified() => {}
+                    _ = tokio::time::sleep(Duration::from_millis(250)) => {}
+                    _ = stop.changed() => {}
+                }
+            }
+            Err(e) => {
+                tracing::error!(error = %e, "claim failed");
+                tokio::time::sleep(Duration::from_secs(1)).await;
+            }
+        }
+    }
+}
+
+/// The simulation's observer: publishes progress at most five times a second and stops the
+/// run when the job's flag says so.
+struct JobObserver {
+    state: AppState,
+    id: String,
+    flag: Arc<AtomicU8>,
+    max_steps: u64,
+    started: Instant,
+    last: Option<Instant>,
+}
+
+impl Observer for JobObserver {
+    fn on_progress(&mut self, p: &Progress) -> ControlFlow<()> {
+        if p.steps > self.max_steps {
+            let _ = self.flag.compare_exchange(
+                RUN,
+                STOP_STEP_LIMIT,
+                Ordering::SeqCst,
+                Ordering::SeqCst,
+            );
+        }
+        if self.flag.load(Ordering::SeqCst) != RUN {
+            return ControlFlow::Break(());
+        }
+        let now = Instant::now();
+        if self
+            .last
+            .is_none_or(|l| now - l >= Duration::from_millis(200))
+        {
+            self.last = Some(now);
+            let secs = (now - self.started).as_secs_f64();
+            self.state.hub.publish(
+                &self.id,
+                JobEvent::Progress(ProgressView {
+                    fraction: p.fraction,
+                    simulated_time: p.t,
+                    segment: p.segment,
+                    tracking_error: p.tracking_error,
+                    steps_per_second: if secs > 0.0 {
+                        p.steps as f64 / secs
+                    } else {
+                        0.0
+                    },
+                    steps: p.steps,
+                }),
+            );
+        }
+        ControlFlow::Continue(())
+    }
+}
+
+/// How a run ended, before it is written to the store.
+enum Outcome {
+    Succeeded(Box<capsubot_sim::SimResult>),
+    /// Final: numerical failure, bad spec, step limit, panic.
+    Failed(String),
+    Cancelled,
+    /// Infrastructure trouble: retry later.
+    Retry(String),
+    /// The lease is gone: another server owns the job now; write nothing.
+    LeaseLost,
+    /// Shutting down: back to the queue at once.
+    Requeue,
+}
+
+async fn run_job(state: &AppState, owner: &str, claimed: Claimed) {
+    let id = claimed.job.id.clone();
+    let flag = Arc::new(AtomicU8::new(RUN));
+    state
+        .running
+        .lock()
+        .expect("running lock")
+        .insert(id.clone(), flag.clone());
+    state.hub.publish(
+        &id,
+        JobEvent::Started {
+            worker: owner.to_string(),
+            attempt: claimed.job.attempts,
+        },
+    );
+    tracing::info!("started");
+    let started = Instant::now();
+
+    let heartbeat = {
+        let (state, id, owner, flag) = (state.clone(), id.clone(), owner.to_string(), flag.clone());
+        tokio::spawn(async move {
+            let lease = state.config.lease();
+            let mut tick = tokio::time::interval(lease / 3);
+            tick.tick().await;
+            loop {
+                tick.tick().await;
+                match state
+                    .store
+                    .heartbeat(&id, &owner, lease.as_millis() as i64)
+                    .await
+                {
+                    Ok(false) => {
+                        let _ = flag.compare_exchange(
+                            RUN,
+                            STOP_LEASE_LOST,
+                            Ordering::SeqCst,
+                            Ordering::SeqCst,
+                        );
+                    }
+                    Ok(true) => {}
+                    Err(e) => tracing::warn!(error = %e, "heartbeat failed"),
+                }
+                // A cancel that reached another server's API (or arrived before we ran).
+                if let Ok(true) = state.store.cancel_requested(&id).await {
+                    let _ =
+                        flag.compare_exchange(RUN, STOP_CANCEL, Ordering::SeqCst, Ordering::SeqCst);
+                }
+            }
+        })
+    };
+
+    let outcome = execute(state, &id, &claimed, flag.clone(), started).await;
+    heartbeat.abort();
+    state.running.lock().expect("running lock").remove(&id);
+    let secs = started.elapsed().as_secs_f64();
+    finish(state, owner, &claimed, outcome, secs).await;
+}
+
+async fn execute(
+    state: &AppState,
+    id: &str,
+    claimed: &Claimed,
+    flag: Arc<AtomicU8>,
+    started: Instant,
+) -> Outcome {
+    if claimed.job.cancel_requested {
+        return Outcome::Cancelled;
+    }
+    let spec = match JobSpec::from_json(&claimed.spec_json).and_then(JobSpec::normalize) {
+        Ok(s) => s,
+        Err(e) => return Outcome::Failed(format!("stored spec is invalid: {e}")),
+    };
+    let db: Option<Database> = if spec.path.is_some() {
+        match state.database_for(&DatabaseSpec::for_job(&spec)).await {
+            Ok((body, _)) => match serde_json::from_str(&body) {
+                Ok(db) => Some(db),
+                Err(e) => return Outcome::Failed(format!("stored database is unreadable: {e}")),
+            },
+            Err(crate::error::ApiError::InvalidArgument { field, reason }) => {
+                return Outcome::Failed(format!("{field}: {reason}"));
+            }
+            Err(e) => return Outcome::Retry(format!("profile database: {e}")),
+        }
+    } else {
+        None
+    };
+    let max_steps = state.config.max_steps;
+    let mut observer = JobObserver {
+        state: state.clone(),
+        id: id.to_string(),
+        flag: flag.clone(),
+        max_steps,
+        started,
+        last: None,
+    };
+    let run = tokio::task::spawn_blocking(move || {
+        simulate::simulate_planned(&spec, db.as_ref(), &mut observer)
+    })
+    .await;
+    match run {
+        Ok(Ok(result)) => Outcome::Succeeded(Box::new(result)),
+        Ok(Err(SimError::Cancelled { t })) => match flag.load(Ordering::SeqCst) {
+            STOP_CANCEL => Outcome::Cancelled,
+            STOP_LEASE_LOST => Outcome::LeaseLost,
+            STOP_SHUTDOWN => Outcome::Requeue,
+            STOP_STEP_LIMIT => Outcome::Failed(format!(
+                "step limit exceeded at t = {t} s: more than this server's max-steps {max_steps}"
+            )),
+            _ => Outcome::Failed(format!("stopped at t = {t} s")),
+        },
+        Ok(Err(e)) => Outcome::Failed(e.to_string()),
+        Err(e) if e.is_panic() => Outcome::Failed("internal error: the simulation panicked".into()),
+        Err(e) => Outcome::Retry(format!("worker task: {e}")),
+    }
+}
+
+async fn finish(state: &AppState, owner: &str, claimed: &Claimed, outcome: Outcome, secs: f64) {
+    let id = &claimed.job.id;
+    let store = &state.store;
+    let written = match outcome {
+        Outcome::Succeeded(result) => {
+            state.metrics.job_finished(secs, result.summary.steps);
+            match store.finish_success(id, owner, &result).await {
+                Ok(w) => w,
+                Err(e) => retry(state, owner, claimed, &format!("storing the result: {e}")).await,
+            }
+        }
+        Outcome::Failed(msg) => {
+            tracing::warn!(error = %msg, "failed");
+            store
+                .finish_terminal(id, owner, store::FAILED, Some(&msg))
+                .await
+                .unwrap_or(false)
+        }
+        Outcome::Cancelled => store
+            .finish_terminal(id, owner, store::CANCELLED, None)
+            .await
+            .unwrap_or(false),
+        Outcome::Retry(msg) => retry(state, owner, claimed, &msg).await,
+        Outcome::Requeue => {
+            let _ = store.requeue(id, owner, 0, None).await;
+            tracing::info!("requeued for the next start");
+            false
+        }
+        Outcome::LeaseLost => {
+            tracing::warn!("lease lost; another server runs the job now");
+            false
+        }
+    };
+    if written && let Ok(job) = state.job_view(id).await {
+        tracing::info!(state = %job.state, seconds = secs, "finished");
+        if store::is_terminal(&job.state) {
+            state.hub.publish(id, JobEvent::finished_from(&job));
+            state.hub.close(id);
+        }
+    }
+}
+
+/// Capped exponential backoff for infrastructure failures; after MAX_ATTEMPTS the job fails.
+async fn retry(state: &AppState, owner: &str, claimed: &Claimed, msg: &str) -> bool {
+    let id = &claimed.job.id;
+    tracing::warn!(error = %msg, attempt = claimed.job.attempts, "infrastructure failure");
+    if claimed.job.attempts >= MAX_ATTEMPTS {
+        let m = format!("gave up after {} attempts: {msg}", claimed.job.attempts);
+        return state
+            .store
+            .finish_terminal(id, owner, store::FAILED, Some(&m))
+            .await
+            .unwrap_or(false);
+    }
+    let backoff_ms = (1000i64 << claimed.job.attempts.clamp(0, 6)).min(60_000);
+    let _ = state
+        .store
+        .requeue(id, owner, store::now_ms() + backoff_ms, Some(msg))
+        .await;
+    false
+}
