@@ -37,7 +37,7 @@ fn job_pb(j: JobView) -> pb::Job {
 fn event_pb(ev: JobEvent) -> pb::JobEvent {
     use pb::job_event::Event;
     let event = match ev {
-        JobEvent::Snapshot(j) => Event::Snapshot(job_pb(j)),
+        JobEvent::Snapshot(j) => Event::Snapshot(job_pb(*j)),
         JobEvent::Started { worker, attempt } => Event::Started(pb::Started {
             worker,
             attempt: attempt as i32,

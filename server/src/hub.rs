@@ -16,7 +16,7 @@ use crate::store;
 #[derive(Debug, Clone, PartialEq, Serialize)]
 #[serde(rename_all = "snake_case")]
 pub enum JobEvent {
-    Snapshot(JobView),
+    Snapshot(Box<JobView>),
     Started {
         worker: String,
         attempt: i64,
@@ -110,7 +110,11 @@ pub fn watch(state: AppState, id: String) -> ReceiverStream<JobEvent> {
         };
         let terminal = store::is_terminal(&snapshot.state);
         let finished = JobEvent::finished_from(&snapshot);
-        if tx.send(JobEvent::Snapshot(snapshot)).await.is_err() {
+        if tx
+            .send(JobEvent::Snapshot(Box::new(snapshot)))
+            .await
+            .is_err()
+        {
             return;
         }
         if terminal {

@@ -21,6 +21,7 @@ use std::time::Duration;
 use axum::Router;
 use axum::extract::Request;
 use axum::http::header::CONTENT_TYPE;
+use axum::serve::ListenerExt;
 use capsubot_proto::v1 as pb;
 use tokio::sync::{Notify, watch};
 use tower::ServiceExt;
@@ -145,6 +146,11 @@ pub async fn start(config: Config) -> anyhow::Result<RunningServer> {
         let mut stop = stop_rx;
         tokio::spawn(async move {
             let mut stop_serve = stop.clone();
+            // Small request/response exchanges (gRPC unary calls, event frames) must not wait
+            // for Nagle's algorithm: ~40 ms each otherwise.
+            let listener = listener.tap_io(|tcp| {
+                let _ = tcp.set_nodelay(true);
+            });
             let server = axum::serve(listener, app).with_graceful_shutdown(async move {
                 let _ = stop_serve.wait_for(|s| *s).await;
             });

@@ -3,8 +3,18 @@
 
 use serde_json::{Value, json};
 
-/// (method, path, summary, request body, success status and description, auth).
-pub const OPERATIONS: &[(&str, &str, &str, Option<&str>, (u16, &str), bool)] = &[
+/// One documented operation: (method, path, summary, request-body schema, success (status,
+/// description), needs the bearer token).
+pub type Operation = (
+    &'static str,
+    &'static str,
+    &'static str,
+    Option<&'static str>,
+    (u16, &'static str),
+    bool,
+);
+
+pub const OPERATIONS: &[Operation] = &[
     (
         "post",
         "/v1/jobs",

@@ -175,7 +175,7 @@ impl Shared {
             self.metrics.deduplicated.fetch_add(1, Ordering::Relaxed);
         } else {
             self.metrics.submitted.fetch_add(1, Ordering::Relaxed);
-            self.wake.notify_waiters();
+            self.wake.notify_one();
         }
         tracing::info!(job = %row.id, existing, "submitted");
         Ok((row.into(), existing))

@@ -1,0 +1,109 @@
+use std::time::Duration;
+
+use capsubot_server::{Config, RunningServer};
+use serde_json::Value;
+
+/// A fresh database file under the system temp dir.
+pub fn temp_db() -> (String, std::path::PathBuf) {
+    let dir = std::env::temp_dir().join(format!("capsubot-test-{}", uuid_like()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let path = dir.join("test.db");
+    (format!("sqlite://{}", path.display()), dir)
+}
+
+fn uuid_like() -> String {
+    use std::sync::atomic::{AtomicU64, Ordering};
+    static N: AtomicU64 = AtomicU64::new(0);
+    let t = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .unwrap()
+        .as_nanos();
+    format!(
+        "{}-{t}-{}",
+        std::process::id(),
+        N.fetch_add(1, Ordering::Relaxed)
+    )
+}
+
+pub async fn start_with(edit: impl FnOnce(&mut Config)) -> RunningServer {
+    let (url, _dir) = temp_db();
+    let mut c = Config::for_tests(&url);
+    c.lease_seconds = 2.0;
+    c.shutdown_grace_seconds = 5.0;
+    edit(&mut c);
+    capsubot_server::start(c).await.unwrap()
+}
+
+pub async fn start() -> RunningServer {
+    start_with(|_| {}).await
+}
+
+pub fn example(name: &str) -> String {
+    std::fs::read_to_string(format!("{}/../examples/{name}", env!("CARGO_MANIFEST_DIR"))).unwrap()
+}
+
+/// The Coulomb triangle with a tiny fixed step: ~16 million steps, about a second of work.
+pub fn slow_spec(name: &str) -> String {
+    let mut v: Value = serde_json::from_str(&example("thesis_triangle_coulomb.json")).unwrap();
+    v["name"] = Value::from(name);
+    v["integrator"] = serde_json::json!({"method": "rk4", "dt": 1e-6, "output_dt": 1e-3});
+    v.to_string()
+}
+
+/// The same spec run by the core locally: the bytes the server must return.
+pub fn local_result_bytes(spec: &str) -> Vec<u8> {
+    let s = capsubot_sim::JobSpec::from_json(spec).unwrap();
+    serde_json::to_vec(&capsubot_sim::simulate(&s).unwrap()).unwrap()
+}
+
+pub fn http() -> reqwest::Client {
+    reqwest::Client::builder()
+        .timeout(Duration::from_secs(60))
+        .build()
+        .unwrap()
+}
+
+pub async fn job(base: &str, id: &str) -> Value {
+    http()
+        .get(format!("{base}/v1/jobs/{id}"))
+        .send()
+        .await
+        .unwrap()
+        .json()
+        .await
+        .unwrap()
+}
+
+/// Polls a job until `pred` holds (or panics after `secs`).
+pub async fn wait_for(base: &str, id: &str, secs: f64, pred: impl Fn(&Value) -> bool) -> Value {
+    let deadline = std::time::Instant::now() + Duration::from_secs_f64(secs);
+    loop {
+        let j = job(base, id).await;
+        if pred(&j) {
+            return j;
+        }
+        assert!(
+            std::time::Instant::now() < deadline,
+            "timed out waiting for job {id}: {j}"
+        );
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
+}
+
+pub fn terminal(j: &Value) -> bool {
+    matches!(
+        j["state"].as_str(),
+        Some("succeeded" | "failed" | "cancelled")
+    )
+}
+
+pub async fn submit(base: &str, spec: &str) -> Value {
+    let r = http()
+        .post(format!("{base}/v1/jobs"))
+        .body(spec.to_string())
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 202, "{}", r.text().await.unwrap());
+    r.json().await.unwrap()
+}

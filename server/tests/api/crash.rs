@@ -1,0 +1,84 @@
+//! kill -9 while jobs run: a restarted server finishes every job, with results identical to
+//! an uninterrupted run (the integrator is deterministic).
+
+use std::process::{Child, Command, Stdio};
+use std::time::Duration;
+
+use crate::common::*;
+
+fn spawn_server(db: &str, addr_file: &std::path::Path) -> Child {
+    let _ = std::fs::remove_file(addr_file);
+    Command::new(env!("CARGO_BIN_EXE_capsubot-server"))
+        .args([
+            "--listen",
+            "127.0.0.1:0",
+            "--database",
+            db,
+            "--workers",
+            "2",
+            "--lease-seconds",
+            "1",
+        ])
+        .arg("--addr-file")
+        .arg(addr_file)
+        .env("RUST_LOG", "warn")
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap()
+}
+
+async fn address(addr_file: &std::path::Path) -> String {
+    for _ in 0..500 {
+        if let Ok(a) = std::fs::read_to_string(addr_file)
+            && !a.is_empty()
+        {
+            return format!("http://{a}");
+        }
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
+    panic!("server did not start");
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_killed_server_restarts_and_finishes_every_job_identically() {
+    let (db, dir) = temp_db();
+    let addr_file = dir.join("addr");
+    let mut child = spawn_server(&db, &addr_file);
+    let base = address(&addr_file).await;
+    let specs: Vec<String> = (0..3).map(|i| slow_spec(&format!("crash {i}"))).collect();
+    let mut ids = Vec::new();
+    for s in &specs {
+        ids.push(submit(&base, s).await["id"].as_str().unwrap().to_string());
+    }
+    wait_for(&base, &ids[0], 30.0, |j| j["state"] == "running").await;
+    tokio::time::sleep(Duration::from_millis(200)).await;
+    child.kill().unwrap();
+    child.wait().unwrap();
+
+    let mut child = spawn_server(&db, &addr_file);
+    let base = address(&addr_file).await;
+    for (id, spec) in ids.iter().zip(&specs) {
+        let j = wait_for(&base, id, 120.0, terminal).await;
+        assert_eq!(j["state"], "succeeded", "{j}");
+        let body = http()
+            .get(format!("{base}/v1/jobs/{id}/result"))
+            .send()
+            .await
+            .unwrap()
+            .bytes()
+            .await
+            .unwrap();
+        assert!(
+            body.as_ref() == local_result_bytes(spec).as_slice(),
+            "job {id}: result differs from an uninterrupted run"
+        );
+    }
+    let first = job(&base, &ids[0]).await;
+    assert!(
+        first["attempts"].as_i64().unwrap() >= 2,
+        "the interrupted job ran again: {first}"
+    );
+    child.kill().unwrap();
+    child.wait().unwrap();
+}

@@ -1,0 +1,457 @@
+use std::time::Duration;
+
+use futures::StreamExt;
+use serde_json::Value;
+
+use crate::common::*;
+
+/// Reads an SSE stream into (event, data) pairs until the `finished` event.
+async fn sse(url: &str) -> Vec<(String, Value)> {
+    let resp = http().get(url).send().await.unwrap();
+    assert_eq!(resp.status(), 200);
+    assert!(
+        resp.headers()["content-type"]
+            .to_str()
+            .unwrap()
+            .starts_with("text/event-stream")
+    );
+    let mut stream = resp.bytes_stream();
+    let mut buf = String::new();
+    let mut out = Vec::new();
+    while let Some(chunk) = stream.next().await {
+        buf.push_str(&String::from_utf8_lossy(&chunk.unwrap()));
+        while let Some(end) = buf.find("\n\n") {
+            let block: String = buf.drain(..end + 2).collect();
+            let mut event = String::new();
+            let mut data = String::new();
+            for line in block.lines() {
+                if let Some(e) = line.strip_prefix("event: ") {
+                    event = e.to_string();
+                } else if let Some(d) = line.strip_prefix("data: ") {
+                    data.push_str(d);
+                }
+            }
+            if event.is_empty() {
+                continue;
+            }
+            let done = event == "finished";
+            out.push((event, serde_json::from_str(&data).unwrap()));
+            if done {
+                return out;
+            }
+        }
+    }
+    panic!("stream ended without a finished event: {out:?}");
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn submit_watch_over_sse_and_fetch_the_same_result_as_the_core() {
+    let s = start().await;
+    let base = format!("http://{}", s.addr);
+    let spec = slow_spec("sse");
+    let job = submit(&base, &spec).await;
+    assert_eq!(job["state"], "queued");
+    assert_eq!(job["spec_hash"].as_str().unwrap().len(), 64);
+    let id = job["id"].as_str().unwrap().to_string();
+    let events = sse(&format!("{base}/v1/jobs/{id}/events")).await;
+    assert_eq!(events[0].0, "snapshot");
+    assert!(
+        events.iter().any(|(e, _)| e == "progress"),
+        "no progress events: {events:?}"
+    );
+    let (last, data) = events.last().unwrap();
+    assert_eq!(last, "finished");
+    assert_eq!(data["state"], "succeeded");
+    let progress: Vec<f64> = events
+        .iter()
+        .filter(|(e, _)| e == "progress")
+        .map(|(_, d)| d["fraction"].as_f64().unwrap())
+        .collect();
+    assert!(progress.windows(2).all(|w| w[1] >= w[0]), "{progress:?}");
+    // A watcher that joins after the end gets the snapshot and the terminal event at once.
+    let late = sse(&format!("{base}/v1/jobs/{id}/events")).await;
+    assert_eq!(
+        late.iter().map(|(e, _)| e.as_str()).collect::<Vec<_>>(),
+        ["snapshot", "finished"]
+    );
+    // The stored result is byte for byte the core's local result.
+    let body = http()
+        .get(format!("{base}/v1/jobs/{id}/result"))
+        .send()
+        .await
+        .unwrap()
+        .bytes()
+        .await
+        .unwrap();
+    assert!(
+        body.as_ref() == local_result_bytes(&spec).as_slice(),
+        "result bytes differ from the local run"
+    );
+    let csv = http()
+        .get(format!("{base}/v1/jobs/{id}/result?format=csv"))
+        .send()
+        .await
+        .unwrap()
+        .text()
+        .await
+        .unwrap();
+    assert!(csv.starts_with("t,capsule_position,"));
+    assert_eq!(csv.lines().count(), 16002);
+    s.shutdown().await.unwrap();
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn invalid_specs_are_rejected_with_the_field_and_nothing_is_stored() {
+    let s = start().await;
+    let base = format!("http://{}", s.addr);
+    let mut v: Value = serde_json::from_str(&example("thesis_triangle_coulomb.json")).unwrap();
+    v["plant"]["capsule_mass"] = Value::from(-1);
+    for (body, field) in [
+        (v.to_string(), "plant.capsule_mass"),
+        ("{\"plant\": ".to_string(), "plant"),
+        (
+            example("thesis_triangle_coulomb.json")
+                .replace("\"rk4\"", "\"x\"")
+                .replace("\"dopri5\"", "\"euler\""),
+            "integrator.method",
+        ),
+    ] {
+        let r = http()
+            .post(format!("{base}/v1/jobs"))
+            .body(body)
+            .send()
+            .await
+            .unwrap();
+        assert_eq!(r.status(), 400);
+        let e: Value = r.json().await.unwrap();
+        assert_eq!(e["error"]["field"], field, "{e}");
+        assert!(
+            e["error"]["message"].as_str().unwrap().starts_with(field),
+            "{e}"
+        );
+    }
+    // Too many steps for the server's limit: estimated before anything is stored.
+    let mut v: Value = serde_json::from_str(&example("thesis_triangle_coulomb.json")).unwrap();
+    v["integrator"] = serde_json::json!({"method": "rk4", "dt": 1e-8});
+    let r = http()
+        .post(format!("{base}/v1/jobs"))
+        .body(v.to_string())
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 400);
+    let e: Value = r.json().await.unwrap();
+    assert!(
+        e["error"]["reason"].as_str().unwrap().contains("max-steps"),
+        "{e}"
+    );
+    let list: Value = http()
+        .get(format!("{base}/v1/jobs"))
+        .send()
+        .await
+        .unwrap()
+        .json()
+        .await
+        .unwrap();
+    assert_eq!(
+        list["jobs"].as_array().unwrap().len(),
+        0,
+        "nothing stored: {list}"
+    );
+    let r = http()
+        .get(format!("{base}/v1/jobs?state=lost"))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 400);
+    let r = http()
+        .get(format!("{base}/v1/jobs/nope"))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 404);
+    s.shutdown().await.unwrap();
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_running_job_can_be_cancelled_and_the_api_stays_responsive() {
+    let s = start_with(|c| c.workers = Some(1)).await;
+    let base = format!("http://{}", s.addr);
+    let id = submit(&base, &slow_spec("to cancel")).await["id"]
+        .as_str()
+        .unwrap()
+        .to_string();
+    wait_for(&base, &id, 20.0, |j| j["state"] == "running").await;
+    // The only worker is busy: the HTTP side still answers at once.
+    let t0 = std::time::Instant::now();
+    let r = http().get(format!("{base}/healthz")).send().await.unwrap();
+    assert_eq!(r.status(), 200);
+    assert!(t0.elapsed() < Duration::from_secs(2));
+    let r = http()
+        .post(format!("{base}/v1/jobs/{id}/cancel"))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 200);
+    let j = wait_for(&base, &id, 20.0, terminal).await;
+    assert_eq!(j["state"], "cancelled");
+    // Terminal states never change: cancelling again returns it unchanged.
+    let again: Value = http()
+        .post(format!("{base}/v1/jobs/{id}/cancel"))
+        .send()
+        .await
+        .unwrap()
+        .json()
+        .await
+        .unwrap();
+    assert_eq!(again["state"], "cancelled");
+    let r = http()
+        .get(format!("{base}/v1/jobs/{id}/result"))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 409);
+    s.shutdown().await.unwrap();
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_full_queue_answers_429() {
+    let s = start_with(|c| {
+        c.workers = Some(1);
+        c.queue_limit = 1;
+    })
+    .await;
+    let base = format!("http://{}", s.addr);
+    let a = submit(&base, &slow_spec("a")).await["id"]
+        .as_str()
+        .unwrap()
+        .to_string();
+    wait_for(&base, &a, 20.0, |j| j["state"] == "running").await;
+    let b = submit(&base, &slow_spec("b")).await["id"]
+        .as_str()
+        .unwrap()
+        .to_string();
+    let r = http()
+        .post(format!("{base}/v1/jobs"))
+        .body(slow_spec("c"))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 429);
+    let e: Value = r.json().await.unwrap();
+    assert!(
+        e["error"]["message"]
+            .as_str()
+            .unwrap()
+            .contains("queue full"),
+        "{e}"
+    );
+    for id in [&a, &b] {
+        http()
+            .post(format!("{base}/v1/jobs/{id}/cancel"))
+            .send()
+            .await
+            .unwrap();
+    }
+    s.shutdown().await.unwrap();
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_auth_token_guards_mutating_calls() {
+    let s = start_with(|c| c.auth_token = Some("s3cret".into())).await;
+    let base = format!("http://{}", s.addr);
+    let spec = example("utorque_forward_cycle.json");
+    let r = http()
+        .post(format!("{base}/v1/jobs"))
+        .body(spec.clone())
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 401);
+    let r = http()
+        .post(format!("{base}/v1/jobs"))
+        .bearer_auth("wrong")
+        .body(spec.clone())
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 401);
+    let r = http()
+        .post(format!("{base}/v1/jobs"))
+        .bearer_auth("s3cret")
+        .body(spec)
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 202);
+    let r = http().get(format!("{base}/v1/jobs")).send().await.unwrap();
+    assert_eq!(r.status(), 200, "reads stay open");
+    let r = http()
+        .post(format!("{base}/v1/design"))
+        .body(example("design_utorque.json"))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 200, "pure computations stay open");
+    let r = http()
+        .post(format!("{base}/v1/database"))
+        .body(example("database_coulomb.json"))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 401);
+    s.shutdown().await.unwrap();
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn idempotency_keys_and_dedupe_return_the_existing_job() {
+    let s = start().await;
+    let base = format!("http://{}", s.addr);
+    let spec = example("utorque_forward_cycle.json");
+    let post = |q: &'static str, key: Option<&'static str>| {
+        let mut rb = http().post(format!("{base}/v1/jobs{q}")).body(spec.clone());
+        if let Some(k) = key {
+            rb = rb.header("Idempotency-Key", k);
+        }
+        rb.send()
+    };
+    let a: Value = post("", Some("k1")).await.unwrap().json().await.unwrap();
+    let r = post("", Some("k1")).await.unwrap();
+    assert_eq!(r.status(), 200);
+    let b: Value = r.json().await.unwrap();
+    assert_eq!(a["id"], b["id"]);
+    assert_eq!(b["existing"], true);
+    let c: Value = post("?dedupe=true", None)
+        .await
+        .unwrap()
+        .json()
+        .await
+        .unwrap();
+    assert_eq!(c["id"], a["id"]);
+    let d: Value = post("", None).await.unwrap().json().await.unwrap();
+    assert_ne!(
+        d["id"], a["id"],
+        "without a key or dedupe a new job is created"
+    );
+    // The same key with another spec is a conflict.
+    let r = http()
+        .post(format!("{base}/v1/jobs"))
+        .header("Idempotency-Key", "k1")
+        .body(example("utorque_backward_cycle.json"))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 409);
+    s.shutdown().await.unwrap();
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_profile_database_is_built_once_and_reused() {
+    let s = start().await;
+    let base = format!("http://{}", s.addr);
+    let spec = example("thesis_triangle_coulomb.json");
+    for _ in 0..2 {
+        let id = submit(&base, &spec).await["id"]
+            .as_str()
+            .unwrap()
+            .to_string();
+        let j = wait_for(&base, &id, 60.0, terminal).await;
+        assert_eq!(j["state"], "succeeded", "{j}");
+    }
+    let dbs: Value = http()
+        .get(format!("{base}/v1/databases"))
+        .send()
+        .await
+        .unwrap()
+        .json()
+        .await
+        .unwrap();
+    let list = dbs["databases"].as_array().unwrap();
+    assert_eq!(list.len(), 1, "{dbs}");
+    let metrics = http()
+        .get(format!("{base}/metrics"))
+        .send()
+        .await
+        .unwrap()
+        .text()
+        .await
+        .unwrap();
+    assert!(
+        metrics.contains("capsubot_databases_built_total 1\n"),
+        "{metrics}"
+    );
+    assert!(
+        metrics.contains("capsubot_databases_reused_total 1\n"),
+        "{metrics}"
+    );
+    assert!(
+        metrics.contains("capsubot_jobs{state=\"succeeded\"} 2\n"),
+        "{metrics}"
+    );
+    assert!(
+        metrics.contains("capsubot_job_duration_seconds_count 2\n"),
+        "{metrics}"
+    );
+    // The stored database is fetchable and equals a local build.
+    let key = list[0]["key"].as_str().unwrap();
+    let body = http()
+        .get(format!("{base}/v1/databases/{key}"))
+        .send()
+        .await
+        .unwrap()
+        .text()
+        .await
+        .unwrap();
+    let job = capsubot_sim::JobSpec::from_json(&spec)
+        .unwrap()
+        .normalize()
+        .unwrap();
+    let local = capsubot_sim::database::build(&capsubot_sim::database::DatabaseSpec::for_job(&job))
+        .unwrap();
+    assert_eq!(body, serde_json::to_string(&local).unwrap());
+    s.shutdown().await.unwrap();
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn every_documented_operation_is_routed() {
+    let s = start().await;
+    let base = format!("http://{}", s.addr);
+    let doc: Value = http()
+        .get(format!("{base}/openapi.json"))
+        .send()
+        .await
+        .unwrap()
+        .json()
+        .await
+        .unwrap();
+    assert_eq!(doc["openapi"], "3.0.3");
+    for (method, path, ..) in capsubot_server::openapi::OPERATIONS {
+        assert!(
+            doc["paths"][path][method].is_object(),
+            "{method} {path} missing from the document"
+        );
+        let url = format!(
+            "{base}{}",
+            path.replace("{id}", "00000000-none")
+                .replace("{key}", "none")
+        );
+        let req = if *method == "post" {
+            http().post(&url).body("{}")
+        } else {
+            http().get(&url)
+        };
+        let r = req.send().await.unwrap();
+        let status = r.status().as_u16();
+        assert_ne!(status, 405, "{method} {path}");
+        if status == 404 {
+            let body: Value = r.json().await.unwrap_or_default();
+            assert!(
+                body["error"].is_object(),
+                "{method} {path}: 404 is not ours (not routed)"
+            );
+        }
+    }
+    let ready = http().get(format!("{base}/readyz")).send().await.unwrap();
+    assert_eq!(ready.status(), 200);
+    s.shutdown().await.unwrap();
+}
