@@ -455,3 +455,120 @@ async fn every_documented_operation_is_routed() {
     assert_eq!(ready.status(), 200);
     s.shutdown().await.unwrap();
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn higher_priority_runs_first() {
+    let s = start_with(|c| c.workers = Some(1)).await;
+    let base = format!("http://{}", s.addr);
+    let busy = submit(&base, &slow_spec("busy")).await["id"]
+        .as_str()
+        .unwrap()
+        .to_string();
+    wait_for(&base, &busy, 20.0, |j| j["state"] == "running").await;
+    let post = |q: &'static str| {
+        http()
+            .post(format!("{base}/v1/jobs{q}"))
+            .body(example("utorque_forward_cycle.json"))
+            .send()
+    };
+    let low: Value = post("?priority=-5").await.unwrap().json().await.unwrap();
+    let high: Value = post("?priority=7").await.unwrap().json().await.unwrap();
+    http()
+        .post(format!("{base}/v1/jobs/{busy}/cancel"))
+        .send()
+        .await
+        .unwrap();
+    let low = wait_for(&base, low["id"].as_str().unwrap(), 20.0, terminal).await;
+    let high = wait_for(&base, high["id"].as_str().unwrap(), 20.0, terminal).await;
+    assert!(
+        high["started_at"].as_str().unwrap() <= low["started_at"].as_str().unwrap(),
+        "high {high} low {low}"
+    );
+    assert_eq!(high["priority"], 7);
+    s.shutdown().await.unwrap();
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn numerical_failures_are_final_and_the_step_limit_is_enforced_while_running() {
+    // The Coulomb triangle needs at least 16 000 steps (one per 1 ms sample) but takes ~35 000.
+    let s = start_with(|c| c.max_steps = 20_000).await;
+    let base = format!("http://{}", s.addr);
+    let id = submit(&base, &example("thesis_triangle_coulomb.json")).await["id"]
+        .as_str()
+        .unwrap()
+        .to_string();
+    let j = wait_for(&base, &id, 30.0, terminal).await;
+    assert_eq!(j["state"], "failed");
+    assert!(
+        j["error"].as_str().unwrap().contains("max-steps 20000"),
+        "{j}"
+    );
+    assert_eq!(j["attempts"], 1, "a deterministic failure is not retried");
+    // The spec's own step limit is a numerical failure too.
+    let mut v: Value = serde_json::from_str(&example("utorque_forward_cycle.json")).unwrap();
+    v["integrator"] = serde_json::json!({"max_steps": 10});
+    let id = submit(&base, &v.to_string()).await["id"]
+        .as_str()
+        .unwrap()
+        .to_string();
+    let j = wait_for(&base, &id, 30.0, terminal).await;
+    assert_eq!(j["state"], "failed");
+    assert!(
+        j["error"].as_str().unwrap().contains("step limit exceeded"),
+        "{j}"
+    );
+    assert_eq!(j["attempts"], 1);
+    s.shutdown().await.unwrap();
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn shutdown_leaves_unfinished_jobs_queued_for_the_next_start() {
+    let (url, _dir) = temp_db();
+    let mut c = capsubot_server::Config::for_tests(&url);
+    c.workers = Some(1);
+    c.shutdown_grace_seconds = 0.2;
+    let s = capsubot_server::start(c.clone()).await.unwrap();
+    let base = format!("http://{}", s.addr);
+    let id = submit(&base, &slow_spec("interrupted")).await["id"]
+        .as_str()
+        .unwrap()
+        .to_string();
+    let queued = submit(&base, &slow_spec("waiting")).await["id"]
+        .as_str()
+        .unwrap()
+        .to_string();
+    wait_for(&base, &id, 20.0, |j| j["state"] == "running").await;
+    s.shutdown().await.unwrap();
+    let store = capsubot_server::store::Store::open(&url).await.unwrap();
+    assert_eq!(
+        store.get_job(&id).await.unwrap().state,
+        "queued",
+        "the running job went back to the queue"
+    );
+    assert_eq!(store.get_job(&queued).await.unwrap().state, "queued");
+    // The next start runs both to completion.
+    let s = capsubot_server::start(c).await.unwrap();
+    let base = format!("http://{}", s.addr);
+    for j in [&id, &queued] {
+        assert_eq!(
+            wait_for(&base, j, 60.0, terminal).await["state"],
+            "succeeded"
+        );
+    }
+    s.shutdown().await.unwrap();
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn oversized_bodies_are_refused() {
+    let s = start_with(|c| c.body_limit = 1024).await;
+    let base = format!("http://{}", s.addr);
+    let big = format!("{{\"name\": \"{}\"}}", "x".repeat(4096));
+    let r = http()
+        .post(format!("{base}/v1/jobs"))
+        .body(big)
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 413);
+    s.shutdown().await.unwrap();
+}
