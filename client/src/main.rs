@@ -1,24 +1,57 @@
-//! `capsubot`: the command-line tool. Local subcommands run the simulation core in-process.
+//! `capsubot`: run jobs locally, or drive a capsubot-server over gRPC (submit, watch, list,
+//! cancel, fetch results), run batch sweeps, and plot results.
 
-use std::io::{IsTerminal, Read, Write};
-use std::ops::ControlFlow;
+mod error;
+mod local;
+mod plot;
+mod remote;
+mod sweep;
+
+use std::collections::BTreeMap;
+use std::io::IsTerminal;
 use std::path::PathBuf;
 use std::process::ExitCode;
-use std::time::{Duration, Instant};
 
-use anyhow::Context;
-use capsubot_sim::database::{self, DatabaseSpec};
-use capsubot_sim::linearize::{self, LinearizeSpec};
-use capsubot_sim::profile::DesignSpec;
-use capsubot_sim::{JobSpec, Observer, Progress, SimError};
+use capsubot_proto::v1 as pb;
 use clap::{Parser, Subcommand, ValueEnum};
+use indicatif::{MultiProgress, ProgressBar, ProgressDrawTarget, ProgressStyle};
 
-/// Simulation and planning for a 1D capsule robot (capsubot). SI units throughout.
+use crate::error::{BadInput, bad};
+use crate::remote::Remote;
+
+/// Simulation and planning for a 1D capsule robot (capsubot), locally or through a
+/// capsubot-server. SI units throughout. The remote commands speak gRPC (tonic) to the server.
 #[derive(Debug, Parser)]
 #[command(name = "capsubot", version, about)]
 struct Cli {
+    /// Server URL (gRPC and HTTP share its port).
+    #[arg(
+        long,
+        global = true,
+        env = "CAPSUBOT_SERVER",
+        default_value = "http://127.0.0.1:8080"
+    )]
+    server: String,
+    /// Bearer token for the server's mutating calls.
+    #[arg(long, global = true, env = "CAPSUBOT_TOKEN", hide_env_values = true)]
+    token: Option<String>,
+    /// Output of the job commands: a table for people, JSON for scripts.
+    #[arg(long = "output", id = "output_mode", global = true, value_enum, default_value_t = Output::Table)]
+    output_mode: Output,
     #[command(subcommand)]
     command: Command,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+enum Output {
+    Table,
+    Json,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum Format {
+    Json,
+    Csv,
 }
 
 #[derive(Debug, Subcommand)]
@@ -27,8 +60,8 @@ enum Command {
     Simulate {
         /// Job spec file, or - for standard input.
         spec: String,
-        /// Write the result here instead of standard output.
-        #[arg(short, long)]
+        /// Write here instead of standard output.
+        #[arg(short = 'o', long = "out")]
         output: Option<PathBuf>,
         #[arg(long, value_enum, default_value_t = Format::Json)]
         format: Format,
@@ -38,45 +71,110 @@ enum Command {
     },
     /// Design one profile cycle from the closed forms (3.48)-(3.60).
     Design {
-        /// Design spec file, or -.
         spec: String,
+        /// Compute on the server instead of locally.
+        #[arg(long)]
+        remote: bool,
     },
     /// Build a profile database (4.10)-(4.11).
     Database {
-        /// Database spec file, or -.
         spec: String,
-        #[arg(short, long)]
+        /// Write here instead of standard output.
+        #[arg(short = 'o', long = "out")]
         output: Option<PathBuf>,
+        /// Build (or fetch the stored one) on the server.
+        #[arg(long)]
+        remote: bool,
     },
     /// Linearize the smooth-sign model at an operating point.
     Linearize {
-        /// Linearization spec file, or -.
         spec: String,
+        #[arg(long)]
+        remote: bool,
+    },
+    /// Submit job specs to the server and print their ids.
+    Submit {
+        /// Spec files, or - for standard input.
+        #[arg(required = true)]
+        specs: Vec<String>,
+        /// Follow the jobs with progress bars; exit non-zero if one does not succeed.
+        #[arg(long)]
+        watch: bool,
+        /// Higher runs first.
+        #[arg(long, default_value_t = 0, allow_negative_numbers = true)]
+        priority: i32,
+        /// Idempotency key (with several specs, KEY-0, KEY-1, ...).
+        #[arg(long)]
+        key: Option<String>,
+        /// Return an existing job with the same spec instead of running it again.
+        #[arg(long)]
+        dedupe: bool,
+    },
+    /// Follow a job to its end.
+    Watch { id: String },
+    /// Show a job.
+    Status { id: String },
+    /// List jobs, newest first.
+    List {
+        #[arg(long)]
+        state: Option<String>,
+        #[arg(long, default_value_t = 50)]
+        limit: i32,
+    },
+    /// Cancel a queued or running job.
+    Cancel { id: String },
+    /// Fetch a job's result.
+    Result {
+        id: String,
+        #[arg(long, value_enum, default_value_t = Format::Json)]
+        format: Format,
+        /// Write here instead of standard output.
+        #[arg(short = 'o', long = "out")]
+        output: Option<PathBuf>,
+    },
+    /// Plot results (a result file or a job id) like the thesis's Figs 5.1-5.6.
+    Plot {
+        /// Result file or job id.
+        input: String,
+        /// Output file, .svg or .png.
+        #[arg(short = 'o', long = "out")]
+        output: PathBuf,
+        /// More results (files or ids) to overlay.
+        #[arg(long, num_args = 1..)]
+        compare: Vec<String>,
+        /// Figure title.
+        #[arg(long)]
+        title: Option<String>,
+    },
+    /// Run a sweep of jobs on the server and write one CSV row per job; re-running the same
+    /// command resumes an interrupted sweep without running anything twice.
+    Sweep {
+        file: PathBuf,
+        /// Jobs in flight at once.
+        #[arg(long, default_value_t = 4)]
+        concurrency: usize,
+        /// CSV output (default: standard output).
+        /// Write here instead of standard output.
+        #[arg(short = 'o', long = "out")]
+        output: Option<PathBuf>,
     },
 }
 
-#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
-enum Format {
-    Json,
-    Csv,
-}
-
-/// Errors the user caused: exit code 2.
-#[derive(Debug)]
-struct BadInput(String);
-
-impl std::fmt::Display for BadInput {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.write_str(&self.0)
-    }
-}
-
-impl std::error::Error for BadInput {}
-
 fn main() -> ExitCode {
     let cli = Cli::parse();
-    match run(cli) {
-        Ok(()) => ExitCode::SUCCESS,
+    let rt = match tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(2)
+        .enable_all()
+        .build()
+    {
+        Ok(rt) => rt,
+        Err(e) => {
+            eprintln!("capsubot: cannot start the async runtime: {e}");
+            return ExitCode::from(1);
+        }
+    };
+    match rt.block_on(run(cli)) {
+        Ok(code) => code,
         Err(e) => {
             eprintln!("capsubot: {e:#}");
             if e.downcast_ref::<BadInput>().is_some() {
@@ -88,133 +186,347 @@ fn main() -> ExitCode {
     }
 }
 
-fn read_spec(source: &str) -> anyhow::Result<String> {
-    if source == "-" {
-        let mut s = String::new();
-        std::io::stdin()
-            .read_to_string(&mut s)
-            .map_err(|e| BadInput(format!("reading standard input: {e}")))?;
-        Ok(s)
+async fn remote(cli: &Cli) -> anyhow::Result<Remote> {
+    remote::connect(&cli.server, cli.token.as_deref()).await
+}
+
+fn multi() -> MultiProgress {
+    if std::io::stderr().is_terminal() {
+        MultiProgress::new()
     } else {
-        std::fs::read_to_string(source).map_err(|e| BadInput(format!("{source}: {e}")).into())
+        MultiProgress::with_draw_target(ProgressDrawTarget::hidden())
     }
 }
 
-/// Sim errors caused by the input become `BadInput`, prefixed with the spec's name.
-fn input_err(source: &str) -> impl Fn(SimError) -> anyhow::Error + '_ {
-    move |e| {
-        if e.is_invalid_input() {
-            BadInput(format!("{source}: {e}")).into()
-        } else {
-            anyhow::Error::new(e).context(source.to_string())
+fn print_jobs(out: Output, jobs: &[pb::Job]) -> anyhow::Result<()> {
+    match out {
+        Output::Json => {
+            let v: Vec<serde_json::Value> = jobs.iter().map(job_json).collect();
+            println!("{}", serde_json::to_string_pretty(&v)?);
         }
-    }
-}
-
-fn write_out(output: Option<&PathBuf>, text: &str) -> anyhow::Result<()> {
-    match output {
-        Some(p) => std::fs::write(p, text).with_context(|| format!("writing {}", p.display())),
-        None => {
-            let mut out = std::io::stdout().lock();
-            out.write_all(text.as_bytes())?;
-            if !text.ends_with('\n') {
-                out.write_all(b"\n")?;
-            }
-            Ok(())
-        }
-    }
-}
-
-/// A one-line progress bar on stderr, redrawn at most ten times a second.
-struct Bar {
-    last: Option<Instant>,
-    started: Instant,
-}
-
-impl Observer for Bar {
-    fn on_progress(&mut self, p: &Progress) -> ControlFlow<()> {
-        let now = Instant::now();
-        if self
-            .last
-            .is_none_or(|l| now - l >= Duration::from_millis(100))
-            || p.fraction >= 1.0
-        {
-            self.last = Some(now);
-            let width = 30;
-            let filled = (p.fraction * width as f64).round() as usize;
-            let mut err = std::io::stderr().lock();
-            let _ = write!(
-                err,
-                "\r[{}{}] {:5.1}%  t = {:.3} / {:.3} s  steps {}  {:.1} s",
-                "#".repeat(filled),
-                " ".repeat(width - filled.min(width)),
-                100.0 * p.fraction,
-                p.t,
-                p.duration,
-                p.steps,
-                (now - self.started).as_secs_f64()
+        Output::Table => {
+            println!(
+                "{:<36}  {:<9}  {:<8}  {:<8}  {:>8}  {:>9}  NAME",
+                "ID", "STATE", "GROUND", "INNER", "RUN [s]", "RMS [mm]"
             );
-            let _ = err.flush();
+            for j in jobs {
+                let s: serde_json::Value =
+                    serde_json::from_str(&j.summary_json).unwrap_or_default();
+                let rms = s["tracking"]["rms_error"]
+                    .as_f64()
+                    .map_or(String::new(), |x| format!("{:.3}", x * 1e3));
+                let run = match (
+                    humantime::parse_rfc3339_weak(&j.started_at),
+                    humantime::parse_rfc3339_weak(&j.finished_at),
+                ) {
+                    (Ok(a), Ok(b)) => b
+                        .duration_since(a)
+                        .map_or(String::new(), |d| format!("{:.2}", d.as_secs_f64())),
+                    _ => String::new(),
+                };
+                println!(
+                    "{:<36}  {:<9}  {:<8}  {:<8}  {:>8}  {:>9}  {}",
+                    j.id, j.state, j.ground_friction, j.inner_friction, run, rms, j.name
+                );
+            }
         }
-        ControlFlow::Continue(())
+    }
+    Ok(())
+}
+
+fn job_json(j: &pb::Job) -> serde_json::Value {
+    serde_json::json!({
+        "id": j.id, "state": j.state, "name": j.name, "spec_hash": j.spec_hash, "priority": j.priority,
+        "created_at": j.created_at, "started_at": j.started_at, "finished_at": j.finished_at,
+        "worker": j.worker, "attempts": j.attempts, "error": j.error,
+        "ground_friction": j.ground_friction, "inner_friction": j.inner_friction,
+        "summary": serde_json::from_str::<serde_json::Value>(&j.summary_json).unwrap_or(serde_json::Value::Null),
+    })
+}
+
+fn exit_for(states: &[String]) -> ExitCode {
+    if states.iter().all(|s| s == "succeeded") {
+        ExitCode::SUCCESS
+    } else {
+        ExitCode::from(1)
     }
 }
 
-fn run(cli: Cli) -> anyhow::Result<()> {
-    match cli.command {
+async fn run(cli: Cli) -> anyhow::Result<ExitCode> {
+    match &cli.command {
         Command::Simulate {
             spec,
             output,
             format,
             pretty,
         } => {
-            let text = read_spec(&spec)?;
-            let job = JobSpec::from_json(&text)
-                .and_then(JobSpec::normalize)
-                .map_err(input_err(&spec))?;
-            let result = if std::io::stderr().is_terminal() {
-                let mut bar = Bar {
-                    last: None,
-                    started: Instant::now(),
-                };
-                let r = capsubot_sim::simulate_with(&job, &mut bar);
-                eprintln!();
-                r
+            local::simulate(spec, output.as_ref(), *format, *pretty)?;
+        }
+        Command::Design { spec, remote: r } => {
+            let out = if *r {
+                remote(&cli).await?.design(local::read_spec(spec)?).await?
             } else {
-                capsubot_sim::simulate(&job)
-            }
-            .map_err(input_err(&spec))?;
-            let text = match format {
-                Format::Csv => result.series.to_csv(),
-                Format::Json if pretty => serde_json::to_string_pretty(&result)?,
-                Format::Json => serde_json::to_string(&result)?,
+                local::design(spec)?
             };
-            write_out(output.as_ref(), &text)
+            local::write_out(None, out.as_bytes())?;
         }
-        Command::Design { spec } => {
-            let text = read_spec(&spec)?;
-            let d = DesignSpec::from_json(&text)
-                .and_then(DesignSpec::normalize)
-                .map_err(input_err(&spec))?;
-            write_out(None, &serde_json::to_string_pretty(&d.run())?)
+        Command::Database {
+            spec,
+            output,
+            remote: r,
+        } => {
+            let out = if *r {
+                remote(&cli)
+                    .await?
+                    .database(local::read_spec(spec)?)
+                    .await?
+            } else {
+                local::database(spec)?
+            };
+            local::write_out(output.as_ref(), out.as_bytes())?;
         }
-        Command::Database { spec, output } => {
-            let text = read_spec(&spec)?;
-            let d = DatabaseSpec::from_json(&text)
-                .and_then(DatabaseSpec::normalize)
-                .map_err(input_err(&spec))?;
-            let db = database::build(&d).map_err(input_err(&spec))?;
-            write_out(output.as_ref(), &serde_json::to_string_pretty(&db)?)
+        Command::Linearize { spec, remote: r } => {
+            let out = if *r {
+                remote(&cli)
+                    .await?
+                    .linearize(local::read_spec(spec)?)
+                    .await?
+            } else {
+                local::linearize(spec)?
+            };
+            local::write_out(None, out.as_bytes())?;
         }
-        Command::Linearize { spec } => {
-            let text = read_spec(&spec)?;
-            let l = LinearizeSpec::from_json(&text)
-                .and_then(LinearizeSpec::normalize)
-                .map_err(input_err(&spec))?;
-            write_out(
-                None,
-                &serde_json::to_string_pretty(&linearize::linearize(&l))?,
+        Command::Submit {
+            specs,
+            watch,
+            priority,
+            key,
+            dedupe,
+        } => {
+            let texts: Vec<String> = specs
+                .iter()
+                .map(|s| local::read_spec(s))
+                .collect::<anyhow::Result<_>>()?;
+            let mut r = remote(&cli).await?;
+            let mut jobs = Vec::new();
+            for (i, (text, name)) in texts.into_iter().zip(specs).enumerate() {
+                let k = key.as_ref().map(|k| {
+                    if specs.len() == 1 {
+                        k.clone()
+                    } else {
+                        format!("{k}-{i}")
+                    }
+                });
+                let (job, _) = r.submit(text, *priority, k, *dedupe).await.map_err(|e| {
+                    match e.downcast::<BadInput>() {
+                        Ok(b) => bad(format!("{name}: {b}")),
+                        Err(e) => e,
+                    }
+                })?;
+                jobs.push(job);
+            }
+            if !*watch {
+                match cli.output_mode {
+                    Output::Table => jobs.iter().for_each(|j| println!("{}", j.id)),
+                    Output::Json => print_jobs(Output::Json, &jobs)?,
+                }
+                return Ok(ExitCode::SUCCESS);
+            }
+            let m = multi();
+            let mut tasks = tokio::task::JoinSet::new();
+            for (i, j) in jobs.iter().enumerate() {
+                let (mut r, bar, id) = (r.clone(), remote::bar(&m, &j.id), j.id.clone());
+                tasks.spawn(async move { (i, r.watch(&id, &bar).await) });
+            }
+            let mut states = vec![String::new(); jobs.len()];
+            while let Some(res) = tasks.join_next().await {
+                let (i, w) = res?;
+                states[i] = w?.0;
+            }
+            for (j, s) in jobs.iter().zip(&states) {
+                println!("{}  {s}", j.id);
+            }
+            return Ok(exit_for(&states));
+        }
+        Command::Watch { id } => {
+            let mut r = remote(&cli).await?;
+            let m = multi();
+            let (state, err) = r.watch(id, &remote::bar(&m, id)).await?;
+            println!(
+                "{id}  {state}{}",
+                if err.is_empty() {
+                    String::new()
+                } else {
+                    format!("  {err}")
+                }
+            );
+            return Ok(exit_for(&[state]));
+        }
+        Command::Status { id } => {
+            let j = remote(&cli).await?.job(id).await?;
+            match cli.output_mode {
+                Output::Json => println!("{}", serde_json::to_string_pretty(&job_json(&j))?),
+                Output::Table => {
+                    for (k, v) in [
+                        ("id", &j.id),
+                        ("name", &j.name),
+                        ("state", &j.state),
+                        ("spec_hash", &j.spec_hash),
+                        ("created_at", &j.created_at),
+                        ("started_at", &j.started_at),
+                        ("finished_at", &j.finished_at),
+                        ("worker", &j.worker),
+                        ("error", &j.error),
+                    ] {
+                        if !v.is_empty() {
+                            println!("{k:<12} {v}");
+                        }
+                    }
+                    println!("{:<12} {}", "attempts", j.attempts);
+                    if !j.summary_json.is_empty() {
+                        println!("{:<12} {}", "summary", j.summary_json);
+                    }
+                }
+            }
+        }
+        Command::List { state, limit } => {
+            let jobs = remote(&cli).await?.list(state.clone(), *limit).await?;
+            print_jobs(cli.output_mode, &jobs)?;
+        }
+        Command::Cancel { id } => {
+            let j = remote(&cli).await?.cancel(id).await?;
+            println!("{}  {}", j.id, j.state);
+        }
+        Command::Result { id, format, output } => {
+            let f = match format {
+                Format::Json => "json",
+                Format::Csv => "csv",
+            };
+            let body = remote(&cli).await?.result(id, f).await?;
+            local::write_out(output.as_ref(), &body)?;
+        }
+        Command::Plot {
+            input,
+            output,
+            compare,
+            title,
+        } => {
+            let mut inputs = vec![input.clone()];
+            inputs.extend(compare.iter().cloned());
+            let bytes = plot::render(
+                &cli.server,
+                cli.token.as_deref(),
+                &inputs,
+                output,
+                title.as_deref(),
             )
+            .await?;
+            std::fs::write(output, bytes)
+                .map_err(|e| anyhow::anyhow!("writing {}: {e}", output.display()))?;
+        }
+        Command::Sweep {
+            file,
+            concurrency,
+            output,
+        } => {
+            return run_sweep(&cli, file, (*concurrency).max(1), output.as_ref()).await;
         }
     }
+    Ok(ExitCode::SUCCESS)
+}
+
+async fn run_sweep(
+    cli: &Cli,
+    file: &std::path::Path,
+    concurrency: usize,
+    output: Option<&PathBuf>,
+) -> anyhow::Result<ExitCode> {
+    let (sweep, points) = sweep::load(file)?;
+    let mut r = remote(cli).await?;
+    let total = points.len();
+    let bar = ProgressBar::with_draw_target(
+        Some(total as u64),
+        if std::io::stderr().is_terminal() {
+            ProgressDrawTarget::stderr()
+        } else {
+            ProgressDrawTarget::hidden()
+        },
+    );
+    bar.set_style(
+        ProgressStyle::with_template("sweep [{bar:30}] {pos}/{len} jobs {msg}")
+            .expect("valid template")
+            .progress_chars("=> "),
+    );
+    let mut jobs: BTreeMap<usize, pb::Job> = BTreeMap::new();
+    let mut tasks = tokio::task::JoinSet::new();
+    let mut next = 0;
+    let mut reused = 0;
+    let interrupt = tokio::signal::ctrl_c();
+    tokio::pin!(interrupt);
+    let mut interrupted = false;
+    loop {
+        while tasks.len() < concurrency && next < total {
+            let p = &points[next];
+            let (job, existing) = r
+                .submit(
+                    serde_json::to_string(&p.spec)?,
+                    0,
+                    Some(p.key.clone()),
+                    false,
+                )
+                .await?;
+            reused += usize::from(existing);
+            if matches!(job.state.as_str(), "succeeded" | "failed" | "cancelled") {
+                jobs.insert(next, job);
+                bar.inc(1);
+            } else {
+                let mut rc = r.clone();
+                let i = next;
+                tasks.spawn(async move {
+                    rc.watch(&job.id, &ProgressBar::hidden()).await?;
+                    Ok::<_, anyhow::Error>((i, rc.job(&job.id).await?))
+                });
+            }
+            next += 1;
+        }
+        if tasks.is_empty() {
+            break;
+        }
+        tokio::select! {
+            done = tasks.join_next() => {
+                if let Some(done) = done {
+                    let (i, job) = done??;
+                    jobs.insert(i, job);
+                    bar.inc(1);
+                }
+            }
+            _ = &mut interrupt => {
+                interrupted = true;
+                break;
+            }
+        }
+    }
+    bar.finish_and_clear();
+    let csv = sweep::csv(&sweep, &points, &jobs);
+    local::write_out(output, csv.as_bytes())?;
+    let count = |s: &str| jobs.values().filter(|j| j.state == s).count();
+    if interrupted {
+        eprintln!(
+            "capsubot: sweep interrupted: {} of {total} jobs finished; run the same command again to resume",
+            jobs.len()
+        );
+        return Ok(ExitCode::from(130));
+    }
+    eprintln!(
+        "sweep {}: {total} jobs, {} succeeded, {} failed, {} cancelled ({reused} already on the server)",
+        sweep.name,
+        count("succeeded"),
+        count("failed"),
+        count("cancelled")
+    );
+    Ok(if count("succeeded") == total {
+        ExitCode::SUCCESS
+    } else {
+        ExitCode::from(1)
+    })
 }

@@ -1,0 +1,231 @@
+//! The gRPC client side: connection with the bearer token, and the job commands.
+
+use std::time::Duration;
+
+use capsubot_proto::v1 as pb;
+use capsubot_proto::v1::job_event::Event;
+use indicatif::{MultiProgress, ProgressBar, ProgressStyle};
+use pb::simulation_client::SimulationClient;
+use tonic::service::interceptor::InterceptedService;
+use tonic::transport::Channel;
+
+use crate::error::status;
+
+/// Adds `authorization: Bearer <token>` to every call when a token is configured.
+#[derive(Debug, Clone)]
+pub struct Auth(Option<tonic::metadata::MetadataValue<tonic::metadata::Ascii>>);
+
+impl tonic::service::Interceptor for Auth {
+    fn call(&mut self, mut req: tonic::Request<()>) -> Result<tonic::Request<()>, tonic::Status> {
+        if let Some(v) = &self.0 {
+            req.metadata_mut().insert("authorization", v.clone());
+        }
+        Ok(req)
+    }
+}
+
+pub type Client = SimulationClient<InterceptedService<Channel, Auth>>;
+
+/// A connected client and the address it talks to (for messages).
+#[derive(Debug, Clone)]
+pub struct Remote {
+    pub client: Client,
+    pub server: String,
+}
+
+pub async fn connect(server: &str, token: Option<&str>) -> anyhow::Result<Remote> {
+    let endpoint = Channel::from_shared(server.to_string())
+        .map_err(|e| crate::error::bad(format!("--server {server}: {e}")))?
+        .connect_timeout(Duration::from_secs(5));
+    let channel = endpoint.connect().await.map_err(|e| {
+        anyhow::anyhow!("cannot reach the server at {server}: {}", source_chain(&e))
+    })?;
+    let auth = match token {
+        Some(t) => Some(
+            format!("Bearer {t}")
+                .parse()
+                .map_err(|_| crate::error::bad("--token: not a valid header value"))?,
+        ),
+        None => None,
+    };
+    let client = SimulationClient::with_interceptor(channel, Auth(auth))
+        .max_decoding_message_size(512 * 1024 * 1024);
+    Ok(Remote {
+        client,
+        server: server.to_string(),
+    })
+}
+
+fn source_chain(e: &dyn std::error::Error) -> String {
+    let mut s = e.to_string();
+    let mut cur = e.source();
+    while let Some(c) = cur {
+        s.push_str(": ");
+        s.push_str(&c.to_string());
+        cur = c.source();
+    }
+    s
+}
+
+impl Remote {
+    pub async fn submit(
+        &mut self,
+        spec_json: String,
+        priority: i32,
+        key: Option<String>,
+        dedupe: bool,
+    ) -> anyhow::Result<(pb::Job, bool)> {
+        let r = self
+            .client
+            .submit_job(pb::SubmitJobRequest {
+                spec_json,
+                priority,
+                idempotency_key: key.unwrap_or_default(),
+                dedupe,
+            })
+            .await
+            .map_err(|s| status(&self.server, s))?
+            .into_inner();
+        Ok((
+            r.job.ok_or_else(|| anyhow::anyhow!("server sent no job"))?,
+            r.existing,
+        ))
+    }
+
+    pub async fn job(&mut self, id: &str) -> anyhow::Result<pb::Job> {
+        Ok(self
+            .client
+            .get_job(pb::GetJobRequest { id: id.into() })
+            .await
+            .map_err(|s| status(&self.server, s))?
+            .into_inner())
+    }
+
+    pub async fn list(
+        &mut self,
+        state: Option<String>,
+        limit: i32,
+    ) -> anyhow::Result<Vec<pb::Job>> {
+        let req = pb::ListJobsRequest {
+            state: state.unwrap_or_default(),
+            limit,
+            page_token: String::new(),
+        };
+        Ok(self
+            .client
+            .list_jobs(req)
+            .await
+            .map_err(|s| status(&self.server, s))?
+            .into_inner()
+            .jobs)
+    }
+
+    pub async fn cancel(&mut self, id: &str) -> anyhow::Result<pb::Job> {
+        Ok(self
+            .client
+            .cancel_job(pb::CancelJobRequest { id: id.into() })
+            .await
+            .map_err(|s| status(&self.server, s))?
+            .into_inner())
+    }
+
+    pub async fn result(&mut self, id: &str, format: &str) -> anyhow::Result<Vec<u8>> {
+        let r = self
+            .client
+            .get_result(pb::GetResultRequest {
+                id: id.into(),
+                format: format.into(),
+            })
+            .await
+            .map_err(|s| status(&self.server, s))?;
+        Ok(r.into_inner().body)
+    }
+
+    pub async fn design(&mut self, json: String) -> anyhow::Result<String> {
+        Ok(self
+            .client
+            .design(pb::JsonRequest { json })
+            .await
+            .map_err(|s| status(&self.server, s))?
+            .into_inner()
+            .json)
+    }
+
+    pub async fn database(&mut self, json: String) -> anyhow::Result<String> {
+        Ok(self
+            .client
+            .build_database(pb::JsonRequest { json })
+            .await
+            .map_err(|s| status(&self.server, s))?
+            .into_inner()
+            .json)
+    }
+
+    pub async fn linearize(&mut self, json: String) -> anyhow::Result<String> {
+        Ok(self
+            .client
+            .linearize(pb::JsonRequest { json })
+            .await
+            .map_err(|s| status(&self.server, s))?
+            .into_inner()
+            .json)
+    }
+
+    /// Follows a job's WatchJob stream to its terminal event, moving `bar` along.
+    /// Returns (state, error message).
+    pub async fn watch(&mut self, id: &str, bar: &ProgressBar) -> anyhow::Result<(String, String)> {
+        let mut stream = self
+            .client
+            .watch_job(pb::WatchJobRequest { id: id.into() })
+            .await
+            .map_err(|s| status(&self.server, s))?
+            .into_inner();
+        while let Some(ev) = stream
+            .message()
+            .await
+            .map_err(|s| status(&self.server, s))?
+        {
+            match ev.event {
+                Some(Event::Snapshot(j)) => bar.set_message(format!("{} {}", j.state, j.name)),
+                Some(Event::Started(s)) => bar.set_message(format!("running on {}", s.worker)),
+                Some(Event::Progress(p)) => {
+                    bar.set_position((p.fraction * 1000.0).round() as u64);
+                    let err = if p.segment >= 0 {
+                        format!("  error {:+.3} mm", p.tracking_error * 1e3)
+                    } else {
+                        String::new()
+                    };
+                    bar.set_message(format!(
+                        "t = {:.2} s  {:.2e} steps/s{err}",
+                        p.simulated_time, p.steps_per_second
+                    ));
+                }
+                Some(Event::Finished(f)) => {
+                    if f.state == "succeeded" {
+                        bar.set_position(1000);
+                    }
+                    bar.finish_with_message(if f.error.is_empty() {
+                        f.state.clone()
+                    } else {
+                        format!("{}: {}", f.state, f.error)
+                    });
+                    return Ok((f.state, f.error));
+                }
+                None => {}
+            }
+        }
+        anyhow::bail!("the event stream of job {id} ended without a terminal event")
+    }
+}
+
+/// A progress bar per job (hidden when stderr is not a terminal).
+pub fn bar(multi: &MultiProgress, id: &str) -> ProgressBar {
+    let b = multi.add(ProgressBar::new(1000));
+    b.set_style(
+        ProgressStyle::with_template("{prefix} [{bar:30}] {percent:>3}% {msg}")
+            .expect("valid template")
+            .progress_chars("=> "),
+    );
+    b.set_prefix(id.chars().take(13).collect::<String>());
+    b
+}

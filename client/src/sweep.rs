@@ -1,0 +1,345 @@
+//! Batch experiments: a base spec, parameters varied by JSON path, combined as a Cartesian
+//! product or zipped; every job submitted with an idempotency key derived from the sweep and
+//! the job's spec, so running the same command again resumes instead of re-running.
+
+use std::collections::BTreeMap;
+use std::path::Path;
+
+use serde::Deserialize;
+use serde_json::Value;
+use sha2::{Digest, Sha256};
+
+use crate::error::bad;
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SweepFile {
+    /// Names the sweep; part of every job's idempotency key.
+    pub name: String,
+    /// The base job spec: inline, or a path relative to the sweep file.
+    pub base: Value,
+    /// `product` (default; the first parameter varies slowest) or `zip`.
+    #[serde(default)]
+    pub combine: Combine,
+    pub parameters: Vec<Parameter>,
+    /// Seed of the `random` parameters. Default 0.
+    #[serde(default)]
+    pub seed: u64,
+}
+
+#[derive(Debug, Default, Clone, Copy, PartialEq, Eq, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Combine {
+    #[default]
+    Product,
+    Zip,
+}
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Parameter {
+    /// Dotted JSON path into the spec; numbers index arrays (`motion.0.cycles`).
+    pub path: String,
+    /// Explicit values (any JSON).
+    #[serde(default)]
+    pub values: Option<Vec<Value>>,
+    /// from, from + step, ... up to `to` (inclusive, with a rounding tolerance).
+    #[serde(default)]
+    pub range: Option<Range>,
+    /// `count` uniform draws in [from, to) from the sweep's seed.
+    #[serde(default)]
+    pub random: Option<Random>,
+}
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Range {
+    pub from: f64,
+    pub to: f64,
+    pub step: f64,
+}
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Random {
+    pub from: f64,
+    pub to: f64,
+    pub count: usize,
+}
+
+/// One job of a sweep: the values of the varied parameters, and its spec.
+#[derive(Debug, Clone)]
+pub struct Point {
+    pub values: Vec<Value>,
+    pub spec: Value,
+    pub key: String,
+}
+
+/// splitmix64: a tiny, well-known generator; the same seed gives the same draws everywhere.
+fn splitmix(state: &mut u64) -> f64 {
+    *state = state.wrapping_add(0x9E37_79B9_7F4A_7C15);
+    let mut z = *state;
+    z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+    z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+    z ^= z >> 31;
+    (z >> 11) as f64 / (1u64 << 53) as f64
+}
+
+impl Parameter {
+    fn expand(&self, i: usize, rng: &mut u64) -> anyhow::Result<Vec<Value>> {
+        let p = format!("parameters[{i}]");
+        match (&self.values, &self.range, &self.random) {
+            (Some(v), None, None) if !v.is_empty() => Ok(v.clone()),
+            (Some(_), None, None) => Err(bad(format!("{p}.values: must not be empty"))),
+            (None, Some(r), None) => {
+                if !(r.step > 0.0) || !r.from.is_finite() || !r.to.is_finite() || r.to < r.from {
+                    return Err(bad(format!("{p}.range: needs from <= to and step > 0")));
+                }
+                let n = capsubot_sim::spec::grid_count([r.from, r.to, r.step]);
+                if n > 100_000 {
+                    return Err(bad(format!("{p}.range: {n} values, more than 100000")));
+                }
+                Ok((0..n)
+                    .map(|k| Value::from(capsubot_sim::spec::grid_value([r.from, r.to, r.step], k)))
+                    .collect())
+            }
+            (None, None, Some(r)) => {
+                if r.count == 0 || !(r.to > r.from) {
+                    return Err(bad(format!("{p}.random: needs from < to and count >= 1")));
+                }
+                Ok((0..r.count)
+                    .map(|_| Value::from(r.from + (r.to - r.from) * splitmix(rng)))
+                    .collect())
+            }
+            _ => Err(bad(format!(
+                "{p}: give exactly one of values, range, random"
+            ))),
+        }
+    }
+}
+
+/// Sets `value` at a dotted path, creating objects on the way.
+fn set_path(doc: &mut Value, path: &str, value: Value) -> Result<(), String> {
+    let mut cur = doc;
+    let parts: Vec<&str> = path.split('.').collect();
+    for (i, part) in parts.iter().enumerate() {
+        let last = i + 1 == parts.len();
+        cur = match cur {
+            Value::Array(a) => {
+                let k: usize = part.parse().map_err(|_| {
+                    format!("{path}: {part:?} indexes an array and must be a number")
+                })?;
+                let len = a.len();
+                a.get_mut(k)
+                    .ok_or_else(|| format!("{path}: index {k} is past the end (length {len})"))?
+            }
+            Value::Object(m) => {
+                if last {
+                    m.insert(part.to_string(), Value::Null);
+                }
+                m.entry(part.to_string())
+                    .or_insert_with(|| Value::Object(Default::default()))
+            }
+            _ => {
+                return Err(format!(
+                    "{path}: {part:?} is inside a value that is not an object or array"
+                ));
+            }
+        };
+    }
+    *cur = value;
+    Ok(())
+}
+
+/// Reads and expands a sweep file into its jobs.
+pub fn load(path: &Path) -> anyhow::Result<(SweepFile, Vec<Point>)> {
+    let text =
+        std::fs::read_to_string(path).map_err(|e| bad(format!("{}: {e}", path.display())))?;
+    let sweep: SweepFile = capsubot_sim::spec::parse_json(&text)
+        .map_err(|e| bad(format!("{}: {e}", path.display())))?;
+    let base = match &sweep.base {
+        Value::String(rel) => {
+            let p = path.parent().unwrap_or(Path::new(".")).join(rel);
+            let t = std::fs::read_to_string(&p)
+                .map_err(|e| bad(format!("{}: base {}: {e}", path.display(), p.display())))?;
+            serde_json::from_str(&t).map_err(|e| bad(format!("{}: {e}", p.display())))?
+        }
+        v @ Value::Object(_) => v.clone(),
+        _ => {
+            return Err(bad(format!(
+                "{}: base: must be a spec object or a path",
+                path.display()
+            )));
+        }
+    };
+    if sweep.parameters.is_empty() {
+        return Err(bad(format!(
+            "{}: parameters: must not be empty",
+            path.display()
+        )));
+    }
+    let mut rng = sweep.seed;
+    let lists: Vec<Vec<Value>> = sweep
+        .parameters
+        .iter()
+        .enumerate()
+        .map(|(i, p)| p.expand(i, &mut rng))
+        .collect::<anyhow::Result<_>>()?;
+    let combos: Vec<Vec<Value>> = match sweep.combine {
+        Combine::Zip => {
+            let n = lists[0].len();
+            if let Some((i, l)) = lists.iter().enumerate().find(|(_, l)| l.len() != n) {
+                return Err(bad(format!(
+                    "{}: parameters[{i}]: zip needs equal lengths ({} vs {n})",
+                    path.display(),
+                    l.len()
+                )));
+            }
+            (0..n)
+                .map(|k| lists.iter().map(|l| l[k].clone()).collect())
+                .collect()
+        }
+        Combine::Product => {
+            let total: usize = lists.iter().map(Vec::len).product();
+            if total > 100_000 {
+                return Err(bad(format!(
+                    "{}: {total} jobs, more than 100000",
+                    path.display()
+                )));
+            }
+            let mut out = vec![Vec::new()];
+            for l in &lists {
+                out = out
+                    .into_iter()
+                    .flat_map(|prefix| {
+                        l.iter()
+                            .map(move |v| [prefix.clone(), vec![v.clone()]].concat())
+                    })
+                    .collect();
+            }
+            out
+        }
+    };
+    let base_name = base
+        .get("name")
+        .and_then(Value::as_str)
+        .unwrap_or("")
+        .to_string();
+    let mut points = Vec::with_capacity(combos.len());
+    for values in combos {
+        let mut spec = base.clone();
+        let mut label = Vec::new();
+        for (p, v) in sweep.parameters.iter().zip(&values) {
+            set_path(&mut spec, &p.path, v.clone())
+                .map_err(|e| bad(format!("{}: {e}", path.display())))?;
+            label.push(format!("{}={}", p.path, v));
+        }
+        spec["name"] = Value::from(
+            format!("{base_name} [{}]", label.join(", "))
+                .trim()
+                .to_string(),
+        );
+        let canonical = serde_json::to_string(&spec)?;
+        let digest = Sha256::digest(format!("{}\n{canonical}", sweep.name).as_bytes());
+        let key = format!(
+            "sweep-{}",
+            digest
+                .iter()
+                .take(16)
+                .map(|b| format!("{b:02x}"))
+                .collect::<String>()
+        );
+        points.push(Point { values, spec, key });
+    }
+    Ok((sweep, points))
+}
+
+/// The CSV of a finished (or interrupted) sweep: one row per job.
+pub fn csv(
+    sweep: &SweepFile,
+    points: &[Point],
+    jobs: &BTreeMap<usize, capsubot_proto::v1::Job>,
+) -> String {
+    let mut out = String::new();
+    let mut header: Vec<String> = sweep.parameters.iter().map(|p| p.path.clone()).collect();
+    header.extend(
+        [
+            "job_id",
+            "state",
+            "rms_error",
+            "max_abs_error",
+            "final_error",
+            "final_capsule_position",
+            "energy",
+            "peak_force",
+            "steps",
+            "wall_time",
+            "error",
+        ]
+        .map(String::from),
+    );
+    out.push_str(&header.join(","));
+    out.push('\n');
+    for (i, p) in points.iter().enumerate() {
+        let mut row: Vec<String> = p.values.iter().map(|v| csv_field(&v.to_string())).collect();
+        match jobs.get(&i) {
+            Some(j) => {
+                let s: Value = serde_json::from_str(&j.summary_json).unwrap_or(Value::Null);
+                let num = |v: &Value| v.as_f64().map(|x| x.to_string()).unwrap_or_default();
+                row.push(j.id.clone());
+                row.push(j.state.clone());
+                row.push(num(&s["tracking"]["rms_error"]));
+                row.push(num(&s["tracking"]["max_abs_error"]));
+                row.push(num(&s["tracking"]["final_error"]));
+                row.push(num(&s["final"]["capsule_position"]));
+                row.push(num(&s["energy"]));
+                row.push(num(&s["peak_force"]));
+                row.push(
+                    s["steps"]
+                        .as_u64()
+                        .map(|x| x.to_string())
+                        .unwrap_or_default(),
+                );
+                row.push(wall_time(j));
+                row.push(csv_field(&j.error));
+            }
+            None => row.extend([
+                "".into(),
+                "not submitted".into(),
+                "".into(),
+                "".into(),
+                "".into(),
+                "".into(),
+                "".into(),
+                "".into(),
+                "".into(),
+                "".into(),
+                "".into(),
+            ]),
+        }
+        out.push_str(&row.join(","));
+        out.push('\n');
+    }
+    out
+}
+
+fn wall_time(j: &capsubot_proto::v1::Job) -> String {
+    match (
+        humantime::parse_rfc3339_weak(&j.started_at),
+        humantime::parse_rfc3339_weak(&j.finished_at),
+    ) {
+        (Ok(s), Ok(f)) => f
+            .duration_since(s)
+            .map(|d| d.as_secs_f64().to_string())
+            .unwrap_or_default(),
+        _ => String::new(),
+    }
+}
+
+fn csv_field(s: &str) -> String {
+    if s.contains([',', '"', '\n']) {
+        format!("\"{}\"", s.replace('"', "\"\""))
+    } else {
+        s.to_string()
+    }
+}

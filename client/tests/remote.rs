@@ -1,0 +1,371 @@
+//! The CLI as a remote client, against an in-process capsubot-server on port 0.
+
+use std::process::Output;
+use std::time::Duration;
+
+use capsubot_server::{Config, RunningServer};
+use serde_json::Value;
+use tokio::process::Command;
+
+fn root() -> String {
+    format!("{}/..", env!("CARGO_MANIFEST_DIR"))
+}
+
+fn tmp(name: &str) -> std::path::PathBuf {
+    let d = std::env::temp_dir().join(format!("capsubot-cli-{}-{name}", std::process::id()));
+    std::fs::create_dir_all(&d).unwrap();
+    d
+}
+
+async fn server(name: &str, edit: impl FnOnce(&mut Config)) -> RunningServer {
+    let d = tmp(name);
+    let _ = std::fs::remove_file(d.join("t.db"));
+    let mut c = Config::for_tests(&format!("sqlite://{}/t.db", d.display()));
+    edit(&mut c);
+    capsubot_server::start(c).await.unwrap()
+}
+
+async fn cli(addr: &str, args: &[&str]) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_capsubot"))
+        .arg("--server")
+        .arg(addr)
+        .args(args)
+        .current_dir(root())
+        .output()
+        .await
+        .unwrap()
+}
+
+fn out(o: &Output) -> String {
+    String::from_utf8_lossy(&o.stdout).into_owned()
+}
+
+fn err(o: &Output) -> String {
+    String::from_utf8_lossy(&o.stderr).into_owned()
+}
+
+fn local_bytes(spec_file: &str) -> Vec<u8> {
+    let text = std::fs::read_to_string(format!("{}/{spec_file}", root())).unwrap();
+    serde_json::to_vec(
+        &capsubot_sim::simulate(&capsubot_sim::JobSpec::from_json(&text).unwrap()).unwrap(),
+    )
+    .unwrap()
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn submit_watch_status_list_and_result() {
+    let s = server("basic", |_| {}).await;
+    let addr = format!("http://{}", s.addr);
+    let o = cli(
+        &addr,
+        &["submit", "--watch", "examples/thesis_triangle_coulomb.json"],
+    )
+    .await;
+    assert!(o.status.success(), "{}", err(&o));
+    let line = out(&o);
+    let (id, state) = line.trim().split_once("  ").unwrap();
+    assert_eq!(state, "succeeded");
+    let o = cli(&addr, &["--output", "json", "status", id]).await;
+    let v: Value = serde_json::from_slice(&o.stdout).unwrap();
+    assert_eq!(v["state"], "succeeded");
+    assert!(v["summary"]["tracking"]["rms_error"].as_f64().unwrap() < 1e-3);
+    let o = cli(&addr, &["list", "--state", "succeeded"]).await;
+    assert!(
+        out(&o).lines().nth(1).unwrap().starts_with(id),
+        "{}",
+        out(&o)
+    );
+    let o = cli(&addr, &["result", id]).await;
+    assert!(
+        o.stdout.strip_suffix(b"\n").unwrap()
+            == local_bytes("examples/thesis_triangle_coulomb.json").as_slice()
+    );
+    let csv = tmp("basic").join("series.csv");
+    let o = cli(
+        &addr,
+        &["result", id, "--format", "csv", "-o", csv.to_str().unwrap()],
+    )
+    .await;
+    assert!(o.status.success(), "{}", err(&o));
+    let text = std::fs::read_to_string(&csv).unwrap();
+    assert!(text.starts_with("t,capsule_position,"));
+    assert_eq!(text.lines().count(), 16002);
+    // Remote design / database / linearize give what the local ones give.
+    for (cmd, spec) in [
+        ("design", "examples/design_utorque.json"),
+        ("linearize", "examples/linearize_coulomb.json"),
+        ("database", "examples/database_coulomb.json"),
+    ] {
+        let remote: Value =
+            serde_json::from_slice(&cli(&addr, &[cmd, spec, "--remote"]).await.stdout).unwrap();
+        let local: Value = serde_json::from_slice(&cli(&addr, &[cmd, spec]).await.stdout).unwrap();
+        assert_eq!(remote, local, "{cmd}");
+    }
+    s.shutdown().await.unwrap();
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn cancel_and_clear_errors() {
+    let s = server("errors", |c| c.auth_token = Some("tok".into())).await;
+    let addr = format!("http://{}", s.addr);
+    // Wrong token: one clear line, non-zero.
+    let o = cli(&addr, &["submit", "examples/utorque_forward_cycle.json"]).await;
+    assert_eq!(o.status.code(), Some(1));
+    assert!(
+        err(&o).contains("refused") && err(&o).trim().lines().count() == 1,
+        "{}",
+        err(&o)
+    );
+    // Bad spec: exit 2 with the field.
+    let bad = tmp("errors").join("bad.json");
+    std::fs::write(&bad, r#"{"plant": {"capsule_mass": -1, "inner_mass": 0.05, "half_stroke": 0.009}, "friction": {"ground": {"model": "none"}, "inner": {"model": "none"}}, "motion": [{"profile": "utorque_forward", "accelerations": [1, 2, 3, 4]}]}"#).unwrap();
+    let o = cli(&addr, &["--token", "tok", "submit", bad.to_str().unwrap()]).await;
+    assert_eq!(o.status.code(), Some(2));
+    assert!(
+        err(&o).contains("plant.capsule_mass: must be > 0, got -1"),
+        "{}",
+        err(&o)
+    );
+    // Unknown id: exit 2.
+    let o = cli(&addr, &["status", "no-such-job"]).await;
+    assert_eq!(o.status.code(), Some(2));
+    assert!(err(&o).contains("not found"), "{}", err(&o));
+    // Cancel a running job.
+    let mut v: Value = serde_json::from_str(
+        &std::fs::read_to_string(format!("{}/examples/thesis_triangle_coulomb.json", root()))
+            .unwrap(),
+    )
+    .unwrap();
+    v["integrator"] = serde_json::json!({"method": "rk4", "dt": 1e-6});
+    let slow = tmp("errors").join("slow.json");
+    std::fs::write(&slow, v.to_string()).unwrap();
+    let o = cli(&addr, &["--token", "tok", "submit", slow.to_str().unwrap()]).await;
+    let id = out(&o).trim().to_string();
+    let o = cli(&addr, &["--token", "tok", "cancel", &id]).await;
+    assert!(o.status.success(), "{}", err(&o));
+    let o = cli(&addr, &["watch", &id]).await;
+    assert_eq!(o.status.code(), Some(1), "a cancelled job is not a success");
+    assert!(out(&o).contains("cancelled"), "{}", out(&o));
+    s.shutdown().await.unwrap();
+    // Server down: one clear line, non-zero.
+    let o = cli(&addr, &["list"]).await;
+    assert_eq!(o.status.code(), Some(1));
+    assert!(
+        err(&o).starts_with("capsubot: cannot reach the server at"),
+        "{}",
+        err(&o)
+    );
+    assert_eq!(err(&o).trim().lines().count(), 1);
+}
+
+fn sweep_file(dir: &std::path::Path) -> std::path::PathBuf {
+    // 20 jobs of ~0.2 s each: enough to interrupt the sweep half way.
+    let sweep = serde_json::json!({
+        "name": "resume test",
+        "base": {
+            "name": "cycle",
+            "plant": {"capsule_mass": 0.396, "inner_mass": 0.05, "half_stroke": 0.009, "ground_load": "shell"},
+            "friction": {"ground": {"model": "coulomb", "mu": 0.1}, "inner": {"model": "coulomb", "mu": 0.2}},
+            "motion": [{"profile": "utorque_forward", "accelerations": [4, 20, 20, 4], "cycles": 12}],
+            "controller": {"law": "ideal"},
+            "integrator": {"method": "rk4", "dt": 1e-6}
+        },
+        "parameters": [
+            {"path": "motion.0.accelerations.1", "range": {"from": 15, "to": 24, "step": 1}},
+            {"path": "plant.ground_load", "values": ["shell", "total"]}
+        ]
+    });
+    let f = dir.join("sweep.json");
+    std::fs::write(&f, sweep.to_string()).unwrap();
+    f
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn an_interrupted_sweep_resumes_without_running_anything_twice() {
+    let s = server("sweep", |c| c.workers = Some(2)).await;
+    let addr = format!("http://{}", s.addr);
+    let dir = tmp("sweep");
+    let file = sweep_file(&dir);
+    let csv = dir.join("results.csv");
+    let mut child = Command::new(env!("CARGO_BIN_EXE_capsubot"))
+        .args([
+            "--server",
+            &addr,
+            "sweep",
+            file.to_str().unwrap(),
+            "--concurrency",
+            "4",
+            "-o",
+            csv.to_str().unwrap(),
+        ])
+        .spawn()
+        .unwrap();
+    // Interrupt (SIGINT, as Ctrl-C) once a few jobs have finished.
+    loop {
+        let o = cli(
+            &addr,
+            &[
+                "--output",
+                "json",
+                "list",
+                "--state",
+                "succeeded",
+                "--limit",
+                "500",
+            ],
+        )
+        .await;
+        let n = serde_json::from_slice::<Value>(&o.stdout)
+            .map(|v| v.as_array().map_or(0, Vec::len))
+            .unwrap_or(0);
+        if n >= 3 {
+            break;
+        }
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+    let pid = child.id().unwrap().to_string();
+    Command::new("kill")
+        .args(["-INT", &pid])
+        .status()
+        .await
+        .unwrap();
+    let status = tokio::time::timeout(Duration::from_secs(30), child.wait())
+        .await
+        .unwrap()
+        .unwrap();
+    assert_eq!(status.code(), Some(130), "an interrupted sweep exits 130");
+    let partial = std::fs::read_to_string(&csv).unwrap();
+    assert_eq!(
+        partial.lines().count(),
+        21,
+        "the partial CSV still lists every job"
+    );
+    let before: Value = serde_json::from_slice(
+        &cli(&addr, &["--output", "json", "list", "--limit", "500"])
+            .await
+            .stdout,
+    )
+    .unwrap();
+    let submitted = before.as_array().unwrap().len();
+    assert!(
+        submitted < 20,
+        "the sweep was interrupted before submitting everything ({submitted})"
+    );
+
+    let o = cli(
+        &addr,
+        &[
+            "sweep",
+            file.to_str().unwrap(),
+            "--concurrency",
+            "4",
+            "-o",
+            csv.to_str().unwrap(),
+        ],
+    )
+    .await;
+    assert!(o.status.success(), "{}", err(&o));
+    assert!(err(&o).contains("20 succeeded"), "{}", err(&o));
+    let all: Value = serde_json::from_slice(
+        &cli(&addr, &["--output", "json", "list", "--limit", "500"])
+            .await
+            .stdout,
+    )
+    .unwrap();
+    let all = all.as_array().unwrap();
+    assert_eq!(all.len(), 20, "no job was submitted twice");
+    assert!(
+        all.iter()
+            .all(|j| j["attempts"] == 1 && j["state"] == "succeeded"),
+        "no job ran twice"
+    );
+    for j in before.as_array().unwrap() {
+        assert!(
+            all.iter().any(|k| k["id"] == j["id"]),
+            "jobs of the first run are reused"
+        );
+    }
+    let text = std::fs::read_to_string(&csv).unwrap();
+    let mut lines = text.lines();
+    let header = lines.next().unwrap();
+    assert!(
+        header.starts_with("motion.0.accelerations.1,plant.ground_load,job_id,state,rms_error"),
+        "{header}"
+    );
+    let rows: Vec<&str> = lines.collect();
+    assert_eq!(rows.len(), 20);
+    assert!(
+        rows.iter()
+            .all(|r| r.split(',').nth(3) == Some("succeeded")),
+        "{text}"
+    );
+    s.shutdown().await.unwrap();
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn plot_writes_the_thesis_figures() {
+    let dir = tmp("plot");
+    let a = dir.join("coulomb.json");
+    let b = dir.join("cycle.json");
+    std::fs::write(&a, local_bytes("examples/thesis_triangle_coulomb.json")).unwrap();
+    std::fs::write(&b, local_bytes("examples/utorque_forward_cycle.json")).unwrap();
+    let svg = dir.join("fig.svg");
+    let addr = "http://127.0.0.1:9";
+    let o = cli(
+        addr,
+        &[
+            "plot",
+            a.to_str().unwrap(),
+            "--compare",
+            b.to_str().unwrap(),
+            "-o",
+            svg.to_str().unwrap(),
+        ],
+    )
+    .await;
+    assert!(o.status.success(), "{}", err(&o));
+    let text = std::fs::read_to_string(&svg).unwrap();
+    assert!(text.starts_with("<svg"));
+    for key in [
+        "capsule_position",
+        "capsule_velocity",
+        "capsule_acceleration",
+        "inner_position",
+        "inner_velocity",
+        "inner_acceleration",
+    ] {
+        for label in ["coulomb", "cycle"] {
+            let tag = format!("data-series=\"{key}\" data-label=\"{label}\"");
+            assert!(text.contains(&tag), "missing {tag}");
+        }
+    }
+    assert!(text.contains("data-series=\"capsule_position_desired\" data-label=\"desired\""));
+    for title in [
+        "Fig. 5.1", "Fig. 5.2", "Fig. 5.3", "Fig. 5.4", "Fig. 5.5", "Fig. 5.6", "t [s]", "x_M [mm]",
+    ] {
+        assert!(text.contains(title), "missing {title}");
+    }
+    let png = dir.join("fig.png");
+    let o = cli(
+        addr,
+        &["plot", a.to_str().unwrap(), "-o", png.to_str().unwrap()],
+    )
+    .await;
+    assert!(o.status.success(), "{}", err(&o));
+    assert!(
+        std::fs::read(&png)
+            .unwrap()
+            .starts_with(b"\x89PNG\r\n\x1a\n")
+    );
+    let o = cli(
+        addr,
+        &[
+            "plot",
+            a.to_str().unwrap(),
+            "-o",
+            dir.join("fig.pdf").to_str().unwrap(),
+        ],
+    )
+    .await;
+    assert_eq!(o.status.code(), Some(2));
+}
