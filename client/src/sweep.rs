@@ -92,7 +92,12 @@ impl Parameter {
             (Some(v), None, None) if !v.is_empty() => Ok(v.clone()),
             (Some(_), None, None) => Err(bad(format!("{p}.values: must not be empty"))),
             (None, Some(r), None) => {
-                if !(r.step > 0.0) || !r.from.is_finite() || !r.to.is_finite() || r.to < r.from {
+                if !(r.step.is_finite()
+                    && r.step > 0.0
+                    && r.from.is_finite()
+                    && r.to.is_finite()
+                    && r.to >= r.from)
+                {
                     return Err(bad(format!("{p}.range: needs from <= to and step > 0")));
                 }
                 let n = capsubot_sim::spec::grid_count([r.from, r.to, r.step]);
@@ -104,7 +109,7 @@ impl Parameter {
                     .collect())
             }
             (None, None, Some(r)) => {
-                if r.count == 0 || !(r.to > r.from) {
+                if r.count == 0 || r.to.partial_cmp(&r.from) != Some(std::cmp::Ordering::Greater) {
                     return Err(bad(format!("{p}.random: needs from < to and count >= 1")));
                 }
                 Ok((0..r.count)
