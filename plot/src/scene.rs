@@ -343,8 +343,24 @@ fn esc(s: &str) -> String {
         .replace('"', "&quot;")
 }
 
+/// Rows the wrapped legend takes at the given width.
+fn legend_rows(p: &Panel, width: f64) -> usize {
+    let mut rows = usize::from(!p.series.is_empty());
+    let mut x = 0.0;
+    for s in &p.series {
+        let item = 30.0 + 8.0 * s.label.chars().count() as f64;
+        if x + item > width && x > 0.0 {
+            rows += 1;
+            x = 0.0;
+        }
+        x += item + 12.0;
+    }
+    rows
+}
+
 fn layout_panel(p: &Panel, ox: f64, oy: f64, pw: f64, ph: f64, out: &mut Vec<Prim>) {
-    let (left, right, top, bottom) = (72.0, 16.0, 30.0, 46.0);
+    let legend_rows = legend_rows(p, pw - 88.0);
+    let (left, right, top, bottom) = (72.0, 16.0, 30.0 + 14.0 * legend_rows as f64 + 6.0, 46.0);
     let (x0, y0, w, h) = (ox + left, oy + top, pw - left - right, ph - top - bottom);
     out.push(Prim::Text {
         x: ox + pw / 2.0,
@@ -495,37 +511,32 @@ fn layout_panel(p: &Panel, ox: f64, oy: f64, pw: f64, ph: f64, out: &mut Vec<Pri
         rotate: true,
         bold: false,
     });
-    // Legend, top right inside the axes.
-    let mut ly = y0 + 14.0;
-    let lw = p
-        .series
-        .iter()
-        .map(|s| s.label.chars().count())
-        .max()
-        .unwrap_or(0) as f64
-        * 8.0
-        + 34.0;
-    if !p.series.is_empty() {
-        out.push(Prim::Rect {
-            x: x0 + w - lw - 6.0,
-            y: y0 + 4.0,
-            w: lw,
-            h: 16.0 * p.series.len() as f64 + 4.0,
-            fill: Some((255, 255, 255)),
-            stroke: Some(GRID),
-        });
-    }
+    // Legend above the axes (never over the data), wrapped into rows.
+    let mut lx = x0;
+    let mut ly = oy + 36.0;
     for s in &p.series {
         let color = PALETTE[s.color % PALETTE.len()];
-        let lx = x0 + w - lw;
-        out.push(Prim::Line {
-            pts: vec![(lx, ly - 4.0), (lx + 20.0, ly - 4.0)],
-            color,
-            width: 2.0,
-            dashed: s.dashed,
-            key: None,
-            label: None,
-        });
+        let item = 30.0 + 8.0 * s.label.chars().count() as f64;
+        if lx + item > x0 + w && lx > x0 {
+            lx = x0;
+            ly += 14.0;
+        }
+        if s.points {
+            out.push(Prim::Marks {
+                pts: vec![(lx + 10.0, ly - 4.0)],
+                color,
+                key: None,
+            });
+        } else {
+            out.push(Prim::Line {
+                pts: vec![(lx, ly - 4.0), (lx + 20.0, ly - 4.0)],
+                color,
+                width: 2.0,
+                dashed: s.dashed,
+                key: None,
+                label: None,
+            });
+        }
         out.push(Prim::Text {
             x: lx + 25.0,
             y: ly,
@@ -535,6 +546,6 @@ fn layout_panel(p: &Panel, ox: f64, oy: f64, pw: f64, ph: f64, out: &mut Vec<Pri
             rotate: false,
             bold: false,
         });
-        ly += 16.0;
+        lx += item + 12.0;
     }
 }

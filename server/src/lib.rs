@@ -2,6 +2,7 @@
 //! share one port, routed by content type; jobs are queued in SQLite and run by a worker pool.
 
 pub mod config;
+pub mod dashboard;
 pub mod error;
 pub mod grpc;
 pub mod http;

@@ -187,6 +187,17 @@ impl Shared {
         limit: Option<i64>,
         cursor: Option<&str>,
     ) -> ApiResult<JobPage> {
+        self.list_named(state, None, limit, cursor).await
+    }
+
+    /// `list` with a name filter (case-insensitive substring).
+    pub async fn list_named(
+        &self,
+        state: Option<&str>,
+        name: Option<&str>,
+        limit: Option<i64>,
+        cursor: Option<&str>,
+    ) -> ApiResult<JobPage> {
         if let Some(s) = state
             && !store::STATES.contains(&s)
         {
@@ -202,7 +213,8 @@ impl Shared {
                 format!("must be within 1..=500, got {limit}"),
             ));
         }
-        let rows = self.store.list_jobs(state, limit + 1, cursor).await?;
+        let name = name.filter(|n| !n.is_empty());
+        let rows = self.store.list_jobs(state, name, limit + 1, cursor).await?;
         let more = rows.len() as i64 > limit;
         let jobs: Vec<JobView> = rows
             .into_iter()

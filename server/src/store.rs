@@ -210,20 +210,24 @@ impl Store {
             .ok_or_else(|| ApiError::NotFound(format!("job {id}")))
     }
 
-    /// Newest first; `before` is the id of the last job of the previous page.
+    /// Newest first; `before` is the id of the last job of the previous page; `name` filters
+    /// by a case-insensitive substring of the job's name.
     pub async fn list_jobs(
         &self,
         state: Option<&str>,
+        name: Option<&str>,
         limit: i64,
         before: Option<&str>,
     ) -> ApiResult<Vec<JobRow>> {
         let q = format!(
-            "SELECT {JOB_COLUMNS} FROM jobs WHERE ($1 IS NULL OR state = $1) AND ($2 IS NULL OR id < $2) ORDER BY id DESC LIMIT $3"
+            "SELECT {JOB_COLUMNS} FROM jobs WHERE ($1 IS NULL OR state = $1) AND ($2 IS NULL OR id < $2) \
+             AND ($4 IS NULL OR instr(lower(name), lower($4)) > 0) ORDER BY id DESC LIMIT $3"
         );
         Ok(sqlx::query_as::<_, JobRow>(sqlx::AssertSqlSafe(q))
             .bind(state)
             .bind(before)
             .bind(limit)
+            .bind(name)
             .fetch_all(&self.read)
             .await?)
     }

@@ -3,5 +3,6 @@
 
 mod common;
 mod crash;
+mod dashboard;
 mod grpc;
 mod http;
