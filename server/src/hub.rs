@@ -146,3 +146,52 @@ pub fn watch(state: AppState, id: String) -> ReceiverStream<JobEvent> {
     });
     ReceiverStream::new(rx)
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn progress(i: u64) -> JobEvent {
+        JobEvent::Progress(ProgressView {
+            fraction: 0.0,
+            simulated_time: 0.0,
+            segment: None,
+            tracking_error: None,
+            steps_per_second: 0.0,
+            steps: i,
+        })
+    }
+
+    /// A subscriber that reads only after 10x the channel capacity of progress ticks misses
+    /// ticks (Lagged) but still receives the terminal event, last.
+    #[tokio::test]
+    async fn a_slow_subscriber_misses_ticks_but_never_the_end() {
+        let hub = Hub::default();
+        let mut rx = hub.subscribe("j");
+        for i in 0..(10 * CAPACITY as u64) {
+            hub.publish("j", progress(i));
+        }
+        hub.publish(
+            "j",
+            JobEvent::Finished {
+                state: "succeeded".into(),
+                summary: None,
+                error: None,
+            },
+        );
+        hub.close("j");
+        let (mut seen, mut lagged, mut last) = (0, false, None);
+        loop {
+            match rx.recv().await {
+                Ok(ev) => {
+                    seen += 1;
+                    last = Some(ev);
+                }
+                Err(broadcast::error::RecvError::Lagged(_)) => lagged = true,
+                Err(broadcast::error::RecvError::Closed) => break,
+            }
+        }
+        assert!(lagged && seen <= CAPACITY, "seen {seen}");
+        assert!(matches!(last, Some(JobEvent::Finished { .. })), "{last:?}");
+    }
+}

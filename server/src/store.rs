@@ -184,20 +184,15 @@ impl Store {
         .bind(new.created_at)
         .execute(&mut *tx)
         .await?;
-        let q = format!("SELECT {JOB_COLUMNS} FROM jobs WHERE id = $1");
-        let row = sqlx::query_as::<_, JobRow>(sqlx::AssertSqlSafe(q))
-            .bind(&new.id)
-            .fetch_one(&mut *tx)
-            .await?;
+        let row = job_by_id(&mut *tx, &new.id)
+            .await?
+            .ok_or_else(|| ApiError::Internal("inserted job vanished".into()))?;
         tx.commit().await?;
         Ok((row, false))
     }
 
     pub async fn get_job(&self, id: &str) -> ApiResult<JobRow> {
-        let q = format!("SELECT {JOB_COLUMNS} FROM jobs WHERE id = $1");
-        sqlx::query_as::<_, JobRow>(sqlx::AssertSqlSafe(q))
-            .bind(id)
-            .fetch_optional(&self.read)
+        job_by_id(&self.read, id)
             .await?
             .ok_or_else(|| ApiError::NotFound(format!("job {id}")))
     }
@@ -381,10 +376,7 @@ impl Store {
             .bind(id)
             .execute(&self.write)
             .await?;
-        let q = format!("SELECT {JOB_COLUMNS} FROM jobs WHERE id = $1");
-        sqlx::query_as::<_, JobRow>(sqlx::AssertSqlSafe(q))
-            .bind(id)
-            .fetch_optional(&self.write)
+        job_by_id(&self.write, id)
             .await?
             .ok_or_else(|| ApiError::NotFound(format!("job {id}")))
     }
@@ -449,6 +441,18 @@ impl Store {
         .fetch_all(&self.read)
         .await?)
     }
+}
+
+/// The job with this id, through any connection or transaction.
+async fn job_by_id<'e, E: sqlx::Executor<'e, Database = sqlx::Sqlite>>(
+    e: E,
+    id: &str,
+) -> ApiResult<Option<JobRow>> {
+    let q = format!("SELECT {JOB_COLUMNS} FROM jobs WHERE id = $1");
+    Ok(sqlx::query_as::<_, JobRow>(sqlx::AssertSqlSafe(q))
+        .bind(id)
+        .fetch_optional(e)
+        .await?)
 }
 
 /// Series as (comma-separated column names, samples, little-endian f64 columns one after

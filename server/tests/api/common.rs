@@ -107,3 +107,8 @@ pub async fn submit(base: &str, spec: &str) -> Value {
     assert_eq!(r.status(), 202, "{}", r.text().await.unwrap());
     r.json().await.unwrap()
 }
+
+/// Submits and returns the new job's id.
+pub async fn submit_id(base: &str, spec: &str) -> String {
+    submit(base, spec).await["id"].as_str().unwrap().to_string()
+}

@@ -49,7 +49,7 @@ async fn a_killed_server_restarts_and_finishes_every_job_identically() {
     let specs: Vec<String> = (0..3).map(|i| slow_spec(&format!("crash {i}"))).collect();
     let mut ids = Vec::new();
     for s in &specs {
-        ids.push(submit(&base, s).await["id"].as_str().unwrap().to_string());
+        ids.push(submit_id(&base, s).await);
     }
     wait_for(&base, &ids[0], 30.0, |j| j["state"] == "running").await;
     tokio::time::sleep(Duration::from_millis(200)).await;

@@ -74,12 +74,7 @@ async fn the_dashboard_renders_lists_jobs_comparisons_and_databases() {
         "canonical_lugre_triangle.json",
         "thesis_triangle_lugre.json",
     ] {
-        ids.push(
-            submit(&base, &example(f)).await["id"]
-                .as_str()
-                .unwrap()
-                .to_string(),
-        );
+        ids.push(submit_id(&base, &example(f)).await);
     }
     let mut jobs = Vec::new();
     for id in &ids {
@@ -233,10 +228,7 @@ async fn the_dashboard_renders_lists_jobs_comparisons_and_databases() {
 async fn a_running_job_page_follows_its_progress() {
     let s = start().await;
     let base = format!("http://{}", s.addr);
-    let id = submit(&base, &slow_spec("live")).await["id"]
-        .as_str()
-        .unwrap()
-        .to_string();
+    let id = submit_id(&base, &slow_spec("live")).await;
     wait_for(&base, &id, 20.0, |j| j["state"] == "running").await;
     let u = format!("{base}/jobs/{id}");
     let html = tokio::task::spawn_blocking(move || dom(&u)).await.unwrap();

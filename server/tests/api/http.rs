@@ -177,10 +177,7 @@ async fn invalid_specs_are_rejected_with_the_field_and_nothing_is_stored() {
 async fn a_running_job_can_be_cancelled_and_the_api_stays_responsive() {
     let s = start_with(|c| c.workers = Some(1)).await;
     let base = format!("http://{}", s.addr);
-    let id = submit(&base, &slow_spec("to cancel")).await["id"]
-        .as_str()
-        .unwrap()
-        .to_string();
+    let id = submit_id(&base, &slow_spec("to cancel")).await;
     wait_for(&base, &id, 20.0, |j| j["state"] == "running").await;
     // The only worker is busy: the HTTP side still answers at once.
     let t0 = std::time::Instant::now();
@@ -222,15 +219,9 @@ async fn a_full_queue_answers_429() {
     })
     .await;
     let base = format!("http://{}", s.addr);
-    let a = submit(&base, &slow_spec("a")).await["id"]
-        .as_str()
-        .unwrap()
-        .to_string();
+    let a = submit_id(&base, &slow_spec("a")).await;
     wait_for(&base, &a, 20.0, |j| j["state"] == "running").await;
-    let b = submit(&base, &slow_spec("b")).await["id"]
-        .as_str()
-        .unwrap()
-        .to_string();
+    let b = submit_id(&base, &slow_spec("b")).await;
     let r = http()
         .post(format!("{base}/v1/jobs"))
         .body(slow_spec("c"))
@@ -351,10 +342,7 @@ async fn a_profile_database_is_built_once_and_reused() {
     let base = format!("http://{}", s.addr);
     let spec = example("thesis_triangle_coulomb.json");
     for _ in 0..2 {
-        let id = submit(&base, &spec).await["id"]
-            .as_str()
-            .unwrap()
-            .to_string();
+        let id = submit_id(&base, &spec).await;
         let j = wait_for(&base, &id, 60.0, terminal).await;
         assert_eq!(j["state"], "succeeded", "{j}");
     }
@@ -460,10 +448,7 @@ async fn every_documented_operation_is_routed() {
 async fn higher_priority_runs_first() {
     let s = start_with(|c| c.workers = Some(1)).await;
     let base = format!("http://{}", s.addr);
-    let busy = submit(&base, &slow_spec("busy")).await["id"]
-        .as_str()
-        .unwrap()
-        .to_string();
+    let busy = submit_id(&base, &slow_spec("busy")).await;
     wait_for(&base, &busy, 20.0, |j| j["state"] == "running").await;
     let post = |q: &'static str| {
         http()
@@ -493,10 +478,7 @@ async fn numerical_failures_are_final_and_the_step_limit_is_enforced_while_runni
     // The Coulomb triangle needs at least 16 000 steps (one per 1 ms sample) but takes ~35 000.
     let s = start_with(|c| c.max_steps = 20_000).await;
     let base = format!("http://{}", s.addr);
-    let id = submit(&base, &example("thesis_triangle_coulomb.json")).await["id"]
-        .as_str()
-        .unwrap()
-        .to_string();
+    let id = submit_id(&base, &example("thesis_triangle_coulomb.json")).await;
     let j = wait_for(&base, &id, 30.0, terminal).await;
     assert_eq!(j["state"], "failed");
     assert!(
@@ -507,10 +489,7 @@ async fn numerical_failures_are_final_and_the_step_limit_is_enforced_while_runni
     // The spec's own step limit is a numerical failure too.
     let mut v: Value = serde_json::from_str(&example("utorque_forward_cycle.json")).unwrap();
     v["integrator"] = serde_json::json!({"max_steps": 10});
-    let id = submit(&base, &v.to_string()).await["id"]
-        .as_str()
-        .unwrap()
-        .to_string();
+    let id = submit_id(&base, &v.to_string()).await;
     let j = wait_for(&base, &id, 30.0, terminal).await;
     assert_eq!(j["state"], "failed");
     assert!(
@@ -529,14 +508,8 @@ async fn shutdown_leaves_unfinished_jobs_queued_for_the_next_start() {
     c.shutdown_grace_seconds = 0.2;
     let s = capsubot_server::start(c.clone()).await.unwrap();
     let base = format!("http://{}", s.addr);
-    let id = submit(&base, &slow_spec("interrupted")).await["id"]
-        .as_str()
-        .unwrap()
-        .to_string();
-    let queued = submit(&base, &slow_spec("waiting")).await["id"]
-        .as_str()
-        .unwrap()
-        .to_string();
+    let id = submit_id(&base, &slow_spec("interrupted")).await;
+    let queued = submit_id(&base, &slow_spec("waiting")).await;
     wait_for(&base, &id, 20.0, |j| j["state"] == "running").await;
     s.shutdown().await.unwrap();
     let store = capsubot_server::store::Store::open(&url).await.unwrap();

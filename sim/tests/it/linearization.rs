@@ -17,6 +17,28 @@ fn spec(ground: FrictionSpec, inner: FrictionSpec) -> LinearizeSpec {
     .unwrap()
 }
 
+/// A and B equal the closed forms (1e-12 relative), and automatic differentiation equals
+/// central differences (1e-6 relative).
+fn assert_model<const N: usize>(l: &Linearization, want_a: &[[f64; N]; N], want_b: &[f64; N]) {
+    for i in 0..N {
+        for j in 0..N {
+            assert_close(
+                &format!("A[{i}][{j}]"),
+                l.a[i][j],
+                want_a[i][j],
+                1e-12,
+                1e-12,
+            );
+        }
+        assert_close(&format!("B[{i}]"), l.b[i][0], want_b[i], 1e-12, 1e-12);
+    }
+    assert!(
+        l.finite_difference_deviation < 1e-6,
+        "{}",
+        l.finite_difference_deviation
+    );
+}
+
 /// (3.35) as printed equals tanh(k artanh x), and (3.37) is its derivative (central
 /// differences, 1e-7 relative).
 #[test]
@@ -65,23 +87,7 @@ fn coulomb_jacobian_is_corrected_3_40() {
         [0.0, k * 0.2 * g, 0.0, -k * 0.2 * g],
     ];
     let want_b = [0.0, -1.0 / mm, 0.0, 1.0 / m];
-    for i in 0..4 {
-        for j in 0..4 {
-            assert_close(
-                &format!("A[{i}][{j}]"),
-                l.a[i][j],
-                want_a[i][j],
-                1e-12,
-                1e-12,
-            );
-        }
-        assert_close(&format!("B[{i}]"), l.b[i][0], want_b[i], 1e-12, 1e-12);
-    }
-    assert!(
-        l.finite_difference_deviation < 1e-6,
-        "{}",
-        l.finite_difference_deviation
-    );
+    assert_model(&l, &want_a, &want_b);
     // Two position integrators: two zero eigenvalues; the trace is the sum of the others.
     let trace: f64 = (0..4).map(|i| l.a[i][i]).sum();
     let sum: f64 = l.eigenvalues.iter().map(|e| e[0]).sum();
@@ -139,23 +145,7 @@ fn lugre_jacobian_is_corrected_3_47() {
         [0.0, -1.0, 0.0, 0.0, 1.0, 0.0],
     ];
     let want_b = [0.0, -1.0 / mm, 0.0, 0.0, 1.0 / m, 0.0];
-    for i in 0..6 {
-        for j in 0..6 {
-            assert_close(
-                &format!("A[{i}][{j}]"),
-                l.a[i][j],
-                want_a[i][j],
-                1e-12,
-                1e-12,
-            );
-        }
-        assert_close(&format!("B[{i}]"), l.b[i][0], want_b[i], 1e-12, 1e-12);
-    }
-    assert!(
-        l.finite_difference_deviation < 1e-6,
-        "{}",
-        l.finite_difference_deviation
-    );
+    assert_model(&l, &want_a, &want_b);
     // z_g - x_M and z_i - (x_m - x_M) are conserved by the linear model (their rows of A are
     // differences of identical rows and B has no entry there): rank 6 - 2 = 4.
     assert_eq!(l.controllability_rank, 4);
