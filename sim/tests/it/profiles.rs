@@ -325,3 +325,44 @@ fn rk4_and_dopri5_agree() {
         0.0,
     );
 }
+
+/// Energy balance of a rest-to-rest cycle: the actuator's net work equals what friction
+/// dissipates, F_c,g times the distance the shell slid plus F_c,i times the relative travel
+/// of the IM (4k for a stroke-exact utorque cycle, 2k for contrarium). Tolerance 1e-12 J.
+#[test]
+fn actuator_work_equals_friction_dissipation() {
+    let p = plant(GroundLoad::Total);
+    let (mm, m, g, k) = (0.396, 0.05, 9.81, 0.009);
+    let (fcg, fci) = (0.1 * (mm + m) * g, 0.2 * m * g);
+    for (profile, acc, travel) in [
+        (
+            ProfileKind::UtorqueForward,
+            vec![4.0, 22.0, 22.0, 4.0],
+            4.0 * k,
+        ),
+        (
+            ProfileKind::UtorqueBackward,
+            vec![6.0, 14.0, 18.0, 3.0],
+            4.0 * k,
+        ),
+        (ProfileKind::ContrariumForward, vec![20.0, 5.0], 2.0 * k),
+        (ProfileKind::ContrariumBackward, vec![12.0, 2.0], 2.0 * k),
+    ] {
+        let r = simulate(&motion_job(
+            p.clone(),
+            coulomb(0.1),
+            coulomb(0.2),
+            vec![block(profile, &acc, DesignKind::StrokeExact)],
+        ))
+        .unwrap();
+        let x = r.summary.final_state.capsule_position;
+        assert_close(
+            &format!("{profile:?} work"),
+            r.summary.energy,
+            fcg * x.abs() + fci * travel,
+            1e-12,
+            0.0,
+        );
+        assert!(r.summary.energy_absolute >= r.summary.energy);
+    }
+}
