@@ -123,3 +123,20 @@ impl From<ApiError> for tonic::Status {
 }
 
 pub type ApiResult<T> = Result<T, ApiError>;
+
+/// The body of every error answer (documentation type for the OpenAPI document).
+#[derive(Debug, serde::Serialize, utoipa::ToSchema)]
+pub struct ErrorBody {
+    pub error: ErrorDetail,
+}
+
+#[derive(Debug, serde::Serialize, utoipa::ToSchema)]
+pub struct ErrorDetail {
+    /// The HTTP status.
+    pub code: u16,
+    pub message: String,
+    /// JSON path of the bad field (400 only).
+    pub field: Option<String>,
+    /// Why the field is bad (400 only).
+    pub reason: Option<String>,
+}

@@ -15,9 +15,11 @@ use futures::{Stream, StreamExt};
 use serde::Deserialize;
 use serde_json::json;
 
+use crate::error::ErrorBody;
 use crate::error::{ApiError, ApiResult};
 use crate::hub;
 use crate::service::{AppState, SubmitOptions};
+use crate::service::{JobPage, JobView};
 
 pub fn router(state: AppState) -> Router {
     let limit = state.config.body_limit;
@@ -75,7 +77,7 @@ fn body_text(body: &Bytes) -> ApiResult<&str> {
 
 #[derive(Debug, Deserialize)]
 #[serde(deny_unknown_fields)]
-struct SubmitQuery {
+pub(crate) struct SubmitQuery {
     #[serde(default)]
     priority: i64,
     #[serde(default)]
@@ -83,9 +85,20 @@ struct SubmitQuery {
     idempotency_key: Option<String>,
 }
 
-/// The body is the job spec itself. Options: `?priority=N&dedupe=true`, and the
-/// `Idempotency-Key` header (or `?idempotency_key=`).
-async fn submit(
+/// Validate and queue a job spec.
+///
+/// The body is the job spec itself (JSON, SI units). Options: `?priority=N` (higher runs first),
+/// `?dedupe=true` (return a job with the same spec hash), header `Idempotency-Key`.
+#[utoipa::path(post, path = "/v1/jobs", tag = "jobs",
+    params(("priority" = Option<i64>, Query, description = "Higher runs first, -1000..=1000"),
+           ("dedupe" = Option<bool>, Query, description = "Return an existing job with the same spec hash"),
+           ("Idempotency-Key" = Option<String>, Header, description = "The same key returns the same job")),
+    request_body(content = Object, description = "A capsubot job spec", content_type = "application/json"),
+    responses((status = 202, description = "Queued", body = JobView), (status = 200, description = "An existing job (idempotency key or dedupe)", body = JobView),
+              (status = 400, description = "Invalid spec: error.field is the JSON path", body = ErrorBody), (status = 401, description = "Missing or wrong bearer token", body = ErrorBody),
+              (status = 409, description = "Idempotency key used with another spec", body = ErrorBody), (status = 429, description = "Queue full", body = ErrorBody)),
+    security((), ("bearer" = [])))]
+pub(crate) async fn submit(
     State(state): State<AppState>,
     headers: HeaderMap,
     Query(q): Query<SubmitQuery>,
@@ -123,13 +136,22 @@ async fn submit(
 
 #[derive(Debug, Deserialize)]
 #[serde(deny_unknown_fields)]
-struct ListQuery {
+pub(crate) struct ListQuery {
     state: Option<String>,
     limit: Option<i64>,
     cursor: Option<String>,
 }
 
-async fn list(State(state): State<AppState>, Query(q): Query<ListQuery>) -> ApiResult<Response> {
+/// List jobs, newest first.
+#[utoipa::path(get, path = "/v1/jobs", tag = "jobs",
+    params(("state" = Option<String>, Query, description = "queued, running, succeeded, failed or cancelled"),
+           ("limit" = Option<i64>, Query, description = "Page size 1..=500, default 50"),
+           ("cursor" = Option<String>, Query, description = "next_cursor of the previous page")),
+    responses((status = 200, description = "A page of jobs", body = JobPage), (status = 400, description = "Bad filter", body = ErrorBody)))]
+pub(crate) async fn list(
+    State(state): State<AppState>,
+    Query(q): Query<ListQuery>,
+) -> ApiResult<Response> {
     Ok(Json(
         state
             .list(q.state.as_deref(), q.limit, q.cursor.as_deref())
@@ -138,7 +160,13 @@ async fn list(State(state): State<AppState>, Query(q): Query<ListQuery>) -> ApiR
     .into_response())
 }
 
-async fn get_job(State(state): State<AppState>, Path(id): Path<String>) -> ApiResult<Response> {
+/// A job with its normalized spec.
+#[utoipa::path(get, path = "/v1/jobs/{id}", tag = "jobs", params(("id" = String, Path, description = "Job id")),
+    responses((status = 200, description = "The job, with `spec`", body = JobView), (status = 404, description = "Unknown id", body = ErrorBody)))]
+pub(crate) async fn get_job(
+    State(state): State<AppState>,
+    Path(id): Path<String>,
+) -> ApiResult<Response> {
     let job = state.job_view(&id).await?;
     let spec: serde_json::Value = serde_json::from_str(&state.store.get_spec(&id).await?)?;
     let mut body = serde_json::to_value(&job)?;
@@ -148,12 +176,16 @@ async fn get_job(State(state): State<AppState>, Path(id): Path<String>) -> ApiRe
 
 #[derive(Debug, Deserialize)]
 #[serde(deny_unknown_fields)]
-struct ResultQuery {
+pub(crate) struct ResultQuery {
     format: Option<String>,
 }
 
-/// The result document (JSON, byte for byte what the CLI prints) or `?format=csv` the series.
-async fn result(
+/// The stored result: the same bytes `capsubot simulate` prints, or the series as CSV.
+#[utoipa::path(get, path = "/v1/jobs/{id}/result", tag = "jobs",
+    params(("id" = String, Path, description = "Job id"), ("format" = Option<String>, Query, description = "json (default) or csv")),
+    responses((status = 200, description = "The result document (application/json) or the series (text/csv)"),
+              (status = 404, description = "Unknown id", body = ErrorBody), (status = 409, description = "The job has not succeeded", body = ErrorBody)))]
+pub(crate) async fn result(
     State(state): State<AppState>,
     Path(id): Path<String>,
     Query(q): Query<ResultQuery>,
@@ -178,7 +210,9 @@ async fn result(
 }
 
 /// Server-Sent Events: `snapshot`, then `started` / `progress`, then `finished`.
-async fn events(
+#[utoipa::path(get, path = "/v1/jobs/{id}/events", tag = "jobs", params(("id" = String, Path, description = "Job id")),
+    responses((status = 200, description = "text/event-stream"), (status = 404, description = "Unknown id", body = ErrorBody)))]
+pub(crate) async fn events(
     State(state): State<AppState>,
     Path(id): Path<String>,
 ) -> ApiResult<Sse<impl Stream<Item = Result<Event, Infallible>>>> {
@@ -192,7 +226,15 @@ async fn events(
     Ok(Sse::new(stream).keep_alive(KeepAlive::new().interval(Duration::from_secs(15))))
 }
 
-async fn cancel(State(state): State<AppState>, Path(id): Path<String>) -> ApiResult<Response> {
+/// Cancel a queued or running job (a finished job is returned unchanged).
+#[utoipa::path(post, path = "/v1/jobs/{id}/cancel", tag = "jobs", params(("id" = String, Path, description = "Job id")),
+    responses((status = 200, description = "The job", body = JobView), (status = 401, description = "Missing or wrong bearer token", body = ErrorBody),
+              (status = 404, description = "Unknown id", body = ErrorBody)),
+    security((), ("bearer" = [])))]
+pub(crate) async fn cancel(
+    State(state): State<AppState>,
+    Path(id): Path<String>,
+) -> ApiResult<Response> {
     Ok(Json(state.cancel(&id).await?).into_response())
 }
 
@@ -200,23 +242,42 @@ fn json_text(s: String) -> Response {
     ([(header::CONTENT_TYPE, "application/json")], s).into_response()
 }
 
-async fn design(State(state): State<AppState>, body: Bytes) -> ApiResult<Response> {
+/// Design one profile cycle from the closed forms (body: a design spec).
+#[utoipa::path(post, path = "/v1/design", tag = "compute",
+    request_body(content = Object, description = "A design spec", content_type = "application/json"),
+    responses((status = 200, description = "The design: durations, cycle_time, shell_stop_time, displacement, ..."), (status = 400, description = "Invalid spec", body = ErrorBody)))]
+pub(crate) async fn design(State(state): State<AppState>, body: Bytes) -> ApiResult<Response> {
     Ok(json_text(state.design(body_text(&body)?).await?))
 }
 
-async fn linearize(State(state): State<AppState>, body: Bytes) -> ApiResult<Response> {
+/// Linearize the smooth-sign model (body: a linearization spec).
+#[utoipa::path(post, path = "/v1/linearize", tag = "compute",
+    request_body(content = Object, description = "A linearization spec", content_type = "application/json"),
+    responses((status = 200, description = "A, B, C, D, eigenvalues, controllability"), (status = 400, description = "Invalid spec", body = ErrorBody)))]
+pub(crate) async fn linearize(State(state): State<AppState>, body: Bytes) -> ApiResult<Response> {
     Ok(json_text(state.linearize(body_text(&body)?).await?))
 }
 
-async fn database(State(state): State<AppState>, body: Bytes) -> ApiResult<Response> {
+/// Build, or fetch the stored, profile database for a database spec.
+#[utoipa::path(post, path = "/v1/database", tag = "databases",
+    request_body(content = Object, description = "A database spec", content_type = "application/json"),
+    responses((status = 200, description = "The database"), (status = 400, description = "Invalid spec", body = ErrorBody),
+              (status = 401, description = "Missing or wrong bearer token", body = ErrorBody)),
+    security((), ("bearer" = [])))]
+pub(crate) async fn database(State(state): State<AppState>, body: Bytes) -> ApiResult<Response> {
     Ok(json_text(state.database(body_text(&body)?).await?))
 }
 
-async fn list_databases(State(state): State<AppState>) -> ApiResult<Response> {
+/// Stored profile databases.
+#[utoipa::path(get, path = "/v1/databases", tag = "databases", responses((status = 200, description = "Keys, sources, row counts, creation times")))]
+pub(crate) async fn list_databases(State(state): State<AppState>) -> ApiResult<Response> {
     Ok(Json(json!({ "databases": state.store.list_databases().await? })).into_response())
 }
 
-async fn get_database(
+/// A stored profile database.
+#[utoipa::path(get, path = "/v1/databases/{key}", tag = "databases", params(("key" = String, Path, description = "Database key")),
+    responses((status = 200, description = "The database"), (status = 404, description = "Unknown key", body = ErrorBody)))]
+pub(crate) async fn get_database(
     State(state): State<AppState>,
     Path(key): Path<String>,
 ) -> ApiResult<Response> {
@@ -228,11 +289,15 @@ async fn get_database(
     Ok(json_text(body))
 }
 
-async fn healthz() -> &'static str {
+/// Liveness.
+#[utoipa::path(get, path = "/healthz", tag = "operations", responses((status = 200, description = "ok")))]
+pub(crate) async fn healthz() -> &'static str {
     "ok\n"
 }
 
-async fn readyz(State(state): State<AppState>) -> Response {
+/// Readiness: the database answers and the server is not shutting down.
+#[utoipa::path(get, path = "/readyz", tag = "operations", responses((status = 200, description = "ready"), (status = 503, description = "not ready")))]
+pub(crate) async fn readyz(State(state): State<AppState>) -> Response {
     let shutting = state
         .shutting_down
         .load(std::sync::atomic::Ordering::Relaxed);
@@ -243,7 +308,9 @@ async fn readyz(State(state): State<AppState>) -> Response {
     }
 }
 
-async fn metrics(State(state): State<AppState>) -> ApiResult<Response> {
+/// Prometheus metrics (text exposition format).
+#[utoipa::path(get, path = "/metrics", tag = "operations", responses((status = 200, description = "Jobs by state, queue depth, job durations, integration steps/s")))]
+pub(crate) async fn metrics(State(state): State<AppState>) -> ApiResult<Response> {
     let counts = state.store.counts_by_state().await?;
     let running = state.running.lock().expect("running lock").len();
     let text = state
@@ -252,6 +319,8 @@ async fn metrics(State(state): State<AppState>) -> ApiResult<Response> {
     Ok(([(header::CONTENT_TYPE, "text/plain; version=0.0.4")], text).into_response())
 }
 
-async fn openapi() -> Response {
+/// This document.
+#[utoipa::path(get, path = "/openapi.json", tag = "operations", responses((status = 200, description = "OpenAPI 3")))]
+pub(crate) async fn openapi() -> Response {
     Json(crate::openapi::document()).into_response()
 }

@@ -44,7 +44,7 @@ pub struct Shared {
 pub type AppState = Arc<Shared>;
 
 /// A job as the APIs show it. Times are RFC 3339 (UTC, milliseconds).
-#[derive(Debug, Clone, PartialEq, Serialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, utoipa::ToSchema)]
 pub struct JobView {
     pub id: String,
     pub name: String,
@@ -62,6 +62,7 @@ pub struct JobView {
     pub attempts: i64,
     pub error: Option<String>,
     /// The result's summary (succeeded jobs).
+    #[schema(value_type = Option<Object>)]
     pub summary: Option<serde_json::Value>,
 }
 
@@ -107,7 +108,7 @@ pub struct SubmitOptions {
 }
 
 /// One page of jobs.
-#[derive(Debug, Clone, Serialize)]
+#[derive(Debug, Clone, Serialize, utoipa::ToSchema)]
 pub struct JobPage {
     pub jobs: Vec<JobView>,
     /// Pass as `cursor` for the next page; absent on the last.

@@ -412,31 +412,37 @@ async fn every_documented_operation_is_routed() {
         .json()
         .await
         .unwrap();
-    assert_eq!(doc["openapi"], "3.0.3");
-    for (method, path, ..) in capsubot_server::openapi::OPERATIONS {
-        assert!(
-            doc["paths"][path][method].is_object(),
-            "{method} {path} missing from the document"
-        );
-        let url = format!(
-            "{base}{}",
-            path.replace("{id}", "00000000-none")
-                .replace("{key}", "none")
-        );
-        let req = if *method == "post" {
-            http().post(&url).body("{}")
-        } else {
-            http().get(&url)
-        };
-        let r = req.send().await.unwrap();
-        let status = r.status().as_u16();
-        assert_ne!(status, 405, "{method} {path}");
-        if status == 404 {
-            let body: Value = r.json().await.unwrap_or_default();
-            assert!(
-                body["error"].is_object(),
-                "{method} {path}: 404 is not ours (not routed)"
+    assert!(
+        doc["openapi"].as_str().unwrap().starts_with("3."),
+        "{}",
+        doc["openapi"]
+    );
+    let paths = doc["paths"].as_object().unwrap();
+    assert!(paths.len() >= 13, "{:?}", paths.keys());
+    assert!(doc["paths"]["/v1/jobs"]["post"]["responses"]["429"].is_object());
+    assert!(doc["components"]["securitySchemes"]["bearer"].is_object());
+    for (path, ops) in paths {
+        for method in ops.as_object().unwrap().keys() {
+            let url = format!(
+                "{base}{}",
+                path.replace("{id}", "00000000-none")
+                    .replace("{key}", "none")
             );
+            let req = if method == "post" {
+                http().post(&url).body("{}")
+            } else {
+                http().get(&url)
+            };
+            let r = req.send().await.unwrap();
+            let status = r.status().as_u16();
+            assert_ne!(status, 405, "{method} {path}");
+            if status == 404 {
+                let body: Value = r.json().await.unwrap_or_default();
+                assert!(
+                    body["error"].is_object(),
+                    "{method} {path}: 404 is not ours (not routed)"
+                );
+            }
         }
     }
     let ready = http().get(format!("{base}/readyz")).send().await.unwrap();
