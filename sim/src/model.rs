@@ -138,6 +138,16 @@ impl Input {
     }
 }
 
+/// The outcome of re-deciding the modes.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Resolution {
+    pub modes: Modes,
+    /// Relative impact speed [m/s] when an end stop was hit.
+    pub impact: Option<f64>,
+    /// Force imbalance [N] of the chosen modes: 0 when they are consistent.
+    pub violation: f64,
+}
+
 /// Everything the dynamics compute at one point, beyond the derivative.
 #[derive(Debug, Clone, Copy, PartialEq, Default)]
 pub struct Eval {
@@ -367,7 +377,7 @@ impl Plant {
             stop: 0,
             sat: 0,
         };
-        self.resolve(t, y, start, input, None).0
+        self.resolve(t, y, start, input, None).modes
     }
 
     /// Re-decides the modes after an event (`trigger` = the guard that fired) or an input
@@ -384,7 +394,7 @@ impl Plant {
         old: Modes,
         input: &Input,
         trigger: Option<usize>,
-    ) -> (Modes, Option<f64>) {
+    ) -> Resolution {
         let (mm, m) = (self.shell_mass, self.inner_mass);
         let force_drive = matches!(self.drive, Drive::Force { .. });
         let mut impact = None;
@@ -477,7 +487,11 @@ impl Plant {
                     }
                     let viol = self.violation(&modes, &ev, ground_zero, inner_zero, stop_side);
                     if viol <= FORCE_TOL {
-                        return (modes, impact);
+                        return Resolution {
+                            modes,
+                            impact,
+                            violation: 0.0,
+                        };
                     }
                     if best.is_none_or(|(b, _)| viol < b) {
                         best = Some((viol, modes));
@@ -485,7 +499,20 @@ impl Plant {
                 }
             }
         }
-        (best.map(|(_, m)| m).unwrap_or(old), impact)
+        // No candidate balances exactly (rounding at a degenerate instant): take the closest
+        // and report by how much, so the runner can warn.
+        match best {
+            Some((violation, modes)) => Resolution {
+                modes,
+                impact,
+                violation,
+            },
+            None => Resolution {
+                modes: old,
+                impact,
+                violation: f64::INFINITY,
+            },
+        }
     }
 
     /// How far [N] a candidate's force balance is from consistent (0 = consistent).

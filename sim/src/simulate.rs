@@ -220,6 +220,9 @@ struct Runner<'a> {
     /// IM end: -1 at x_r = -k, +1 at +k.
     side: f64,
     switches_here: (f64, u32),
+    /// Mode decisions that balanced only approximately, and the worst imbalance [N].
+    inconsistent: u32,
+    worst_violation: f64,
     observer: &'a mut dyn Observer,
 }
 
@@ -300,6 +303,8 @@ impl<'a> Runner<'a> {
             segment: None,
             side,
             switches_here: (f64::NAN, 0),
+            inconsistent: 0,
+            worst_violation: 0.0,
             observer,
             modes: Modes {
                 ground: Contact::Smooth,
@@ -444,8 +449,8 @@ impl<'a> Runner<'a> {
 
     fn integrate_to(&mut self, t_stop: f64, input: &Input) -> Result<()> {
         let old = self.modes;
-        let (m, imp) = self.plant.resolve(self.t, &mut self.y, old, input, None);
-        self.switch(old, m, imp);
+        let r = self.plant.resolve(self.t, &mut self.y, old, input, None);
+        self.switch(old, r);
         loop {
             let dt_out = self.spec.integrator.output_dt;
             let t_out = self.next_sample as f64 * dt_out;
@@ -485,8 +490,8 @@ impl<'a> Runner<'a> {
                     self.switches_here = (self.t, 1);
                 }
                 let old = self.modes;
-                let (m, imp) = self.plant.resolve(self.t, &mut self.y, old, input, Some(j));
-                self.switch(old, m, imp);
+                let r = self.plant.resolve(self.t, &mut self.y, old, input, Some(j));
+                self.switch(old, r);
                 self.track_boundary(input);
             }
         }
@@ -501,8 +506,13 @@ impl<'a> Runner<'a> {
         self.peak_force = self.peak_force.max(ev.force.abs());
     }
 
-    fn switch(&mut self, old: Modes, new: Modes, impact: Option<f64>) {
+    fn switch(&mut self, old: Modes, r: model::Resolution) {
+        let (new, impact) = (r.modes, r.impact);
         let t = self.t;
+        if r.violation > 1e-9 {
+            self.inconsistent += 1;
+            self.worst_violation = self.worst_violation.max(r.violation);
+        }
         if let Some(speed) = impact {
             self.impacts += 1;
             self.events.push(EventRecord {
@@ -722,6 +732,12 @@ impl<'a> Runner<'a> {
                 self.impacts
             ));
         }
+        if self.inconsistent > 0 {
+            self.warnings.push(format!(
+                "{} mode decision(s) balanced only approximately (worst force imbalance {:.3e} N)",
+                self.inconsistent, self.worst_violation
+            ));
+        }
         if self.infeasible_cycles > 0 {
             self.warnings.push(format!(
                 "{} cycle(s) ran with an infeasible design; the first: {}",
@@ -848,7 +864,7 @@ pub fn run_rig(
         match integ.advance(&phase, &mut t, &mut y, target)? {
             Advance::Reached => k += 1,
             Advance::Guard(j) => {
-                modes = plant.resolve(t, &mut y, modes, input, Some(j)).0;
+                modes = plant.resolve(t, &mut y, modes, input, Some(j)).modes;
             }
         }
         out.push(RigSample { t, y, modes });
