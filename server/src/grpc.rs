@@ -69,12 +69,11 @@ impl GrpcService {
         let Some(token) = &self.state.config.auth_token else {
             return Ok(());
         };
-        let ok = req
+        let value = req
             .metadata()
             .get("authorization")
-            .and_then(|v| v.to_str().ok())
-            .and_then(|v| v.strip_prefix("Bearer "))
-            .is_some_and(|t| t == token);
+            .and_then(|v| v.to_str().ok());
+        let ok = crate::service::bearer_matches(value, token);
         if ok {
             Ok(())
         } else {

@@ -66,6 +66,16 @@ pub struct JobView {
     pub summary: Option<serde_json::Value>,
 }
 
+/// True when an `Authorization` value is `Bearer <token>`; compared in constant time, the
+/// same check for HTTP headers and gRPC metadata.
+pub fn bearer_matches(value: Option<&str>, token: &str) -> bool {
+    let Some(given) = value.and_then(|v| v.strip_prefix("Bearer ")) else {
+        return false;
+    };
+    let (a, b) = (given.as_bytes(), token.as_bytes());
+    a.len() == b.len() && a.iter().zip(b).fold(0u8, |acc, (x, y)| acc | (x ^ y)) == 0
+}
+
 pub fn rfc3339(ms: i64) -> String {
     let t = std::time::UNIX_EPOCH + std::time::Duration::from_millis(ms.max(0) as u64);
     humantime::format_rfc3339_millis(t).to_string()
