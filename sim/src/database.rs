@@ -4,7 +4,7 @@
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
-use crate::error::Result;
+use crate::error::{Result, SimError};
 use crate::profile::{self, DesignPlant};
 use crate::spec::{
     self, ActuatorSpec, ControlLaw, ControllerSpec, DatabaseSource, DesignKind, FrictionPair,
@@ -237,7 +237,14 @@ fn simulated_row(
         },
     }
     .normalize()?;
-    let r = crate::simulate::simulate(&job)?;
+    let r = crate::simulate::simulate(&job).map_err(|e| match e {
+        SimError::NonFinite { t, state, what } => SimError::NonFinite {
+            t,
+            state,
+            what: format!("simulated database row (small {small}, big {big} m/s^2): {what}"),
+        },
+        other => other,
+    })?;
     let disp = r.summary.final_state.capsule_position;
     let peak = r
         .summary

@@ -15,7 +15,7 @@ pub enum SimError {
 
     /// A state or derivative became NaN or infinite.
     #[error(
-        "non-finite value at t = {t} s (state [x_M, v_M, x_m, v_m, z_g, z_i] = {state:?}): {what}"
+        "non-finite value at t = {t} s (state [x_M, v_M, x_m, v_m, z_g, z_i, work, |work|] = {state:?}): {what}"
     )]
     NonFinite {
         t: f64,

@@ -175,7 +175,17 @@ impl Integrator {
                     dt
                 };
                 let y1 = self.rk4(ode, t, y, h);
-                check_finite(t, y, &y1)?;
+                check_finite(t, y, &y1).map_err(|e| match e {
+                    SimError::NonFinite { t, state, what } => SimError::NonFinite {
+                        t,
+                        state,
+                        what: format!(
+                            "{what}; a fixed RK4 step of {dt} s is probably beyond the stability limit of a stiff \
+                             contact (about 2.8 F_c / (sigma0 |v|) for LuGre): reduce integrator.dt or use dopri5"
+                        ),
+                    },
+                    other => other,
+                })?;
                 Ok((h, y1))
             }
             Method::Dopri5 {
