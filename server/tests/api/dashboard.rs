@@ -22,7 +22,9 @@ fn chromium(args: &[&str]) -> String {
         args.len()
     ));
     let bin = std::env::var("CHROMIUM").unwrap_or_else(|_| "chromium".into());
-    let out = Command::new(&bin)
+    // coreutils `timeout` ends a browser that hangs instead of the whole test run.
+    let out = Command::new("timeout")
+        .args(["120", &bin])
         .args([
             "--headless",
             "--no-sandbox",
