@@ -226,6 +226,15 @@ pub fn bar(multi: &MultiProgress, id: &str) -> ProgressBar {
             .expect("valid template")
             .progress_chars("=> "),
     );
-    b.set_prefix(id.chars().take(13).collect::<String>());
+    // UUIDv7 ids begin with the time: their tail tells jobs submitted together apart.
+    let tail: String = id
+        .chars()
+        .rev()
+        .take(12)
+        .collect::<Vec<_>>()
+        .into_iter()
+        .rev()
+        .collect();
+    b.set_prefix(tail);
     b
 }

@@ -551,3 +551,41 @@ async fn oversized_bodies_are_refused() {
     assert_eq!(r.status(), 413);
     s.shutdown().await.unwrap();
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn listing_pages_through_every_job_once() {
+    let s = start().await;
+    let base = format!("http://{}", s.addr);
+    let mut submitted = Vec::new();
+    for i in 0..120 {
+        let mut v: Value = serde_json::from_str(&example("utorque_forward_cycle.json")).unwrap();
+        v["name"] = Value::from(format!("page test {i}"));
+        submitted.push(submit_id(&base, &v.to_string()).await);
+    }
+    let mut seen = Vec::new();
+    let mut cursor: Option<String> = None;
+    let mut pages = 0;
+    loop {
+        let url = match &cursor {
+            Some(c) => format!("{base}/v1/jobs?limit=50&cursor={c}"),
+            None => format!("{base}/v1/jobs?limit=50"),
+        };
+        let page: Value = http().get(url).send().await.unwrap().json().await.unwrap();
+        pages += 1;
+        seen.extend(
+            page["jobs"]
+                .as_array()
+                .unwrap()
+                .iter()
+                .map(|j| j["id"].as_str().unwrap().to_string()),
+        );
+        match page["next_cursor"].as_str() {
+            Some(c) => cursor = Some(c.to_string()),
+            None => break,
+        }
+    }
+    assert_eq!(pages, 3);
+    submitted.reverse();
+    assert_eq!(seen, submitted, "newest first, every job exactly once");
+    s.shutdown().await.unwrap();
+}
