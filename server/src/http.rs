@@ -4,6 +4,7 @@ use std::convert::Infallible;
 use std::time::Duration;
 
 use axum::body::Bytes;
+use axum::extract::rejection::QueryRejection;
 use axum::extract::{DefaultBodyLimit, Path, Query, Request, State};
 use axum::http::{HeaderMap, Method, StatusCode, header};
 use axum::middleware::{self, Next};
@@ -68,6 +69,11 @@ pub fn bearer_ok(headers: &HeaderMap, token: &str) -> bool {
     )
 }
 
+/// A malformed or unknown query parameter is bad input like any other: a JSON 400.
+fn query_error(e: QueryRejection) -> ApiError {
+    ApiError::invalid("(query)", e.body_text())
+}
+
 fn body_text(body: &Bytes) -> ApiResult<&str> {
     std::str::from_utf8(body).map_err(|e| ApiError::invalid("(body)", format!("not UTF-8: {e}")))
 }
@@ -98,9 +104,10 @@ pub(crate) struct SubmitQuery {
 pub(crate) async fn submit(
     State(state): State<AppState>,
     headers: HeaderMap,
-    Query(q): Query<SubmitQuery>,
+    q: Result<Query<SubmitQuery>, QueryRejection>,
     body: Bytes,
 ) -> ApiResult<Response> {
+    let Query(q) = q.map_err(query_error)?;
     let key = headers
         .get("idempotency-key")
         .and_then(|v| v.to_str().ok())
@@ -147,8 +154,9 @@ pub(crate) struct ListQuery {
     responses((status = 200, description = "A page of jobs", body = JobPage), (status = 400, description = "Bad filter", body = ErrorBody)))]
 pub(crate) async fn list(
     State(state): State<AppState>,
-    Query(q): Query<ListQuery>,
+    q: Result<Query<ListQuery>, QueryRejection>,
 ) -> ApiResult<Response> {
+    let Query(q) = q.map_err(query_error)?;
     Ok(Json(
         state
             .list(q.state.as_deref(), q.limit, q.cursor.as_deref())
@@ -185,8 +193,9 @@ pub(crate) struct ResultQuery {
 pub(crate) async fn result(
     State(state): State<AppState>,
     Path(id): Path<String>,
-    Query(q): Query<ResultQuery>,
+    q: Result<Query<ResultQuery>, QueryRejection>,
 ) -> ApiResult<Response> {
+    let Query(q) = q.map_err(query_error)?;
     let r = state.result(&id).await?;
     match q.format.as_deref().unwrap_or("json") {
         "json" => Ok((

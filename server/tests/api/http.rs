@@ -165,6 +165,24 @@ async fn invalid_specs_are_rejected_with_the_field_and_nothing_is_stored() {
         .unwrap();
     assert_eq!(r.status(), 400);
     let r = http()
+        .post(format!("{base}/v1/jobs?priorty=5"))
+        .body(example("utorque_forward_cycle.json"))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 400, "an unknown query parameter is refused");
+    let e: Value = r.json().await.unwrap();
+    assert!(
+        e["error"]["reason"].as_str().unwrap().contains("priorty"),
+        "{e}"
+    );
+    let r = http()
+        .get(format!("{base}/v1/jobs?state=lost"))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 400);
+    let r = http()
         .get(format!("{base}/v1/jobs/nope"))
         .send()
         .await
