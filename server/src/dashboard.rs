@@ -469,7 +469,7 @@ async fn compare(
     }
     b.push_str("</tr></thead><tbody>");
     let table: Vec<Vec<(&str, String)>> = runs.iter().map(|(_, _, r)| metrics_rows(r)).collect();
-    for (k, (name, _)) in table[0].iter().enumerate() {
+    for (name, _) in &table[0] {
         let _ = write!(b, "<tr><th scope=\"row\">{name}</th>");
         for rows in &table {
             let _ = write!(
@@ -481,7 +481,6 @@ async fn compare(
             );
         }
         b.push_str("</tr>");
-        let _ = k;
     }
     b.push_str("</tbody></table>");
     let labelled: Vec<Labelled<'_>> = runs

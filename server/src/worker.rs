@@ -259,15 +259,17 @@ async fn finish(state: &AppState, owner: &str, claimed: &Claimed, outcome: Outco
             store
                 .finish_terminal(id, owner, store::FAILED, Some(&msg))
                 .await
-                .unwrap_or(false)
+                .unwrap_or_else(|e| store_failed(&e))
         }
         Outcome::Cancelled => store
             .finish_terminal(id, owner, store::CANCELLED, None)
             .await
-            .unwrap_or(false),
+            .unwrap_or_else(|e| store_failed(&e)),
         Outcome::Retry(msg) => retry(state, owner, claimed, &msg).await,
         Outcome::Requeue => {
-            let _ = store.requeue(id, owner, 0, None).await;
+            if let Err(e) = store.requeue(id, owner, 0, None).await {
+                store_failed(&e);
+            }
             tracing::info!("requeued for the next start");
             false
         }
@@ -295,12 +297,22 @@ async fn retry(state: &AppState, owner: &str, claimed: &Claimed, msg: &str) -> b
             .store
             .finish_terminal(id, owner, store::FAILED, Some(&m))
             .await
-            .unwrap_or(false);
+            .unwrap_or_else(|e| store_failed(&e));
     }
     let backoff_ms = (1000i64 << claimed.job.attempts.clamp(0, 6)).min(60_000);
-    let _ = state
+    if let Err(e) = state
         .store
         .requeue(id, owner, store::now_ms() + backoff_ms, Some(msg))
-        .await;
+        .await
+    {
+        store_failed(&e);
+    }
+    false
+}
+
+/// A finishing write that failed: the job keeps its (expiring) lease, so the sweeper queues it
+/// again and it runs once more; nothing is lost, but say so.
+fn store_failed(e: &crate::error::ApiError) -> bool {
+    tracing::error!(error = %e, "could not record the job's outcome; it will run again when its lease expires");
     false
 }
