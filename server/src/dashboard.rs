@@ -404,27 +404,21 @@ async fn job_page(
     Ok(Html(html).into_response())
 }
 
-#[derive(Debug, Deserialize)]
-struct CompareQuery {
-    ids: Option<String>,
-}
-
+/// `/compare?ids=a,b,c`, or `ids=a&ids=b` as the list's checkboxes send it.
 async fn compare(
     State(state): State<AppState>,
     axum::extract::RawQuery(raw): axum::extract::RawQuery,
-    Query(q): Query<CompareQuery>,
 ) -> ApiResult<Html<String>> {
-    // ids=a,b,c or ids=a&ids=b (the list page's checkboxes).
-    let mut ids: Vec<String> = q
-        .ids
-        .map(|s| s.split(',').map(str::to_string).collect())
-        .unwrap_or_default();
-    if let Some(raw) = raw {
-        for part in raw.split('&').filter_map(|p| p.strip_prefix("ids=")) {
-            for id in part.split("%2C").flat_map(|p| p.split(',')) {
-                if !ids.iter().any(|i| i == id) {
-                    ids.push(id.to_string());
-                }
+    let mut ids: Vec<String> = Vec::new();
+    for part in raw
+        .as_deref()
+        .unwrap_or("")
+        .split('&')
+        .filter_map(|p| p.strip_prefix("ids="))
+    {
+        for id in part.split("%2C").flat_map(|p| p.split(',')) {
+            if !ids.iter().any(|i| i == id) {
+                ids.push(id.to_string());
             }
         }
     }

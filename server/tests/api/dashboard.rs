@@ -174,6 +174,21 @@ async fn the_dashboard_renders_lists_jobs_comparisons_and_databases() {
         html.contains("data-series=\"inner_bristle\""),
         "LuGre bristles plotted"
     );
+    // The list's "Compare selected" form sends ids=a&ids=b.
+    let r = http()
+        .get(format!("{base}/compare?ids={coulomb}&ids={lugre}"))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 200);
+    assert_eq!(
+        r.text()
+            .await
+            .unwrap()
+            .matches("data-series=\"capsule_position\" data-label=")
+            .count(),
+        2
+    );
 
     // A database page: every row in the tables, feasible and infeasible told apart in the plot.
     let dbs: Value = http()
