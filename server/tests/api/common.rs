@@ -112,3 +112,13 @@ pub async fn submit(base: &str, spec: &str) -> Value {
 pub async fn submit_id(base: &str, spec: &str) -> String {
     submit(base, spec).await["id"].as_str().unwrap().to_string()
 }
+
+/// POST a body, panicking on transport errors (the status is the caller's to check).
+pub async fn post_body(url: impl reqwest::IntoUrl, body: impl Into<reqwest::Body>) -> reqwest::Response {
+    http().post(url).body(body).send().await.unwrap()
+}
+
+/// GET, panicking on transport errors.
+pub async fn get(url: impl reqwest::IntoUrl) -> reqwest::Response {
+    http().get(url).send().await.unwrap()
+}

@@ -61,11 +61,8 @@ async fn a_killed_server_restarts_and_finishes_every_job_identically() {
     for (id, spec) in ids.iter().zip(&specs) {
         let j = wait_for(&base, id, 120.0, terminal).await;
         assert_eq!(j["state"], "succeeded", "{j}");
-        let body = http()
-            .get(format!("{base}/v1/jobs/{id}/result"))
-            .send()
+        let body = get(format!("{base}/v1/jobs/{id}/result"))
             .await
-            .unwrap()
             .bytes()
             .await
             .unwrap();

@@ -175,11 +175,7 @@ async fn the_dashboard_renders_lists_jobs_comparisons_and_databases() {
         "LuGre bristles plotted"
     );
     // The list's "Compare selected" form sends ids=a&ids=b.
-    let r = http()
-        .get(format!("{base}/compare?ids={coulomb}&ids={lugre}"))
-        .send()
-        .await
-        .unwrap();
+    let r = get(format!("{base}/compare?ids={coulomb}&ids={lugre}")).await;
     assert_eq!(r.status(), 200);
     assert_eq!(
         r.text()
@@ -191,11 +187,8 @@ async fn the_dashboard_renders_lists_jobs_comparisons_and_databases() {
     );
 
     // A database page: every row in the tables, feasible and infeasible told apart in the plot.
-    let dbs: Value = http()
-        .get(format!("{base}/v1/databases"))
-        .send()
+    let dbs: Value = get(format!("{base}/v1/databases"))
         .await
-        .unwrap()
         .json()
         .await
         .unwrap();
@@ -260,10 +253,6 @@ async fn a_running_job_page_follows_its_progress() {
         "no live update: {}",
         &html[..html.len().min(3000)]
     );
-    http()
-        .post(format!("{base}/v1/jobs/{id}/cancel"))
-        .send()
-        .await
-        .unwrap();
+    post_body(format!("{base}/v1/jobs/{id}/cancel"), "").await;
     s.shutdown().await.unwrap();
 }

@@ -7,7 +7,7 @@ use crate::common::*;
 
 /// Reads an SSE stream into (event, data) pairs until the `finished` event.
 async fn sse(url: &str) -> Vec<(String, Value)> {
-    let resp = http().get(url).send().await.unwrap();
+    let resp = get(url).await;
     assert_eq!(resp.status(), 200);
     assert!(
         resp.headers()["content-type"]
@@ -75,11 +75,8 @@ async fn submit_watch_over_sse_and_fetch_the_same_result_as_the_core() {
         ["snapshot", "finished"]
     );
     // The stored result is byte for byte the core's local result.
-    let body = http()
-        .get(format!("{base}/v1/jobs/{id}/result"))
-        .send()
+    let body = get(format!("{base}/v1/jobs/{id}/result"))
         .await
-        .unwrap()
         .bytes()
         .await
         .unwrap();
@@ -87,11 +84,8 @@ async fn submit_watch_over_sse_and_fetch_the_same_result_as_the_core() {
         body.as_ref() == local_result_bytes(&spec).as_slice(),
         "result bytes differ from the local run"
     );
-    let csv = http()
-        .get(format!("{base}/v1/jobs/{id}/result?format=csv"))
-        .send()
+    let csv = get(format!("{base}/v1/jobs/{id}/result?format=csv"))
         .await
-        .unwrap()
         .text()
         .await
         .unwrap();
@@ -116,12 +110,7 @@ async fn invalid_specs_are_rejected_with_the_field_and_nothing_is_stored() {
             "integrator.method",
         ),
     ] {
-        let r = http()
-            .post(format!("{base}/v1/jobs"))
-            .body(body)
-            .send()
-            .await
-            .unwrap();
+        let r = post_body(format!("{base}/v1/jobs"), body).await;
         assert_eq!(r.status(), 400);
         let e: Value = r.json().await.unwrap();
         assert_eq!(e["error"]["field"], field, "{e}");
@@ -133,60 +122,35 @@ async fn invalid_specs_are_rejected_with_the_field_and_nothing_is_stored() {
     // Too many steps for the server's limit: estimated before anything is stored.
     let mut v: Value = serde_json::from_str(&example("thesis_triangle_coulomb.json")).unwrap();
     v["integrator"] = serde_json::json!({"method": "rk4", "dt": 1e-8});
-    let r = http()
-        .post(format!("{base}/v1/jobs"))
-        .body(v.to_string())
-        .send()
-        .await
-        .unwrap();
+    let r = post_body(format!("{base}/v1/jobs"), v.to_string()).await;
     assert_eq!(r.status(), 400);
     let e: Value = r.json().await.unwrap();
     assert!(
         e["error"]["reason"].as_str().unwrap().contains("max-steps"),
         "{e}"
     );
-    let list: Value = http()
-        .get(format!("{base}/v1/jobs"))
-        .send()
-        .await
-        .unwrap()
-        .json()
-        .await
-        .unwrap();
+    let list: Value = get(format!("{base}/v1/jobs")).await.json().await.unwrap();
     assert_eq!(
         list["jobs"].as_array().unwrap().len(),
         0,
         "nothing stored: {list}"
     );
-    let r = http()
-        .get(format!("{base}/v1/jobs?state=lost"))
-        .send()
-        .await
-        .unwrap();
+    let r = get(format!("{base}/v1/jobs?state=lost")).await;
     assert_eq!(r.status(), 400);
-    let r = http()
-        .post(format!("{base}/v1/jobs?priorty=5"))
-        .body(example("utorque_forward_cycle.json"))
-        .send()
-        .await
-        .unwrap();
+    let r = post_body(
+        format!("{base}/v1/jobs?priorty=5"),
+        example("utorque_forward_cycle.json"),
+    )
+    .await;
     assert_eq!(r.status(), 400, "an unknown query parameter is refused");
     let e: Value = r.json().await.unwrap();
     assert!(
         e["error"]["reason"].as_str().unwrap().contains("priorty"),
         "{e}"
     );
-    let r = http()
-        .get(format!("{base}/v1/jobs?state=lost"))
-        .send()
-        .await
-        .unwrap();
+    let r = get(format!("{base}/v1/jobs?state=lost")).await;
     assert_eq!(r.status(), 400);
-    let r = http()
-        .get(format!("{base}/v1/jobs/nope"))
-        .send()
-        .await
-        .unwrap();
+    let r = get(format!("{base}/v1/jobs/nope")).await;
     assert_eq!(r.status(), 404);
     s.shutdown().await.unwrap();
 }
@@ -199,32 +163,21 @@ async fn a_running_job_can_be_cancelled_and_the_api_stays_responsive() {
     wait_for(&base, &id, 20.0, |j| j["state"] == "running").await;
     // The only worker is busy: the HTTP side still answers at once.
     let t0 = std::time::Instant::now();
-    let r = http().get(format!("{base}/healthz")).send().await.unwrap();
+    let r = get(format!("{base}/healthz")).await;
     assert_eq!(r.status(), 200);
     assert!(t0.elapsed() < Duration::from_secs(2));
-    let r = http()
-        .post(format!("{base}/v1/jobs/{id}/cancel"))
-        .send()
-        .await
-        .unwrap();
+    let r = post_body(format!("{base}/v1/jobs/{id}/cancel"), "").await;
     assert_eq!(r.status(), 200);
     let j = wait_for(&base, &id, 20.0, terminal).await;
     assert_eq!(j["state"], "cancelled");
     // Terminal states never change: cancelling again returns it unchanged.
-    let again: Value = http()
-        .post(format!("{base}/v1/jobs/{id}/cancel"))
-        .send()
+    let again: Value = post_body(format!("{base}/v1/jobs/{id}/cancel"), "")
         .await
-        .unwrap()
         .json()
         .await
         .unwrap();
     assert_eq!(again["state"], "cancelled");
-    let r = http()
-        .get(format!("{base}/v1/jobs/{id}/result"))
-        .send()
-        .await
-        .unwrap();
+    let r = get(format!("{base}/v1/jobs/{id}/result")).await;
     assert_eq!(r.status(), 409);
     s.shutdown().await.unwrap();
 }
@@ -240,12 +193,7 @@ async fn a_full_queue_answers_429() {
     let a = submit_id(&base, &slow_spec("a")).await;
     wait_for(&base, &a, 20.0, |j| j["state"] == "running").await;
     let b = submit_id(&base, &slow_spec("b")).await;
-    let r = http()
-        .post(format!("{base}/v1/jobs"))
-        .body(slow_spec("c"))
-        .send()
-        .await
-        .unwrap();
+    let r = post_body(format!("{base}/v1/jobs"), slow_spec("c")).await;
     assert_eq!(r.status(), 429);
     let e: Value = r.json().await.unwrap();
     assert!(
@@ -256,11 +204,7 @@ async fn a_full_queue_answers_429() {
         "{e}"
     );
     for id in [&a, &b] {
-        http()
-            .post(format!("{base}/v1/jobs/{id}/cancel"))
-            .send()
-            .await
-            .unwrap();
+        post_body(format!("{base}/v1/jobs/{id}/cancel"), "").await;
     }
     s.shutdown().await.unwrap();
 }
@@ -270,12 +214,7 @@ async fn the_auth_token_guards_mutating_calls() {
     let s = start_with(|c| c.auth_token = Some("s3cret".into())).await;
     let base = format!("http://{}", s.addr);
     let spec = example("utorque_forward_cycle.json");
-    let r = http()
-        .post(format!("{base}/v1/jobs"))
-        .body(spec.clone())
-        .send()
-        .await
-        .unwrap();
+    let r = post_body(format!("{base}/v1/jobs"), spec.clone()).await;
     assert_eq!(r.status(), 401);
     let r = http()
         .post(format!("{base}/v1/jobs"))
@@ -293,21 +232,15 @@ async fn the_auth_token_guards_mutating_calls() {
         .await
         .unwrap();
     assert_eq!(r.status(), 202);
-    let r = http().get(format!("{base}/v1/jobs")).send().await.unwrap();
+    let r = get(format!("{base}/v1/jobs")).await;
     assert_eq!(r.status(), 200, "reads stay open");
-    let r = http()
-        .post(format!("{base}/v1/design"))
-        .body(example("design_utorque.json"))
-        .send()
-        .await
-        .unwrap();
+    let r = post_body(format!("{base}/v1/design"), example("design_utorque.json")).await;
     assert_eq!(r.status(), 200, "pure computations stay open");
-    let r = http()
-        .post(format!("{base}/v1/database"))
-        .body(example("database_coulomb.json"))
-        .send()
-        .await
-        .unwrap();
+    let r = post_body(
+        format!("{base}/v1/database"),
+        example("database_coulomb.json"),
+    )
+    .await;
     assert_eq!(r.status(), 401);
     s.shutdown().await.unwrap();
 }
@@ -364,24 +297,14 @@ async fn a_profile_database_is_built_once_and_reused() {
         let j = wait_for(&base, &id, 60.0, terminal).await;
         assert_eq!(j["state"], "succeeded", "{j}");
     }
-    let dbs: Value = http()
-        .get(format!("{base}/v1/databases"))
-        .send()
+    let dbs: Value = get(format!("{base}/v1/databases"))
         .await
-        .unwrap()
         .json()
         .await
         .unwrap();
     let list = dbs["databases"].as_array().unwrap();
     assert_eq!(list.len(), 1, "{dbs}");
-    let metrics = http()
-        .get(format!("{base}/metrics"))
-        .send()
-        .await
-        .unwrap()
-        .text()
-        .await
-        .unwrap();
+    let metrics = get(format!("{base}/metrics")).await.text().await.unwrap();
     assert!(
         metrics.contains("capsubot_databases_built_total 1\n"),
         "{metrics}"
@@ -400,11 +323,8 @@ async fn a_profile_database_is_built_once_and_reused() {
     );
     // The stored database is fetchable and equals a local build.
     let key = list[0]["key"].as_str().unwrap();
-    let body = http()
-        .get(format!("{base}/v1/databases/{key}"))
-        .send()
+    let body = get(format!("{base}/v1/databases/{key}"))
         .await
-        .unwrap()
         .text()
         .await
         .unwrap();
@@ -422,11 +342,8 @@ async fn a_profile_database_is_built_once_and_reused() {
 async fn every_documented_operation_is_routed() {
     let s = start().await;
     let base = format!("http://{}", s.addr);
-    let doc: Value = http()
-        .get(format!("{base}/openapi.json"))
-        .send()
+    let doc: Value = get(format!("{base}/openapi.json"))
         .await
-        .unwrap()
         .json()
         .await
         .unwrap();
@@ -463,7 +380,7 @@ async fn every_documented_operation_is_routed() {
             }
         }
     }
-    let ready = http().get(format!("{base}/readyz")).send().await.unwrap();
+    let ready = get(format!("{base}/readyz")).await;
     assert_eq!(ready.status(), 200);
     s.shutdown().await.unwrap();
 }
@@ -482,11 +399,7 @@ async fn higher_priority_runs_first() {
     };
     let low: Value = post("?priority=-5").await.unwrap().json().await.unwrap();
     let high: Value = post("?priority=7").await.unwrap().json().await.unwrap();
-    http()
-        .post(format!("{base}/v1/jobs/{busy}/cancel"))
-        .send()
-        .await
-        .unwrap();
+    post_body(format!("{base}/v1/jobs/{busy}/cancel"), "").await;
     let low = wait_for(&base, low["id"].as_str().unwrap(), 20.0, terminal).await;
     let high = wait_for(&base, high["id"].as_str().unwrap(), 20.0, terminal).await;
     assert!(
@@ -560,12 +473,7 @@ async fn oversized_bodies_are_refused() {
     let s = start_with(|c| c.body_limit = 1024).await;
     let base = format!("http://{}", s.addr);
     let big = format!("{{\"name\": \"{}\"}}", "x".repeat(4096));
-    let r = http()
-        .post(format!("{base}/v1/jobs"))
-        .body(big)
-        .send()
-        .await
-        .unwrap();
+    let r = post_body(format!("{base}/v1/jobs"), big).await;
     assert_eq!(r.status(), 413);
     s.shutdown().await.unwrap();
 }
@@ -588,7 +496,7 @@ async fn listing_pages_through_every_job_once() {
             Some(c) => format!("{base}/v1/jobs?limit=50&cursor={c}"),
             None => format!("{base}/v1/jobs?limit=50"),
         };
-        let page: Value = http().get(url).send().await.unwrap().json().await.unwrap();
+        let page: Value = get(url).await.json().await.unwrap();
         pages += 1;
         seen.extend(
             page["jobs"]
