@@ -114,7 +114,10 @@ pub async fn submit_id(base: &str, spec: &str) -> String {
 }
 
 /// POST a body, panicking on transport errors (the status is the caller's to check).
-pub async fn post_body(url: impl reqwest::IntoUrl, body: impl Into<reqwest::Body>) -> reqwest::Response {
+pub async fn post_body(
+    url: impl reqwest::IntoUrl,
+    body: impl Into<reqwest::Body>,
+) -> reqwest::Response {
     http().post(url).body(body).send().await.unwrap()
 }
 
