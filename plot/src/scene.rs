@@ -440,7 +440,10 @@ fn layout_panel(p: &Panel, ox: f64, oy: f64, pw: f64, ph: f64, out: &mut Vec<Pri
             bold: false,
         });
     }
-    for (v, label) in &p.hlines {
+    // Reference lines come in pairs (+k/-k, end stops, force limits): pairs alternate between
+    // the left and the right end so that close lines do not write over each other's labels,
+    // and a label sits outside its line (above the upper, below the lower).
+    for (i, (v, label)) in p.hlines.iter().enumerate() {
         out.push(Prim::Line {
             pts: vec![(x0, sy(*v)), (x0 + w, sy(*v))],
             color: REF,
@@ -449,12 +452,14 @@ fn layout_panel(p: &Panel, ox: f64, oy: f64, pw: f64, ph: f64, out: &mut Vec<Pri
             key: None,
             label: None,
         });
+        let left = (i / 2) % 2 == 0;
+        let upper = *v >= 0.5 * (ys.0 + ys.1);
         out.push(Prim::Text {
-            x: x0 + w - 4.0,
-            y: sy(*v) - 3.0,
+            x: if left { x0 + 4.0 } else { x0 + w - 4.0 },
+            y: if upper { sy(*v) - 3.0 } else { sy(*v) + 11.0 },
             s: label.clone(),
             size: 10.0,
-            anchor: Anchor::End,
+            anchor: if left { Anchor::Start } else { Anchor::End },
             rotate: false,
             bold: false,
         });
