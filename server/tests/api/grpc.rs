@@ -11,6 +11,18 @@ async fn client(addr: std::net::SocketAddr) -> SimulationClient<tonic::transport
         .unwrap()
 }
 
+/// Submits a spec and returns the queued job.
+async fn submit_job(
+    c: &mut SimulationClient<tonic::transport::Channel>,
+    spec_json: String,
+) -> pb::Job {
+    let req = pb::SubmitJobRequest {
+        spec_json,
+        ..Default::default()
+    };
+    c.submit_job(req).await.unwrap().into_inner().job.unwrap()
+}
+
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn submit_watch_and_fetch_over_grpc() {
     let s = start().await;
@@ -158,27 +170,9 @@ async fn grpc_queue_full_is_resource_exhausted() {
     .await;
     let base = format!("http://{}", s.addr);
     let mut c = client(s.addr).await;
-    let a = c
-        .submit_job(pb::SubmitJobRequest {
-            spec_json: slow_spec("a"),
-            ..Default::default()
-        })
-        .await
-        .unwrap()
-        .into_inner()
-        .job
-        .unwrap();
+    let a = submit_job(&mut c, slow_spec("a")).await;
     wait_for(&base, &a.id, 20.0, |j| j["state"] == "running").await;
-    let b = c
-        .submit_job(pb::SubmitJobRequest {
-            spec_json: slow_spec("b"),
-            ..Default::default()
-        })
-        .await
-        .unwrap()
-        .into_inner()
-        .job
-        .unwrap();
+    let b = submit_job(&mut c, slow_spec("b")).await;
     let e = c
         .submit_job(pb::SubmitJobRequest {
             spec_json: slow_spec("c"),
