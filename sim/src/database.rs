@@ -1,6 +1,8 @@
 //! The profile database (4.10)-(4.11): average velocities over a grid of (small, big)
 //! acceleration magnitudes, from the closed forms or from one simulated cycle per row.
 
+use std::ops::ControlFlow;
+
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
@@ -128,9 +130,25 @@ pub fn design_plant(
     }
 }
 
+/// Watches a database build; shared by the rows that run in parallel.
+pub trait BuildObserver: Sync {
+    /// Called after each row with the integration steps it took (0 for analytic rows).
+    /// `Break` stops the build with [`SimError::Cancelled`].
+    fn on_row(&self, _steps: u64) -> ControlFlow<()> {
+        ControlFlow::Continue(())
+    }
+}
+
+impl BuildObserver for () {}
+
 /// Builds every row; simulated rows run in parallel and are collected in grid order, so the
 /// result does not depend on the thread count.
 pub fn build(spec: &DatabaseSpec) -> Result<Database> {
+    build_observed(spec, &())
+}
+
+/// [`build`], reporting each row to `observer`, which may stop the build.
+pub fn build_observed(spec: &DatabaseSpec, observer: &dyn BuildObserver) -> Result<Database> {
     let dp = design_plant(&spec.plant, &spec.friction.ground, Some(&spec.actuator));
     let grid = |g: &GridSpec, profile: ProfileKind| -> Vec<(f64, f64, Vec<f64>, ProfileKind)> {
         let (ns, nb) = (spec::grid_count(g.small), spec::grid_count(g.big));
@@ -154,11 +172,17 @@ pub fn build(spec: &DatabaseSpec) -> Result<Database> {
     let rows: Vec<Row> = match spec.source {
         DatabaseSource::Analytic => points
             .iter()
-            .map(|(s, b, acc, p)| analytic_row(&dp, spec.design, *s, *b, acc, *p))
-            .collect(),
+            .map(|(s, b, acc, p)| {
+                let row = analytic_row(&dp, spec.design, *s, *b, acc, *p);
+                stop_if_asked(observer, 0).map(|()| row)
+            })
+            .collect::<Result<Vec<_>>>()?,
         DatabaseSource::Simulated => points
             .par_iter()
-            .map(|(s, b, acc, p)| simulated_row(spec, &dp, *s, *b, acc, *p))
+            .map(|(s, b, acc, p)| {
+                let (row, steps) = simulated_row(spec, &dp, *s, *b, acc, *p)?;
+                stop_if_asked(observer, steps).map(|()| row)
+            })
             .collect::<Result<Vec<_>>>()?,
     };
     let mut rows = rows;
@@ -170,6 +194,13 @@ pub fn build(spec: &DatabaseSpec) -> Result<Database> {
         utorque: rows,
         contrarium,
     })
+}
+
+fn stop_if_asked(observer: &dyn BuildObserver, steps: u64) -> Result<()> {
+    match observer.on_row(steps) {
+        ControlFlow::Continue(()) => Ok(()),
+        ControlFlow::Break(()) => Err(SimError::Cancelled { t: 0.0 }),
+    }
 }
 
 fn analytic_row(
@@ -197,7 +228,7 @@ fn analytic_row(
     }
 }
 
-/// One cycle with the spec's friction models, ideal drive, from rest.
+/// One cycle with the spec's friction models, ideal drive, from rest; with its steps.
 fn simulated_row(
     spec: &DatabaseSpec,
     dp: &DesignPlant,
@@ -205,10 +236,10 @@ fn simulated_row(
     big: f64,
     acc: &[f64],
     p: ProfileKind,
-) -> Result<Row> {
+) -> Result<(Row, u64)> {
     let mut row = analytic_row(dp, spec.design, small, big, acc, p);
     if row.cycle_time.is_nan() || row.cycle_time <= 0.0 {
-        return Ok(row);
+        return Ok((row, 0));
     }
     let job = JobSpec {
         name: String::new(),
@@ -265,5 +296,5 @@ fn simulated_row(
         ));
     }
     row.feasible = row.violations.is_empty();
-    Ok(row)
+    Ok((row, r.summary.steps))
 }

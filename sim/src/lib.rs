@@ -8,8 +8,10 @@
 //! Invariant: this crate does no I/O, never awaits, never reads a clock and has no global
 //! state. The same normalized spec gives bit-identical results on any thread count.
 
+pub mod bounds;
 pub mod database;
 pub mod error;
+pub mod footprint;
 pub mod friction;
 pub mod integrate;
 pub mod linearize;

@@ -11,9 +11,10 @@ use std::ops::{Add, Div, Mul, Neg, Sub};
 use nalgebra::DMatrix;
 use serde::{Deserialize, Serialize};
 
+use crate::bounds;
 use crate::error::Result;
 use crate::friction::Law;
-use crate::spec::{self, FrictionPair, FrictionSpec, PlantSpec, check_finite, check_pos};
+use crate::spec::{self, FrictionPair, FrictionSpec, PlantSpec};
 
 /// What to linearize, and where.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -67,18 +68,22 @@ impl LinearizeSpec {
     pub fn normalize(mut self) -> Result<LinearizeSpec> {
         self.plant.normalize("plant")?;
         self.friction.normalize("friction")?;
-        check_pos("sharpness", self.sharpness)?;
+        bounds::check("sharpness", self.sharpness, bounds::SHARPNESS)?;
         let o = &self.operating_point;
-        for (name, v) in [
-            ("capsule_position", o.capsule_position),
-            ("capsule_velocity", o.capsule_velocity),
-            ("ground_bristle", o.ground_bristle),
-            ("inner_position", o.inner_position),
-            ("inner_velocity", o.inner_velocity),
-            ("inner_bristle", o.inner_bristle),
-            ("force", o.force),
+        for (name, v, bound) in [
+            ("capsule_position", o.capsule_position, bounds::POSITION),
+            ("capsule_velocity", o.capsule_velocity, bounds::VELOCITY),
+            (
+                "ground_bristle",
+                o.ground_bristle,
+                bounds::BRISTLE_DEFLECTION,
+            ),
+            ("inner_position", o.inner_position, bounds::POSITION),
+            ("inner_velocity", o.inner_velocity, bounds::VELOCITY),
+            ("inner_bristle", o.inner_bristle, bounds::BRISTLE_DEFLECTION),
+            ("force", o.force, bounds::OPERATING_FORCE),
         ] {
-            check_finite(&format!("operating_point.{name}"), v)?;
+            bounds::check(&format!("operating_point.{name}"), v, bound)?;
         }
         for (name, f) in [
             ("ground", &self.friction.ground),

@@ -33,6 +33,10 @@ pub struct Progress {
     pub tracking_error: Option<f64>,
     /// Integration steps so far.
     pub steps: u64,
+    /// Output samples stored so far.
+    pub samples: u64,
+    /// Cycle, segment and event records stored so far.
+    pub records: u64,
 }
 
 /// Receives progress; `Break` cancels the run. `()` is the no-op observer.
@@ -623,6 +627,8 @@ impl<'a> Runner<'a> {
             segment: self.segment,
             tracking_error: self.spec.path.as_ref().map(|_| self.y[model::XM] - desired),
             steps: self.integ.stats.steps,
+            samples: self.next_sample,
+            records: (self.cycles.len() + self.segments.len() + self.events.len()) as u64,
         };
         if self.observer.on_progress(&p).is_break() {
             return Err(SimError::Cancelled { t });

@@ -5,7 +5,11 @@
 use serde::{Deserialize, Serialize};
 use sha2::{Digest, Sha256};
 
+use crate::bounds;
 use crate::error::{Result, SimError};
+
+/// Longest job name [characters]: names are shown in every listing row.
+pub const MAX_NAME_CHARS: usize = 200;
 
 /// Standard gravity [m/s^2], the default of `plant.gravity`.
 pub const STANDARD_GRAVITY: f64 = 9.81;
@@ -14,7 +18,7 @@ pub const STANDARD_GRAVITY: f64 = 9.81;
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct JobSpec {
-    /// Free-form label shown in listings. Default: empty.
+    /// Free-form label shown in listings, at most 200 characters. Default: empty.
     #[serde(default)]
     pub name: String,
     pub plant: PlantSpec,
@@ -180,7 +184,7 @@ impl FrictionSpec {
         match self {
             FrictionSpec::None => {}
             FrictionSpec::Coulomb { mu, mu_static } => {
-                check_nonneg(&format!("{path}.mu"), *mu)?;
+                bounds::check(&format!("{path}.mu"), *mu, bounds::FRICTION_COEFFICIENT)?;
                 let s = *mu_static.get_or_insert(*mu);
                 check_static(path, *mu, s)?;
             }
@@ -191,12 +195,16 @@ impl FrictionSpec {
                 delta,
                 viscous,
             } => {
-                check_nonneg(&format!("{path}.mu"), *mu)?;
+                bounds::check(&format!("{path}.mu"), *mu, bounds::FRICTION_COEFFICIENT)?;
                 let s = *mu_static.get_or_insert(*mu);
                 check_static(path, *mu, s)?;
-                check_pos(&format!("{path}.stribeck_velocity"), *stribeck_velocity)?;
-                check_pos(&format!("{path}.delta"), *delta)?;
-                check_nonneg(&format!("{path}.viscous"), *viscous)?;
+                bounds::check(
+                    &format!("{path}.stribeck_velocity"),
+                    *stribeck_velocity,
+                    bounds::STRIBECK_VELOCITY,
+                )?;
+                bounds::check(&format!("{path}.delta"), *delta, bounds::STRIBECK_DELTA)?;
+                bounds::check(&format!("{path}.viscous"), *viscous, bounds::VISCOUS)?;
             }
             FrictionSpec::Lugre {
                 mu,
@@ -208,13 +216,22 @@ impl FrictionSpec {
                 z0,
             } => {
                 check_pos(&format!("{path}.mu"), *mu)?;
+                bounds::check(&format!("{path}.mu"), *mu, bounds::FRICTION_COEFFICIENT)?;
                 let s = *mu_static.get_or_insert(*mu);
                 check_static(path, *mu, s)?;
-                check_pos(&format!("{path}.stribeck_velocity"), *stribeck_velocity)?;
-                check_pos(&format!("{path}.sigma0"), *sigma0)?;
-                check_nonneg(&format!("{path}.sigma1"), *sigma1)?;
-                check_nonneg(&format!("{path}.sigma2"), *sigma2)?;
-                check_finite(&format!("{path}.z0"), *z0)?;
+                bounds::check(
+                    &format!("{path}.stribeck_velocity"),
+                    *stribeck_velocity,
+                    bounds::STRIBECK_VELOCITY,
+                )?;
+                bounds::check(
+                    &format!("{path}.sigma0"),
+                    *sigma0,
+                    bounds::BRISTLE_STIFFNESS,
+                )?;
+                bounds::check(&format!("{path}.sigma1"), *sigma1, bounds::BRISTLE_DAMPING)?;
+                bounds::check(&format!("{path}.sigma2"), *sigma2, bounds::VISCOUS)?;
+                bounds::check(&format!("{path}.z0"), *z0, bounds::BRISTLE_DEFLECTION)?;
             }
         }
         Ok(())
@@ -222,7 +239,11 @@ impl FrictionSpec {
 }
 
 fn check_static(path: &str, mu: f64, mu_static: f64) -> Result<()> {
-    check_nonneg(&format!("{path}.mu_static"), mu_static)?;
+    bounds::check(
+        &format!("{path}.mu_static"),
+        mu_static,
+        bounds::FRICTION_COEFFICIENT,
+    )?;
     if mu_static < mu {
         return Err(SimError::invalid(
             format!("{path}.mu_static"),
@@ -441,16 +462,14 @@ impl GridSpec {
         for (name, g) in [("small", self.small), ("big", self.big)] {
             let p = format!("{path}.{name}");
             for (i, v) in g.iter().enumerate() {
-                check_finite(&format!("{p}[{i}]"), *v)?;
+                bounds::check(&format!("{p}[{i}]"), *v, bounds::ACCELERATION)?;
             }
-            check_pos(&format!("{p}[0]"), g[0])?;
             if g[1] < g[0] {
                 return Err(SimError::invalid(
                     format!("{p}[1]"),
                     format!("must be >= min ({}), got {}", g[0], g[1]),
                 ));
             }
-            check_pos(&format!("{p}[2]"), g[2])?;
             if grid_count(g) > 10_000 {
                 return Err(SimError::invalid(
                     p,
@@ -651,11 +670,19 @@ impl Default for IntegratorSpec {
 
 impl IntegratorSpec {
     pub fn normalize(&self, path: &str) -> Result<()> {
-        check_pos(&format!("{path}.dt"), self.dt)?;
-        check_pos(&format!("{path}.rtol"), self.rtol)?;
-        check_pos(&format!("{path}.atol"), self.atol)?;
-        check_pos(&format!("{path}.max_step"), self.max_step)?;
-        check_pos(&format!("{path}.output_dt"), self.output_dt)?;
+        bounds::check(&format!("{path}.dt"), self.dt, bounds::TIME_STEP)?;
+        bounds::check(&format!("{path}.rtol"), self.rtol, bounds::RTOL)?;
+        bounds::check(&format!("{path}.atol"), self.atol, bounds::ATOL)?;
+        bounds::check(
+            &format!("{path}.max_step"),
+            self.max_step,
+            bounds::TIME_STEP,
+        )?;
+        bounds::check(
+            &format!("{path}.output_dt"),
+            self.output_dt,
+            bounds::TIME_STEP,
+        )?;
         if self.max_steps == 0 {
             return Err(SimError::invalid(
                 format!("{path}.max_steps"),
@@ -668,9 +695,17 @@ impl IntegratorSpec {
 
 impl PlantSpec {
     pub fn normalize(&mut self, path: &str) -> Result<()> {
-        check_pos(&format!("{path}.capsule_mass"), self.capsule_mass)?;
-        check_pos(&format!("{path}.inner_mass"), self.inner_mass)?;
-        check_pos(&format!("{path}.half_stroke"), self.half_stroke)?;
+        bounds::check(
+            &format!("{path}.capsule_mass"),
+            self.capsule_mass,
+            bounds::MASS,
+        )?;
+        bounds::check(&format!("{path}.inner_mass"), self.inner_mass, bounds::MASS)?;
+        bounds::check(
+            &format!("{path}.half_stroke"),
+            self.half_stroke,
+            bounds::HALF_STROKE,
+        )?;
         let e = *self.end_stop.get_or_insert(self.half_stroke + 1e-3);
         check_finite(&format!("{path}.end_stop"), e)?;
         if e < self.half_stroke {
@@ -679,7 +714,17 @@ impl PlantSpec {
                 format!("must be >= half_stroke ({}), got {e}", self.half_stroke),
             ));
         }
-        check_nonneg(&format!("{path}.gravity"), self.gravity)?;
+        if e - self.half_stroke > bounds::END_STOP_MARGIN.hi {
+            return Err(SimError::invalid(
+                format!("{path}.end_stop"),
+                format!(
+                    "must be at most {} m beyond half_stroke ({}), got {e}",
+                    bounds::END_STOP_MARGIN.hi,
+                    self.half_stroke
+                ),
+            ));
+        }
+        bounds::check(&format!("{path}.gravity"), self.gravity, bounds::GRAVITY)?;
         Ok(())
     }
 
@@ -704,8 +749,12 @@ impl PlantSpec {
 
 impl ActuatorSpec {
     pub fn normalize(&self, path: &str) -> Result<()> {
-        check_pos(&format!("{path}.max_force"), self.max_force)?;
-        check_pos(&format!("{path}.max_acceleration"), self.max_acceleration)?;
+        bounds::check(&format!("{path}.max_force"), self.max_force, bounds::FORCE)?;
+        bounds::check(
+            &format!("{path}.max_acceleration"),
+            self.max_acceleration,
+            bounds::ACCELERATION,
+        )?;
         Ok(())
     }
 }
@@ -731,7 +780,7 @@ pub(crate) fn check_accelerations(path: &str, profile: ProfileKind, acc: &[f64])
         ));
     }
     for (i, a) in acc.iter().enumerate() {
-        check_pos(&format!("{path}[{i}]"), *a)?;
+        bounds::check(&format!("{path}[{i}]"), *a, bounds::ACCELERATION)?;
     }
     Ok(())
 }
@@ -744,15 +793,22 @@ impl JobSpec {
 
     /// Fills every default and validates every field. Idempotent.
     pub fn normalize(mut self) -> Result<JobSpec> {
+        let name_chars = self.name.chars().count();
+        if name_chars > MAX_NAME_CHARS {
+            return Err(SimError::invalid(
+                "name",
+                format!("must be at most {MAX_NAME_CHARS} characters, got {name_chars}"),
+            ));
+        }
         self.plant.normalize("plant")?;
         self.friction.normalize("friction")?;
         self.actuator.normalize("actuator")?;
         let p = &self.planner;
-        check_pos("planner.segment_time", p.segment_time)?;
+        bounds::check("planner.segment_time", p.segment_time, bounds::SEGMENT_TIME)?;
         p.utorque_grid.normalize("planner.utorque_grid")?;
         p.contrarium_grid.normalize("planner.contrarium_grid")?;
-        check_nonneg("controller.k1", self.controller.k1)?;
-        check_nonneg("controller.k2", self.controller.k2)?;
+        bounds::check("controller.k1", self.controller.k1, bounds::GAIN_VELOCITY)?;
+        bounds::check("controller.k2", self.controller.k2, bounds::GAIN_POSITION)?;
         self.integrator.normalize("integrator")?;
         match (&self.path, &mut self.motion) {
             (Some(_), Some(_)) => {
@@ -774,7 +830,7 @@ impl JobSpec {
                 }
                 for (i, [t, x]) in w.iter().enumerate() {
                     check_finite(&format!("path.waypoints[{i}][0]"), *t)?;
-                    check_finite(&format!("path.waypoints[{i}][1]"), *x)?;
+                    bounds::check(&format!("path.waypoints[{i}][1]"), *x, bounds::POSITION)?;
                 }
                 if w[0][0] != 0.0 {
                     return Err(SimError::invalid(
@@ -827,13 +883,7 @@ impl JobSpec {
                     b.design.get_or_insert(self.planner.design);
                 }
                 if let Some(d) = self.duration {
-                    check_pos("duration", d)?;
-                    if d > 1e5 {
-                        return Err(SimError::invalid(
-                            "duration",
-                            format!("must be <= 1e5 s, got {d}"),
-                        ));
-                    }
+                    bounds::check("duration", d, bounds::DURATION)?;
                 }
             }
         }
@@ -853,21 +903,68 @@ pub fn hash_json<T: Serialize>(value: &T) -> String {
     digest.iter().map(|b| format!("{b:02x}")).collect()
 }
 
-/// Deserializes with the JSON path of the failing field in the error.
+/// Deserializes one JSON document (nothing but whitespace after it), naming the JSON path of
+/// the first bad field in the error; syntax errors name the line and column instead.
 pub fn parse_json<T: serde::de::DeserializeOwned>(text: &str) -> Result<T> {
     let de = &mut serde_json::Deserializer::from_str(text);
-    serde_path_to_error::deserialize(de).map_err(|e| {
-        let path = e.path().to_string();
+    let value = serde_path_to_error::deserialize(&mut *de)
+        .map_err(|e| (e.path().to_string(), e.into_inner()))
+        .and_then(|v| de.end().map(|()| v).map_err(|e| (".".to_string(), e)));
+    value.map_err(|(path, inner)| {
+        if inner.is_syntax() || inner.is_eof() {
+            // serde_json's message ends with " at line L column C".
+            return SimError::invalid("(document)", format!("invalid JSON: {inner}"));
+        }
         let path = if path == "." {
             "(document)".to_string()
         } else {
-            path
+            tagged_field_path(text, path, &inner.to_string())
         };
-        let inner = e.into_inner();
-        let msg = inner.to_string();
-        // serde_json appends " at line L column C"; keep it, it helps with files.
-        SimError::invalid(path, msg)
+        SimError::invalid(path, inner.to_string())
     })
+}
+
+/// serde buffers an internally tagged block (`{"model": "coulomb", "mu": ...}`) before it
+/// reads the fields, so an error inside one names only the block. Finds the field: the one
+/// that a missing/unknown-field message quotes, else the first non-numeric value (every
+/// field of a friction block but `model` is a number).
+fn tagged_field_path(text: &str, path: String, msg: &str) -> String {
+    let Ok(doc) = serde_json::from_str::<serde_json::Value>(text) else {
+        return path;
+    };
+    let mut node = &doc;
+    for seg in path.split('.') {
+        let next = match seg.strip_suffix(']').and_then(|s| s.split_once('[')) {
+            Some((key, idx)) => node
+                .get(key)
+                .and_then(|n| n.get(idx.parse::<usize>().ok()?)),
+            None => node.get(seg),
+        };
+        match next {
+            Some(n) => node = n,
+            None => return path,
+        }
+    }
+    let Some(block) = node.as_object().filter(|o| o.contains_key("model")) else {
+        return path;
+    };
+    for prefix in ["missing field `", "unknown field `"] {
+        if let Some(rest) = msg.strip_prefix(prefix)
+            && let Some((field, _)) = rest.split_once('`')
+        {
+            return format!("{path}.{field}");
+        }
+    }
+    if msg.contains("unknown variant") || msg.contains("missing field `model`") {
+        return format!("{path}.model");
+    }
+    match block
+        .iter()
+        .find(|(k, v)| k.as_str() != "model" && !v.is_number())
+    {
+        Some((k, _)) => format!("{path}.{k}"),
+        None => path,
+    }
 }
 
 pub(crate) fn check_finite(path: &str, v: f64) -> Result<()> {
@@ -884,14 +981,6 @@ pub(crate) fn check_pos(path: &str, v: f64) -> Result<()> {
     check_finite(path, v)?;
     if v <= 0.0 {
         return Err(SimError::invalid(path, format!("must be > 0, got {v}")));
-    }
-    Ok(())
-}
-
-pub(crate) fn check_nonneg(path: &str, v: f64) -> Result<()> {
-    check_finite(path, v)?;
-    if v < 0.0 {
-        return Err(SimError::invalid(path, format!("must be >= 0, got {v}")));
     }
     Ok(())
 }

@@ -3,6 +3,7 @@
 //! Every physics test compares the simulator against an independent computation (a closed
 //! form, a second method, a conservation law) with the tolerance stated next to it.
 
+mod admission;
 mod common;
 mod determinism;
 mod friction;

@@ -60,12 +60,12 @@ fn every_field_is_validated() {
     check(
         set("/plant/capsule_mass", json!(-1)),
         "plant.capsule_mass",
-        "must be > 0, got -1",
+        "must be within [1e-6, 1000] kg, got -1",
     );
     check(
         set("/plant/inner_mass", json!(0)),
         "plant.inner_mass",
-        "must be > 0",
+        "must be within",
     );
     check(
         set("/plant/half_stroke", json!("9 mm")),
@@ -80,7 +80,7 @@ fn every_field_is_validated() {
     check(
         set("/plant/gravity", json!(-9.81)),
         "plant.gravity",
-        "must be >= 0",
+        "must be within",
     );
     check(
         set("/plant/ground_load", json!("moon")),
@@ -105,7 +105,7 @@ fn every_field_is_validated() {
     check(
         set("/friction/ground/mu", json!(-0.1)),
         "friction.ground.mu",
-        "must be >= 0",
+        "must be within",
     );
     check(
         insert("/friction/ground", "mu_static", json!(0.05)),
@@ -114,13 +114,13 @@ fn every_field_is_validated() {
     );
     check(
         insert("/friction/ground", "sigma0", json!(1)),
-        "friction.ground",
+        "friction.ground.sigma0",
         "unknown field `sigma0`",
     );
     check(
         set("/friction/inner/mu", json!(-1)),
         "friction.inner.mu",
-        "must be >= 0",
+        "must be within",
     );
     let stribeck = |k: &'static str, val: Value| {
         move |v: &mut Value| {
@@ -131,17 +131,17 @@ fn every_field_is_validated() {
     check(
         stribeck("stribeck_velocity", json!(0)),
         "friction.ground.stribeck_velocity",
-        "must be > 0",
+        "must be within",
     );
     check(
         stribeck("delta", json!(-2)),
         "friction.ground.delta",
-        "must be > 0",
+        "must be within",
     );
     check(
         stribeck("viscous", json!(-1)),
         "friction.ground.viscous",
-        "must be >= 0",
+        "must be within",
     );
     let lugre = |k: &'static str, val: Value| {
         move |v: &mut Value| {
@@ -153,33 +153,33 @@ fn every_field_is_validated() {
     check(
         lugre("stribeck_velocity", json!(-1)),
         "friction.inner.stribeck_velocity",
-        "must be > 0",
+        "must be within",
     );
     check(
         lugre("sigma0", json!(0)),
         "friction.inner.sigma0",
-        "must be > 0",
+        "must be within",
     );
     check(
         lugre("sigma1", json!(-1)),
         "friction.inner.sigma1",
-        "must be >= 0",
+        "must be within",
     );
     check(
         lugre("sigma2", json!(-1)),
         "friction.inner.sigma2",
-        "must be >= 0",
+        "must be within",
     );
-    check(lugre("z0", json!("x")), "friction.inner", "invalid type");
+    check(lugre("z0", json!("x")), "friction.inner.z0", "invalid type");
     check(
         set("/actuator/max_force", json!(0)),
         "actuator.max_force",
-        "must be > 0",
+        "must be within",
     );
     check(
         set("/actuator/max_acceleration", json!(-30)),
         "actuator.max_acceleration",
-        "must be > 0",
+        "must be within",
     );
     check(
         set("/path/waypoints", json!([[0, 0]])),
@@ -204,7 +204,7 @@ fn every_field_is_validated() {
     check(
         set("/planner/segment_time", json!(0)),
         "planner.segment_time",
-        "must be > 0",
+        "must be within",
     );
     check(
         set("/planner/feedback", json!("sideways")),
@@ -229,7 +229,7 @@ fn every_field_is_validated() {
     check(
         set("/planner/utorque_grid/small", json!([1, 7, 0])),
         "planner.utorque_grid.small[2]",
-        "must be > 0",
+        "must be within",
     );
     check(
         set("/planner/utorque_grid/big", json!([10, 5, 1])),
@@ -239,10 +239,10 @@ fn every_field_is_validated() {
     check(
         set("/planner/contrarium_grid/small", json!([-1, 7, 0.5])),
         "planner.contrarium_grid.small[0]",
-        "must be > 0",
+        "must be within",
     );
     check(
-        set("/planner/contrarium_grid/big", json!([1, 1e9, 1])),
+        set("/planner/contrarium_grid/big", json!([1, 1e5, 1])),
         "planner.contrarium_grid.big",
         "more than 10000",
     );
@@ -254,12 +254,12 @@ fn every_field_is_validated() {
     check(
         set("/controller/k1", json!(-600)),
         "controller.k1",
-        "must be >= 0",
+        "must be within",
     );
     check(
         set("/controller/k2", json!(-1)),
         "controller.k2",
-        "must be >= 0",
+        "must be within",
     );
     check(
         set("/controller/compensation", json!("magic")),
@@ -274,27 +274,27 @@ fn every_field_is_validated() {
     check(
         insert("/integrator", "dt", json!(0)),
         "integrator.dt",
-        "must be > 0",
+        "must be within",
     );
     check(
         insert("/integrator", "rtol", json!(0)),
         "integrator.rtol",
-        "must be > 0",
+        "must be within",
     );
     check(
         insert("/integrator", "atol", json!(-1)),
         "integrator.atol",
-        "must be > 0",
+        "must be within",
     );
     check(
         insert("/integrator", "max_step", json!(0)),
         "integrator.max_step",
-        "must be > 0",
+        "must be within",
     );
     check(
         set("/integrator/output_dt", json!(0)),
         "integrator.output_dt",
-        "must be > 0",
+        "must be within",
     );
     check(
         insert("/integrator", "max_steps", json!(0)),
@@ -341,7 +341,7 @@ fn motion_fields_are_validated() {
     motion(
         set("/motion/0/accelerations", json!([5, -20, 20, 5])),
         "motion[0].accelerations[1]",
-        "must be > 0",
+        "must be within",
     );
     motion(
         set("/motion/0/cycles", json!(0)),
@@ -359,7 +359,11 @@ fn motion_fields_are_validated() {
         "unknown variant",
     );
     motion(set("/motion", json!([])), "motion", "at least one block");
-    motion(insert("", "duration", json!(-1)), "duration", "must be > 0");
+    motion(
+        insert("", "duration", json!(-1)),
+        "duration",
+        "must be within",
+    );
     motion(
         insert("", "path", json!({"waypoints": [[0, 0], [1, 0]]})),
         "motion",
@@ -388,7 +392,7 @@ fn design_database_and_linearize_specs_are_validated() {
     );
     assert!(
         design(&|v| v["accelerations"] = json!([5, 20, 0, 5]))
-            .starts_with("accelerations[2]: must be > 0")
+            .starts_with("accelerations[2]: must be within")
     );
     assert!(
         design(&|v| v["start_relative_position"] = json!(0.5))
@@ -397,7 +401,7 @@ fn design_database_and_linearize_specs_are_validated() {
     assert!(design(&|v| v["profile"] = json!("sideways")).starts_with("profile: unknown variant"));
     assert!(
         design(&|v| v["friction"]["ground"]["mu"] = json!(-1))
-            .starts_with("friction.ground.mu: must be >= 0")
+            .starts_with("friction.ground.mu: must be within")
     );
     let db = |edit: &dyn Fn(&mut Value)| {
         let mut v: Value = serde_json::from_str(&example("database_coulomb.json")).unwrap();
@@ -409,10 +413,11 @@ fn design_database_and_linearize_specs_are_validated() {
     assert!(db(&|v| v["source"] = json!("guess")).starts_with("source: unknown variant"));
     assert!(
         db(&|v| v["utorque_grid"]["big"] = json!([10, 30, -1]))
-            .starts_with("utorque_grid.big[2]: must be > 0")
+            .starts_with("utorque_grid.big[2]: must be within")
     );
     assert!(
-        db(&|v| v["plant"]["inner_mass"] = json!(-1)).starts_with("plant.inner_mass: must be > 0")
+        db(&|v| v["plant"]["inner_mass"] = json!(-1))
+            .starts_with("plant.inner_mass: must be within")
     );
     let lin = |edit: &dyn Fn(&mut Value)| {
         let mut v: Value = serde_json::from_str(&example("linearize_coulomb.json")).unwrap();
@@ -421,7 +426,7 @@ fn design_database_and_linearize_specs_are_validated() {
             .and_then(LinearizeSpec::normalize)
             .map(|_| ()))
     };
-    assert!(lin(&|v| v["sharpness"] = json!(0)).starts_with("sharpness: must be > 0"));
+    assert!(lin(&|v| v["sharpness"] = json!(0)).starts_with("sharpness: must be within"));
     assert!(
         lin(&|v| v["operating_point"] = json!({"speed": 1}))
             .starts_with("operating_point.speed: unknown field")
