@@ -78,7 +78,7 @@ fn bad_spec_exits_2_naming_the_field() {
     assert_eq!(o.status.code(), Some(2));
     let err = stderr(&o);
     assert!(
-        err.contains("plant.capsule_mass: must be > 0, got -1"),
+        err.contains("plant.capsule_mass: must be within [1e-6, 1000] kg, got -1"),
         "{err}"
     );
     assert_eq!(err.trim_end().lines().count(), 1, "one clear line: {err}");
@@ -147,4 +147,20 @@ fn linearize_reports_names_and_matrices() {
     assert_eq!(v["a"].as_array().unwrap().len(), 6);
     assert_eq!(v["eigenvalues"].as_array().unwrap().len(), 6);
     assert_eq!(v["controllability_rank"], Value::from(4));
+}
+
+#[test]
+fn trailing_data_after_the_spec_exits_2() {
+    let text =
+        std::fs::read_to_string(format!("{}/examples/utorque_forward_cycle.json", root())).unwrap();
+    for bad in [format!("{text} xyz"), format!("{text}{text}")] {
+        let o = capsubot(&["simulate", "-"], Some(&bad));
+        assert_eq!(o.status.code(), Some(2));
+        let err = stderr(&o);
+        assert!(
+            err.contains("(document): invalid JSON: trailing characters at line"),
+            "{err}"
+        );
+        assert!(o.stdout.is_empty());
+    }
 }

@@ -122,7 +122,7 @@ async fn cancel_and_clear_errors() {
     let o = cli(&addr, &["--token", "tok", "submit", bad.to_str().unwrap()]).await;
     assert_eq!(o.status.code(), Some(2));
     assert!(
-        err(&o).contains("plant.capsule_mass: must be > 0, got -1"),
+        err(&o).contains("plant.capsule_mass: must be within [1e-6, 1000] kg, got -1"),
         "{}",
         err(&o)
     );

@@ -1,6 +1,8 @@
 //! The capsubot.v1 gRPC API: messages, server trait and client, generated at build time.
 #![allow(clippy::all, missing_debug_implementations, rust_2018_idioms)]
 
+pub mod codec;
+
 pub mod v1 {
     tonic::include_proto!("capsubot.v1");
 

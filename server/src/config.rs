@@ -30,9 +30,40 @@ pub struct Config {
     /// Most integration steps one job may take (estimated before running, enforced while running).
     #[arg(long, env = "CAPSUBOT_MAX_STEPS", default_value_t = 50_000_000)]
     pub max_steps: u64,
+    /// Largest result one job may produce [bytes of the served JSON document]: estimated at
+    /// submission (samples x columns, cycle records), enforced while running. Default 256 MiB.
+    #[arg(long, env = "CAPSUBOT_MAX_RESULT_BYTES", default_value_t = 256 * 1024 * 1024)]
+    pub max_result_bytes: u64,
+    /// Most rows of one profile database (both grids together), checked at submission.
+    #[arg(long, env = "CAPSUBOT_MAX_DATABASE_ROWS", default_value_t = 100_000)]
+    pub max_database_rows: u64,
+    /// Attempts a job gets: a run that loses its worker (crash, kill, out of memory) or meets
+    /// an infrastructure fault uses one; after the last the job fails. Default 3.
+    #[arg(long, env = "CAPSUBOT_MAX_ATTEMPTS", default_value_t = 3, value_parser = clap::value_parser!(i64).range(1..=100))]
+    pub max_attempts: i64,
     /// Bearer token required by every mutating call (HTTP and gRPC). Unset: no authentication.
     #[arg(long, env = "CAPSUBOT_AUTH_TOKEN", hide_env_values = true)]
     pub auth_token: Option<String>,
+    /// Require the token for reads too (job specs, results, databases, the dashboard); only
+    /// /healthz, /readyz and /metrics stay open. Needs --auth-token.
+    #[arg(long, env = "CAPSUBOT_AUTH_READS", requires = "auth_token")]
+    pub auth_reads: bool,
+    /// Time a client has to send a request's headers, and most idle time between requests
+    /// on a kept-alive HTTP/1.1 connection [s].
+    #[arg(long, env = "CAPSUBOT_HEADER_TIMEOUT_SECONDS", default_value_t = 10.0)]
+    pub header_timeout_seconds: f64,
+    /// A connection with no bytes in either direction for this long is closed gracefully
+    /// (requests in flight finish first) [s].
+    #[arg(long, env = "CAPSUBOT_IDLE_TIMEOUT_SECONDS", default_value_t = 120.0)]
+    pub idle_timeout_seconds: f64,
+    /// Interval of HTTP/2 keep-alive pings [s]; a peer that does not answer within the same
+    /// time is disconnected.
+    #[arg(long, env = "CAPSUBOT_HTTP2_KEEPALIVE_SECONDS", default_value_t = 30.0)]
+    pub http2_keepalive_seconds: f64,
+    /// Most open client connections; beyond it new connections are closed at once. Also
+    /// capped by the file-descriptor limit (less a reserve of 128).
+    #[arg(long, env = "CAPSUBOT_MAX_CONNECTIONS", default_value_t = 4096)]
+    pub max_connections: usize,
     /// Lease of a running job [s]; a job whose lease expires (a crashed server) is queued again.
     #[arg(long, env = "CAPSUBOT_LEASE_SECONDS", default_value_t = 15.0)]
     pub lease_seconds: f64,
@@ -69,5 +100,19 @@ impl Config {
 
     pub fn shutdown_grace(&self) -> Duration {
         Duration::from_secs_f64(self.shutdown_grace_seconds.max(0.0))
+    }
+}
+
+impl Config {
+    pub fn header_timeout(&self) -> Duration {
+        Duration::from_secs_f64(self.header_timeout_seconds.max(0.1))
+    }
+
+    pub fn idle_timeout(&self) -> Duration {
+        Duration::from_secs_f64(self.idle_timeout_seconds.max(0.1))
+    }
+
+    pub fn http2_keepalive(&self) -> Duration {
+        Duration::from_secs_f64(self.http2_keepalive_seconds.max(1.0))
     }
 }

@@ -15,8 +15,8 @@ use capsubot_sim::{JobSpec, SimResult};
 use serde::Deserialize;
 
 use crate::error::{ApiError, ApiResult};
+use crate::job::JobState;
 use crate::service::{AppState, JobView};
-use crate::store;
 
 pub fn router() -> Router<AppState> {
     Router::new()
@@ -34,7 +34,7 @@ fn esc(s: &str) -> String {
         .replace('"', "&quot;")
 }
 
-const STYLE: &str = r#"
+pub const STYLE: &str = r#"
 body { font-family: system-ui, -apple-system, "Segoe UI", Roboto, "DejaVu Sans", sans-serif; margin: 0; color: #1a1a1a; background: #fff; }
 header { background: #16324f; color: #fff; padding: 0.6rem 1.2rem; display: flex; gap: 1.5rem; align-items: baseline; }
 header a { color: #fff; } header h1 { font-size: 1.2rem; margin: 0; }
@@ -75,7 +75,7 @@ fn summary_f(j: &JobView, path: &[&str]) -> Option<f64> {
 }
 
 fn state_cell(j: &JobView) -> String {
-    let live = matches!(j.state.as_str(), "queued" | "running");
+    let live = !j.state.is_terminal();
     format!(
         "<span class=\"state {s}\" data-state=\"{s}\">{s}</span>{}",
         if live {
@@ -87,12 +87,12 @@ fn state_cell(j: &JobView) -> String {
         } else {
             String::new()
         },
-        s = esc(&j.state)
+        s = j.state
     )
 }
 
 /// Live updates: every `progress[data-job]` follows its job's event stream.
-const LIVE_JS: &str = r#"<script>
+pub const LIVE_SCRIPT: &str = r#"
 for (const bar of document.querySelectorAll('progress[data-job]')) {
   const id = bar.dataset.job;
   const es = new EventSource('/v1/jobs/' + id + '/events');
@@ -105,7 +105,27 @@ for (const bar of document.querySelectorAll('progress[data-job]')) {
     if (document.body.dataset.reloadOnFinish) { location.reload(); }
   });
 }
-</script>"#;
+"#;
+
+fn live_js() -> String {
+    format!("<script>{LIVE_SCRIPT}</script>")
+}
+
+/// The sign-in page of --auth-reads: one password field; the token goes into a cookie.
+pub(crate) fn login_form(error: Option<&str>) -> Html<String> {
+    let err = error.map_or(String::new(), |e| {
+        format!("<p class=\"warn\" role=\"alert\">{}</p>", esc(e))
+    });
+    page(
+        "Sign in",
+        &format!(
+            "<h2>Sign in</h2>{err}<form method=\"post\" action=\"/login\">\
+             <label for=\"token\">Access token <input id=\"token\" name=\"token\" type=\"password\" autocomplete=\"current-password\" required></label> \
+             <button type=\"submit\">Sign in</button></form>"
+        ),
+        "",
+    )
+}
 
 #[derive(Debug, Deserialize)]
 struct IndexQuery {
@@ -125,7 +145,7 @@ async fn index(
     let mut b = String::new();
     b.push_str("<h2>Jobs</h2><form class=\"filters\" method=\"get\" action=\"/\">");
     b.push_str("<label for=\"f-state\">State<select id=\"f-state\" name=\"state\"><option value=\"\">all</option>");
-    for s in store::STATES {
+    for s in JobState::ALL.map(JobState::as_str) {
         let _ = write!(
             b,
             "<option{} value=\"{s}\">{s}</option>",
@@ -176,7 +196,7 @@ async fn index(
             "<p><a rel=\"next\" href=\"/?{qs}\">Older jobs &rarr;</a></p>"
         );
     }
-    b.push_str(LIVE_JS);
+    b.push_str(&live_js());
     Ok(page("Jobs", &b, ""))
 }
 
@@ -242,7 +262,7 @@ async fn load_run(state: &AppState, id: &str) -> ApiResult<(JobView, JobSpec, Op
     let job = state.job_view(id).await?;
     let spec = JobSpec::from_json(&state.store.get_spec(id).await?)
         .map_err(|e| ApiError::Internal(e.to_string()))?;
-    let result = if job.state == store::SUCCEEDED {
+    let result = if job.state == JobState::Succeeded {
         state.store.get_result(id).await?
     } else {
         None
@@ -392,13 +412,13 @@ async fn job_page(
         if r.events.len() > 500 {
             b.push_str("<p>(the first 500 shown; all are in the JSON result)</p>");
         }
-    } else if !store::is_terminal(&job.state) {
+    } else if !job.state.is_terminal() {
         b.push_str("<p>The plots appear when the job has finished; this page updates itself.</p>");
         head.push_str("<noscript><meta http-equiv=\"refresh\" content=\"5\"></noscript>");
     }
-    b.push_str(LIVE_JS);
+    b.push_str(&live_js());
     let mut html = page(&title, &b, &head).0;
-    if !store::is_terminal(&job.state) {
+    if !job.state.is_terminal() {
         html = html.replacen("<body>", "<body data-reload-on-finish=\"1\">", 1);
     }
     Ok(Html(html).into_response())

@@ -24,6 +24,12 @@ pub enum ApiError {
     Unavailable,
     #[error("internal error: {0}")]
     Internal(String),
+    /// An internal failure that would repeat with the same input (a result too large for the
+    /// database, a value that cannot be serialized): never worth a retry.
+    #[error("internal error: {0}")]
+    Deterministic(String),
+    #[error("unsupported content type {0:?}: send application/json")]
+    UnsupportedMediaType(String),
 }
 
 impl From<SimError> for ApiError {
@@ -40,13 +46,22 @@ impl From<SimError> for ApiError {
 
 impl From<sqlx::Error> for ApiError {
     fn from(e: sqlx::Error) -> Self {
-        ApiError::Internal(format!("database: {e}"))
+        // SQLITE_TOOBIG (18), PostgreSQL program_limit_exceeded (54000): too large to store.
+        let too_big = e
+            .as_database_error()
+            .and_then(|d| d.code())
+            .is_some_and(|c| c == "18" || c == "54000");
+        if too_big {
+            ApiError::Deterministic(format!("database: {e}"))
+        } else {
+            ApiError::Internal(format!("database: {e}"))
+        }
     }
 }
 
 impl From<serde_json::Error> for ApiError {
     fn from(e: serde_json::Error) -> Self {
-        ApiError::Internal(format!("json: {e}"))
+        ApiError::Deterministic(format!("json: {e}"))
     }
 }
 
@@ -58,6 +73,14 @@ impl ApiError {
         }
     }
 
+    /// True when the same work would fail the same way again.
+    pub fn is_deterministic(&self) -> bool {
+        matches!(
+            self,
+            ApiError::Deterministic(_) | ApiError::InvalidArgument { .. }
+        )
+    }
+
     fn status(&self) -> StatusCode {
         match self {
             ApiError::InvalidArgument { .. } => StatusCode::BAD_REQUEST,
@@ -66,20 +89,21 @@ impl ApiError {
             ApiError::Unauthenticated => StatusCode::UNAUTHORIZED,
             ApiError::Conflict(_) => StatusCode::CONFLICT,
             ApiError::Unavailable => StatusCode::SERVICE_UNAVAILABLE,
-            ApiError::Internal(_) => StatusCode::INTERNAL_SERVER_ERROR,
+            ApiError::Internal(_) | ApiError::Deterministic(_) => StatusCode::INTERNAL_SERVER_ERROR,
+            ApiError::UnsupportedMediaType(_) => StatusCode::UNSUPPORTED_MEDIA_TYPE,
         }
     }
 
     /// What the client may see: everything but internal details.
     fn public_message(&self) -> String {
         match self {
-            ApiError::Internal(_) => "internal error".to_string(),
+            ApiError::Internal(_) | ApiError::Deterministic(_) => "internal error".to_string(),
             other => other.to_string(),
         }
     }
 
     fn log(&self) {
-        if let ApiError::Internal(msg) = self {
+        if let ApiError::Internal(msg) | ApiError::Deterministic(msg) = self {
             tracing::error!(error = %msg, "request failed");
         }
     }
@@ -117,7 +141,8 @@ impl From<ApiError> for tonic::Status {
             ApiError::Unauthenticated => tonic::Status::unauthenticated(msg),
             ApiError::Conflict(_) => tonic::Status::failed_precondition(msg),
             ApiError::Unavailable => tonic::Status::unavailable(msg),
-            ApiError::Internal(_) => tonic::Status::internal(msg),
+            ApiError::Internal(_) | ApiError::Deterministic(_) => tonic::Status::internal(msg),
+            ApiError::UnsupportedMediaType(_) => tonic::Status::invalid_argument(msg),
         }
     }
 }

@@ -18,7 +18,7 @@ pub struct GrpcService {
 fn job_pb(j: JobView) -> pb::Job {
     pb::Job {
         id: j.id,
-        state: j.state,
+        state: j.state.to_string(),
         spec_hash: j.spec_hash,
         name: j.name,
         priority: j.priority as i32,
@@ -55,7 +55,7 @@ fn event_pb(ev: JobEvent) -> pb::JobEvent {
             summary,
             error,
         } => Event::Finished(pb::Finished {
-            state,
+            state: state.to_string(),
             summary_json: summary.map(|s| s.to_string()).unwrap_or_default(),
             error: error.unwrap_or_default(),
         }),
@@ -64,6 +64,15 @@ fn event_pb(ev: JobEvent) -> pb::JobEvent {
 }
 
 impl GrpcService {
+    /// With --auth-reads every call needs the token, as mutations always do.
+    fn authorize_read<T>(&self, req: &Request<T>) -> Result<(), Status> {
+        if self.state.config.auth_reads {
+            self.authorize(req)
+        } else {
+            Ok(())
+        }
+    }
+
     /// Mutating calls need `authorization: Bearer <token>` metadata when a token is set.
     fn authorize<T>(&self, req: &Request<T>) -> Result<(), Status> {
         let Some(token) = &self.state.config.auth_token else {
@@ -111,6 +120,7 @@ impl pb::simulation_server::Simulation for GrpcService {
     }
 
     async fn get_job(&self, req: Request<pb::GetJobRequest>) -> Result<Response<pb::Job>, Status> {
+        self.authorize_read(&req)?;
         Ok(Response::new(job_pb(
             self.state.job_view(&req.into_inner().id).await?,
         )))
@@ -120,6 +130,7 @@ impl pb::simulation_server::Simulation for GrpcService {
         &self,
         req: Request<pb::ListJobsRequest>,
     ) -> Result<Response<pb::ListJobsResponse>, Status> {
+        self.authorize_read(&req)?;
         let r = req.into_inner();
         let state = (!r.state.is_empty()).then_some(r.state);
         let limit = (r.limit != 0).then_some(i64::from(r.limit));
@@ -150,6 +161,7 @@ impl pb::simulation_server::Simulation for GrpcService {
         &self,
         req: Request<pb::WatchJobRequest>,
     ) -> Result<Response<Self::WatchJobStream>, Status> {
+        self.authorize_read(&req)?;
         let id = req.into_inner().id;
         self.state.store.get_job(&id).await?;
         let stream = hub::watch(self.state.clone(), id).map(|ev| Ok(event_pb(ev)));
@@ -160,6 +172,7 @@ impl pb::simulation_server::Simulation for GrpcService {
         &self,
         req: Request<pb::GetResultRequest>,
     ) -> Result<Response<pb::GetResultResponse>, Status> {
+        self.authorize_read(&req)?;
         let r = req.into_inner();
         let result = self.state.result(&r.id).await?;
         let (content_type, body) = match r.format.as_str() {
@@ -186,6 +199,7 @@ impl pb::simulation_server::Simulation for GrpcService {
         &self,
         req: Request<pb::JsonRequest>,
     ) -> Result<Response<pb::JsonResponse>, Status> {
+        self.authorize_read(&req)?;
         Ok(Response::new(pb::JsonResponse {
             json: self.state.design(&req.into_inner().json).await?,
         }))
@@ -205,6 +219,7 @@ impl pb::simulation_server::Simulation for GrpcService {
         &self,
         req: Request<pb::JsonRequest>,
     ) -> Result<Response<pb::JsonResponse>, Status> {
+        self.authorize_read(&req)?;
         Ok(Response::new(pb::JsonResponse {
             json: self.state.linearize(&req.into_inner().json).await?,
         }))

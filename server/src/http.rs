@@ -5,9 +5,9 @@ use std::time::Duration;
 
 use axum::body::Bytes;
 use axum::extract::rejection::QueryRejection;
-use axum::extract::{DefaultBodyLimit, Path, Query, Request, State};
-use axum::http::{HeaderMap, Method, StatusCode, header};
-use axum::middleware::{self, Next};
+use axum::extract::{DefaultBodyLimit, Path, Query, State};
+use axum::http::{HeaderMap, StatusCode, header};
+use axum::middleware;
 use axum::response::sse::{Event, KeepAlive, Sse};
 use axum::response::{IntoResponse, Response};
 use axum::routing::{get, post};
@@ -39,34 +39,20 @@ pub fn router(state: AppState) -> Router {
         .route("/readyz", get(readyz))
         .route("/metrics", get(metrics))
         .route("/openapi.json", get(openapi))
+        .route(
+            "/login",
+            get(crate::guard::login_page).post(crate::guard::login),
+        )
         .merge(crate::dashboard::router())
-        .layer(middleware::from_fn_with_state(state.clone(), auth))
         .layer(DefaultBodyLimit::max(limit))
+        .layer(middleware::from_fn(crate::guard::json_only))
+        .layer(middleware::from_fn_with_state(
+            state.clone(),
+            crate::guard::auth,
+        ))
+        .layer(middleware::from_fn(crate::guard::security_headers))
         .layer(tower_http::trace::TraceLayer::new_for_http())
         .with_state(state)
-}
-
-/// Mutating calls need `Authorization: Bearer <token>` when the server has a token.
-/// (design and linearize only compute; they are open.)
-async fn auth(State(state): State<AppState>, req: Request, next: Next) -> Response {
-    if let Some(token) = &state.config.auth_token {
-        let path = req.uri().path();
-        let mutating = req.method() == Method::POST
-            && (path == "/v1/jobs" || path.ends_with("/cancel") || path == "/v1/database");
-        if mutating && !bearer_ok(req.headers(), token) {
-            return ApiError::Unauthenticated.into_response();
-        }
-    }
-    next.run(req).await
-}
-
-pub fn bearer_ok(headers: &HeaderMap, token: &str) -> bool {
-    crate::service::bearer_matches(
-        headers
-            .get(header::AUTHORIZATION)
-            .and_then(|v| v.to_str().ok()),
-        token,
-    )
 }
 
 /// A malformed or unknown query parameter is bad input like any other: a JSON 400.
@@ -108,11 +94,20 @@ pub(crate) async fn submit(
     body: Bytes,
 ) -> ApiResult<Response> {
     let Query(q) = q.map_err(query_error)?;
-    let key = headers
-        .get("idempotency-key")
-        .and_then(|v| v.to_str().ok())
-        .map(str::to_string)
-        .or(q.idempotency_key);
+    // A key that is not visible ASCII is refused, never dropped: a retry would duplicate the job.
+    let key = match headers.get("idempotency-key") {
+        Some(v) => Some(
+            v.to_str()
+                .map_err(|_| {
+                    ApiError::invalid(
+                        "Idempotency-Key",
+                        "must be visible ASCII (0x21-0x7e) of at most 200 characters",
+                    )
+                })?
+                .to_string(),
+        ),
+        None => q.idempotency_key,
+    };
     let (job, existing) = state
         .submit(
             body_text(&body)?,

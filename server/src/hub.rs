@@ -9,8 +9,8 @@ use serde::Serialize;
 use tokio::sync::{broadcast, mpsc};
 use tokio_stream::wrappers::ReceiverStream;
 
+use crate::job::JobState;
 use crate::service::{AppState, JobView};
-use crate::store;
 
 /// One event of a job's life, as sent over SSE (`event:` = the variant) and gRPC.
 #[derive(Debug, Clone, PartialEq, Serialize)]
@@ -23,7 +23,7 @@ pub enum JobEvent {
     },
     Progress(ProgressView),
     Finished {
-        state: String,
+        state: JobState,
         summary: Option<serde_json::Value>,
         error: Option<String>,
     },
@@ -49,7 +49,7 @@ impl JobEvent {
 
     pub fn finished_from(job: &JobView) -> JobEvent {
         JobEvent::Finished {
-            state: job.state.clone(),
+            state: job.state,
             summary: job.summary.clone(),
             error: job.error.clone(),
         }
@@ -108,7 +108,7 @@ pub fn watch(state: AppState, id: String) -> ReceiverStream<JobEvent> {
         let Ok(snapshot) = state.job_view(&id).await else {
             return;
         };
-        let terminal = store::is_terminal(&snapshot.state);
+        let terminal = snapshot.state.is_terminal();
         let finished = JobEvent::finished_from(&snapshot);
         if tx
             .send(JobEvent::Snapshot(Box::new(snapshot)))
@@ -133,7 +133,7 @@ pub fn watch(state: AppState, id: String) -> ReceiverStream<JobEvent> {
                 Err(broadcast::error::RecvError::Closed) => {
                     // The channel went away without our seeing the end: the store knows it.
                     match state.job_view(&id).await {
-                        Ok(job) if store::is_terminal(&job.state) => {
+                        Ok(job) if job.state.is_terminal() => {
                             let _ = tx.send(JobEvent::finished_from(&job)).await;
                             return;
                         }
@@ -174,7 +174,7 @@ mod tests {
         hub.publish(
             "j",
             JobEvent::Finished {
-                state: "succeeded".into(),
+                state: crate::job::JobState::Succeeded,
                 summary: None,
                 error: None,
             },

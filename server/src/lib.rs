@@ -5,8 +5,11 @@ pub mod config;
 pub mod dashboard;
 pub mod error;
 pub mod grpc;
+pub mod guard;
 pub mod http;
 pub mod hub;
+pub mod job;
+pub mod listener;
 pub mod metrics;
 pub mod openapi;
 pub mod service;
@@ -22,7 +25,6 @@ use std::time::Duration;
 use axum::Router;
 use axum::extract::Request;
 use axum::http::header::CONTENT_TYPE;
-use axum::serve::ListenerExt;
 use capsubot_proto::v1 as pb;
 use tokio::sync::{Notify, watch};
 use tower::ServiceExt;
@@ -102,9 +104,13 @@ pub fn app(state: AppState) -> Router {
 /// Opens the store, requeues expired leases, starts the workers and the listener.
 pub async fn start(config: Config) -> anyhow::Result<RunningServer> {
     let store = store::Store::open(&config.database).await?;
-    let requeued = store.requeue_expired().await?;
-    if requeued > 0 {
-        tracing::warn!(requeued, "jobs whose lease expired were queued again");
+    let swept = store.sweep_expired().await?;
+    if swept != store::Swept::default() {
+        tracing::warn!(
+            requeued = swept.requeued,
+            failed = swept.failed,
+            "jobs whose lease expired: queued again, or failed after their last attempt"
+        );
     }
     let workers = config.worker_count();
     let state: AppState = Arc::new(Shared {
@@ -132,9 +138,13 @@ pub async fn start(config: Config) -> anyhow::Result<RunningServer> {
             let mut tick = tokio::time::interval(state.config.lease() / 2);
             loop {
                 tick.tick().await;
-                match state.store.requeue_expired().await {
-                    Ok(n) if n > 0 => tracing::warn!(requeued = n, "expired leases requeued"),
-                    Err(e) => tracing::error!(error = %e, "requeue sweep failed"),
+                match state.store.sweep_expired().await {
+                    Ok(s) if s != store::Swept::default() => tracing::warn!(
+                        requeued = s.requeued,
+                        failed = s.failed,
+                        "expired leases swept"
+                    ),
+                    Err(e) => tracing::error!(error = %e, "lease sweep failed"),
                     _ => {}
                 }
             }
@@ -146,16 +156,23 @@ pub async fn start(config: Config) -> anyhow::Result<RunningServer> {
         let state = state.clone();
         let mut stop = stop_rx;
         tokio::spawn(async move {
-            let mut stop_serve = stop.clone();
-            // Small request/response exchanges (gRPC unary calls, event frames) must not wait
-            // for Nagle's algorithm: ~40 ms each otherwise.
-            let listener = listener.tap_io(|tcp| {
-                let _ = tcp.set_nodelay(true);
-            });
-            let server = axum::serve(listener, app).with_graceful_shutdown(async move {
-                let _ = stop_serve.wait_for(|s| *s).await;
-            });
-            let serve = tokio::spawn(async move { server.await });
+            let limits = listener::Limits {
+                header_timeout: state.config.header_timeout(),
+                idle_timeout: state.config.idle_timeout(),
+                http2_keepalive: state.config.http2_keepalive(),
+                max_connections: listener::fit_to_descriptors(state.config.max_connections),
+            };
+            tracing::info!(
+                max_connections = limits.max_connections,
+                "connection limits"
+            );
+            let serve = tokio::spawn(listener::serve(
+                listener,
+                app,
+                limits,
+                state.clone(),
+                stop.clone(),
+            ));
             let _ = stop.wait_for(|s| *s).await;
             state.shutting_down.store(true, Ordering::SeqCst);
             tracing::info!("shutting down: no new jobs; waiting for running jobs");

@@ -15,6 +15,10 @@ pub struct Metrics {
     pub databases_built: AtomicU64,
     pub databases_reused: AtomicU64,
     pub steps: AtomicU64,
+    pub rejected_limits: AtomicU64,
+    pub connections_open: AtomicU64,
+    pub connections_refused: AtomicU64,
+    pub connections_timed_out: AtomicU64,
     /// Integration steps per second of the last finished job, as f64 bits.
     last_steps_per_second: AtomicU64,
     durations: Mutex<Histogram>,
@@ -46,19 +50,24 @@ impl Metrics {
     }
 
     /// The text exposition format; `states` are the job counts by state, `queued` the depth.
-    pub fn render(&self, states: &[(String, i64)], workers: usize, running_here: usize) -> String {
+    pub fn render(
+        &self,
+        states: &[(crate::job::JobState, i64)],
+        workers: usize,
+        running_here: usize,
+    ) -> String {
         let mut s = String::new();
         let _ = writeln!(
             s,
             "# HELP capsubot_jobs Jobs in the store by state.\n# TYPE capsubot_jobs gauge"
         );
-        for st in crate::store::STATES {
-            let n = states.iter().find(|(k, _)| k == st).map_or(0, |(_, n)| *n);
+        for st in crate::job::JobState::ALL {
+            let n = states.iter().find(|(k, _)| *k == st).map_or(0, |(_, n)| *n);
             let _ = writeln!(s, "capsubot_jobs{{state=\"{st}\"}} {n}");
         }
         let queued = states
             .iter()
-            .find(|(k, _)| k == "queued")
+            .find(|(k, _)| *k == crate::job::JobState::Queued)
             .map_or(0, |(_, n)| *n);
         let _ = writeln!(
             s,
@@ -114,6 +123,29 @@ impl Metrics {
             "capsubot_integration_steps_total",
             "Integration steps of finished runs.",
             &self.steps,
+        );
+        c(
+            &mut s,
+            "capsubot_jobs_rejected_limits_total",
+            "Submissions refused at the door by an estimate (steps, result bytes, database rows).",
+            &self.rejected_limits,
+        );
+        c(
+            &mut s,
+            "capsubot_connections_refused_total",
+            "Connections closed at once because max-connections were open.",
+            &self.connections_refused,
+        );
+        c(
+            &mut s,
+            "capsubot_connections_timed_out_total",
+            "Connections closed by the header or idle timeout.",
+            &self.connections_timed_out,
+        );
+        let _ = writeln!(
+            s,
+            "# HELP capsubot_connections_open Open client connections.\n# TYPE capsubot_connections_open gauge\ncapsubot_connections_open {}",
+            self.connections_open.load(Ordering::Relaxed)
         );
         let sps = f64::from_bits(self.last_steps_per_second.load(Ordering::Relaxed));
         let _ = writeln!(

@@ -2,10 +2,12 @@
 //! application state.
 
 use std::collections::HashMap;
-use std::sync::atomic::{AtomicBool, AtomicU8, Ordering};
+use std::ops::ControlFlow;
+use std::sync::atomic::{AtomicBool, AtomicU8, AtomicU64, Ordering};
 use std::sync::{Arc, Mutex};
 
-use capsubot_sim::database::{self, DatabaseSpec};
+use capsubot_sim::database::{self, BuildObserver, DatabaseSpec};
+use capsubot_sim::footprint;
 use capsubot_sim::linearize::{self, LinearizeSpec};
 use capsubot_sim::profile::DesignSpec;
 use capsubot_sim::simulate::estimate_min_steps;
@@ -16,8 +18,9 @@ use tokio::sync::Notify;
 use crate::config::Config;
 use crate::error::{ApiError, ApiResult};
 use crate::hub::Hub;
+use crate::job::{AttemptError, JobState};
 use crate::metrics::Metrics;
-use crate::store::{self, JobRow, NewJob, Store};
+use crate::store::{self, JobRow, NewJob, Store, StoredAttemptError};
 
 /// Why a running job's observer should stop.
 pub const RUN: u8 = 0;
@@ -25,6 +28,7 @@ pub const STOP_CANCEL: u8 = 1;
 pub const STOP_LEASE_LOST: u8 = 2;
 pub const STOP_SHUTDOWN: u8 = 3;
 pub const STOP_STEP_LIMIT: u8 = 4;
+pub const STOP_RESULT_LIMIT: u8 = 5;
 
 #[derive(Debug)]
 pub struct Shared {
@@ -48,7 +52,7 @@ pub type AppState = Arc<Shared>;
 pub struct JobView {
     pub id: String,
     pub name: String,
-    pub state: String,
+    pub state: JobState,
     pub priority: i64,
     pub spec_hash: String,
     pub ground_friction: String,
@@ -60,7 +64,11 @@ pub struct JobView {
     pub run_seconds: Option<f64>,
     pub worker: Option<String>,
     pub attempts: i64,
+    pub max_attempts: i64,
+    /// The last error.
     pub error: Option<String>,
+    /// The error of every failed attempt, oldest first.
+    pub errors: Vec<AttemptError>,
     /// The result's summary (succeeded jobs).
     #[schema(value_type = Option<Object>)]
     pub summary: Option<serde_json::Value>,
@@ -104,7 +112,18 @@ impl From<JobRow> for JobView {
             inner_friction: r.inner_friction,
             worker: r.worker,
             attempts: r.attempts,
+            max_attempts: r.max_attempts,
             error: r.error,
+            errors: serde_json::from_str::<Vec<StoredAttemptError>>(&r.errors)
+                .unwrap_or_default()
+                .into_iter()
+                .map(|e| AttemptError {
+                    attempt: e.attempt,
+                    at: rfc3339(e.at),
+                    worker: e.worker,
+                    error: e.error,
+                })
+                .collect(),
         }
     }
 }
@@ -136,24 +155,12 @@ impl Shared {
             return Err(ApiError::Unavailable);
         }
         let spec = JobSpec::from_json(spec_text)?.normalize()?;
-        let min_steps = estimate_min_steps(&spec);
-        if min_steps > self.config.max_steps {
-            return Err(ApiError::invalid(
-                "integrator",
-                format!(
-                    "the job needs at least {min_steps} integration steps, more than this server's max-steps {}; \
-                     use a larger output_dt / max_step / dt or a shorter job",
-                    self.config.max_steps
-                ),
-            ));
+        if let Err(e) = self.admit(&spec) {
+            self.metrics.rejected_limits.fetch_add(1, Ordering::Relaxed);
+            return Err(e);
         }
-        if let Some(k) = &opts.idempotency_key
-            && (k.is_empty() || k.len() > 200)
-        {
-            return Err(ApiError::invalid(
-                "idempotency_key",
-                format!("must be 1 to 200 characters, got {}", k.len()),
-            ));
+        if let Some(k) = &opts.idempotency_key {
+            check_idempotency_key(k)?;
         }
         if !(-1000..=1000).contains(&opts.priority) {
             return Err(ApiError::invalid(
@@ -172,6 +179,7 @@ impl Shared {
             ground_friction: spec.friction.ground.model_name().to_string(),
             inner_friction: spec.friction.inner.model_name().to_string(),
             created_at: store::now_ms(),
+            max_attempts: self.config.max_attempts,
         };
         let (row, existing) = match self.store.insert_job(&new, self.config.queue_limit).await {
             Err(e @ ApiError::QueueFull { .. }) => {
@@ -209,14 +217,10 @@ impl Shared {
         limit: Option<i64>,
         cursor: Option<&str>,
     ) -> ApiResult<JobPage> {
-        if let Some(s) = state
-            && !store::STATES.contains(&s)
-        {
-            return Err(ApiError::invalid(
-                "state",
-                format!("must be one of {}, got {s:?}", store::STATES.join(", ")),
-            ));
-        }
+        let state = state
+            .map(JobState::parse)
+            .transpose()
+            .map_err(|reason| ApiError::invalid("state", reason))?;
         let limit = limit.unwrap_or(50);
         if !(1..=500).contains(&limit) {
             return Err(ApiError::invalid(
@@ -242,12 +246,12 @@ impl Shared {
 
     pub async fn cancel(&self, id: &str) -> ApiResult<JobView> {
         let row = self.store.cancel(id).await?;
-        if row.state == store::RUNNING
+        if row.state == JobState::Running
             && let Some(flag) = self.running.lock().expect("running lock").get(id)
         {
             let _ = flag.compare_exchange(RUN, STOP_CANCEL, Ordering::SeqCst, Ordering::SeqCst);
         }
-        if row.state == store::CANCELLED {
+        if row.state == JobState::Cancelled {
             // A queued job ended here: tell its watchers.
             let view: JobView = row.clone().into();
             self.hub
@@ -260,7 +264,7 @@ impl Shared {
     /// The stored result of a job: 404 for an unknown job, 409 while it is not succeeded.
     pub async fn result(&self, id: &str) -> ApiResult<SimResult> {
         let job = self.store.get_job(id).await?;
-        if job.state != store::SUCCEEDED {
+        if job.state != JobState::Succeeded {
             return Err(ApiError::Conflict(format!(
                 "job {id} is {}; only succeeded jobs have a result",
                 job.state
@@ -285,11 +289,102 @@ impl Shared {
     /// Returns the stored database for a spec, building and storing it first if needed.
     pub async fn database(&self, text: &str) -> ApiResult<String> {
         let spec = DatabaseSpec::from_json(text)?.normalize()?;
-        self.database_for(&spec).await.map(|(body, _)| body)
+        self.admit_database(&spec.utorque_grid, &spec.contrarium_grid, "")?;
+        let flag = Arc::new(AtomicU8::new(RUN));
+        self.database_for(&spec, flag).await.map(|(body, _)| body)
     }
 
-    /// (database JSON, built now) for a normalized database spec.
-    pub async fn database_for(&self, spec: &DatabaseSpec) -> ApiResult<(String, bool)> {
+    /// Refuses, before any work, a job whose steps, result or database would exceed this
+    /// server's limits; the error names the field to change, the estimate and the limit.
+    pub fn admit(&self, spec: &JobSpec) -> ApiResult<()> {
+        let c = &self.config;
+        let min_steps = estimate_min_steps(spec);
+        let own = spec.integrator.max_steps;
+        if min_steps > own.min(c.max_steps) {
+            let (field, limit) = if own < c.max_steps {
+                (
+                    "integrator.max_steps",
+                    format!("the spec's own integrator.max_steps {own}"),
+                )
+            } else {
+                (
+                    "integrator",
+                    format!("this server's max-steps {}", c.max_steps),
+                )
+            };
+            return Err(ApiError::invalid(
+                field,
+                format!(
+                    "the job needs at least {min_steps} integration steps, more than {limit}; \
+                     use a larger output_dt / max_step / dt or a shorter job"
+                ),
+            ));
+        }
+        let fp = footprint::estimate(spec);
+        if fp.bytes() > c.max_result_bytes {
+            let series = fp.samples.saturating_mul(fp.columns) * footprint::BYTES_PER_VALUE;
+            let field = if series >= fp.bytes() / 2 {
+                "integrator.output_dt"
+            } else if spec.path.is_some() {
+                "path.waypoints"
+            } else {
+                "motion"
+            };
+            return Err(ApiError::invalid(
+                field,
+                format!(
+                    "the result would be about {} bytes ({} samples x {} columns, {} cycle/segment records), \
+                     more than this server's max-result-bytes {}; use a larger output_dt or a shorter job",
+                    fp.bytes(),
+                    fp.samples,
+                    fp.columns,
+                    fp.records,
+                    c.max_result_bytes
+                ),
+            ));
+        }
+        if spec.path.is_some() {
+            self.admit_database(
+                &spec.planner.utorque_grid,
+                &spec.planner.contrarium_grid,
+                "planner.",
+            )?;
+        }
+        Ok(())
+    }
+
+    fn admit_database(
+        &self,
+        utorque: &capsubot_sim::spec::GridSpec,
+        contrarium: &capsubot_sim::spec::GridSpec,
+        prefix: &str,
+    ) -> ApiResult<()> {
+        let rows = footprint::database_rows(utorque, contrarium);
+        let limit = self.config.max_database_rows;
+        if rows > limit {
+            let field = if footprint::grid_rows(utorque) >= footprint::grid_rows(contrarium) {
+                "utorque_grid"
+            } else {
+                "contrarium_grid"
+            };
+            return Err(ApiError::invalid(
+                format!("{prefix}{field}"),
+                format!(
+                    "the profile database would have {rows} rows (small x big values of both grids), \
+                     more than this server's max-database-rows {limit}; use coarser grid steps"
+                ),
+            ));
+        }
+        Ok(())
+    }
+
+    /// (database JSON, built now) for a normalized database spec. The build stops when `flag`
+    /// leaves RUN, and fails when its rows take more than max-steps integration steps.
+    pub async fn database_for(
+        &self,
+        spec: &DatabaseSpec,
+        flag: Arc<AtomicU8>,
+    ) -> ApiResult<(String, bool)> {
         let key = spec.key();
         if let Some(body) = self.store.get_database(&key).await? {
             self.metrics
@@ -298,9 +393,35 @@ impl Shared {
             return Ok((body, false));
         }
         let s = spec.clone();
-        let db = tokio::task::spawn_blocking(move || database::build(&s))
-            .await
-            .map_err(|e| ApiError::Internal(format!("database build panicked: {e}")))??;
+        let limit = BuildLimit {
+            flag,
+            steps: AtomicU64::new(0),
+            max_steps: self.config.max_steps,
+        };
+        let db = tokio::task::spawn_blocking(move || {
+            let r = database::build_observed(&s, &limit);
+            (r, limit)
+        })
+        .await
+        .map_err(|e| ApiError::Internal(format!("database build panicked: {e}")))?;
+        let db = match db {
+            (Ok(db), _) => db,
+            (Err(capsubot_sim::SimError::Cancelled { .. }), limit) => {
+                return Err(if limit.steps.load(Ordering::SeqCst) > limit.max_steps {
+                    ApiError::invalid(
+                        "integrator",
+                        format!(
+                            "the simulated database needs more than this server's max-steps {} integration steps; \
+                             use coarser grids or the analytic source",
+                            limit.max_steps
+                        ),
+                    )
+                } else {
+                    ApiError::Conflict("the database build was stopped".into())
+                });
+            }
+            (Err(e), _) => return Err(e.into()),
+        };
         self.metrics.databases_built.fetch_add(1, Ordering::Relaxed);
         self.store
             .put_database(&serde_json::to_string(spec)?, &db)
@@ -308,4 +429,46 @@ impl Shared {
         tracing::info!(key = %key, rows = db.utorque.len() + db.contrarium.len(), "database built");
         Ok((serde_json::to_string(&db)?, true))
     }
+}
+
+/// Stops a database build at the step limit or when its job is stopped.
+struct BuildLimit {
+    flag: Arc<AtomicU8>,
+    steps: AtomicU64,
+    max_steps: u64,
+}
+
+impl BuildObserver for BuildLimit {
+    fn on_row(&self, steps: u64) -> ControlFlow<()> {
+        let total = self.steps.fetch_add(steps, Ordering::SeqCst) + steps;
+        if total > self.max_steps || self.flag.load(Ordering::SeqCst) != RUN {
+            ControlFlow::Break(())
+        } else {
+            ControlFlow::Continue(())
+        }
+    }
+}
+
+/// Longest idempotency key [characters].
+pub const MAX_IDEMPOTENCY_KEY: usize = 200;
+
+/// Keys are 1 to 200 visible ASCII characters: anything else cannot travel in an HTTP header
+/// unchanged, and a key that is silently dropped would let a retry duplicate the job.
+pub fn check_idempotency_key(k: &str) -> ApiResult<()> {
+    if k.is_empty() || k.len() > MAX_IDEMPOTENCY_KEY {
+        return Err(ApiError::invalid(
+            "idempotency_key",
+            format!(
+                "must be 1 to {MAX_IDEMPOTENCY_KEY} characters, got {}",
+                k.chars().count()
+            ),
+        ));
+    }
+    if let Some((i, c)) = k.char_indices().find(|(_, c)| !c.is_ascii_graphic()) {
+        return Err(ApiError::invalid(
+            "idempotency_key",
+            format!("must be visible ASCII (0x21-0x7e), got {c:?} at byte {i}"),
+        ));
+    }
+    Ok(())
 }

@@ -3,6 +3,10 @@
 //!
 //! WAL mode, a busy timeout, and every write through one connection (SQLite has a single
 //! writer; funnelling writes avoids "database is locked"); reads use a pool of their own.
+//! Every write transaction starts with `BEGIN IMMEDIATE`: it takes the write lock first, so
+//! the busy timeout applies and several processes on one file only wait for each other (a
+//! deferred transaction that reads, then writes, fails at once with SQLITE_BUSY when
+//! another process wrote in between, whatever the timeout).
 
 use std::str::FromStr;
 use std::time::Duration;
@@ -16,25 +20,14 @@ use sqlx::sqlite::{
 };
 
 use crate::error::{ApiError, ApiResult};
-
-/// Job states. Terminal states never change.
-pub const QUEUED: &str = "queued";
-pub const RUNNING: &str = "running";
-pub const SUCCEEDED: &str = "succeeded";
-pub const FAILED: &str = "failed";
-pub const CANCELLED: &str = "cancelled";
-pub const STATES: [&str; 5] = [QUEUED, RUNNING, SUCCEEDED, FAILED, CANCELLED];
-
-pub fn is_terminal(state: &str) -> bool {
-    matches!(state, SUCCEEDED | FAILED | CANCELLED)
-}
+use crate::job::JobState;
 
 /// A job as stored (without its spec).
 #[derive(Debug, Clone, PartialEq, Serialize, sqlx::FromRow)]
 pub struct JobRow {
     pub id: String,
     pub name: String,
-    pub state: String,
+    pub state: JobState,
     pub priority: i64,
     pub spec_hash: String,
     pub idempotency_key: Option<String>,
@@ -46,13 +39,37 @@ pub struct JobRow {
     pub finished_at: Option<i64>,
     pub worker: Option<String>,
     pub attempts: i64,
+    pub max_attempts: i64,
+    /// The last error.
     pub error: Option<String>,
+    /// Every failed attempt's error: a JSON array of [`StoredAttemptError`].
+    pub errors: String,
     pub summary: Option<String>,
     pub cancel_requested: bool,
 }
 
+/// One element of `jobs.errors`.
+#[derive(Debug, Clone, PartialEq, Serialize, serde::Deserialize)]
+pub struct StoredAttemptError {
+    pub attempt: i64,
+    /// Unix milliseconds.
+    pub at: i64,
+    pub worker: Option<String>,
+    pub error: String,
+}
+
 const JOB_COLUMNS: &str = "id, name, state, priority, spec_hash, idempotency_key, ground_friction, inner_friction, \
-     created_at, started_at, finished_at, worker, attempts, error, summary, cancel_requested";
+     created_at, started_at, finished_at, worker, attempts, max_attempts, error, errors, summary, cancel_requested";
+
+/// SQL expression: `errors` with one more element for the current attempt; `$E` is the error
+/// text and `$T` the time [unix ms] (placeholders substituted by the caller).
+fn append_error(error: &str, at: &str) -> String {
+    format!(
+        "json_insert(errors, '$[#]', json_object('attempt', attempts, 'at', {at}, 'worker', worker, 'error', {error}))"
+    )
+}
+
+const BEGIN: &str = "BEGIN IMMEDIATE";
 
 /// A validated job ready to insert.
 #[derive(Debug, Clone)]
@@ -67,6 +84,16 @@ pub struct NewJob {
     pub ground_friction: String,
     pub inner_friction: String,
     pub created_at: i64,
+    pub max_attempts: i64,
+}
+
+/// What the lease sweeper did.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct Swept {
+    /// Jobs put back in the queue.
+    pub requeued: u64,
+    /// Jobs that had used all their attempts and failed.
+    pub failed: u64,
 }
 
 /// A claimed job: its row and its normalized spec.
@@ -130,7 +157,7 @@ impl Store {
     /// Inserts a job, or returns an existing one (same idempotency key, or same spec hash with
     /// `dedupe`). The queue limit applies to new jobs only. Returns (job, existing).
     pub async fn insert_job(&self, new: &NewJob, queue_limit: u64) -> ApiResult<(JobRow, bool)> {
-        let mut tx = self.write.begin().await?;
+        let mut tx = self.write.begin_with(BEGIN).await?;
         if let Some(key) = &new.idempotency_key {
             let q = format!("SELECT {JOB_COLUMNS} FROM jobs WHERE idempotency_key = $1");
             if let Some(row) = sqlx::query_as::<_, JobRow>(sqlx::AssertSqlSafe(q))
@@ -170,8 +197,8 @@ impl Store {
             });
         }
         sqlx::query(
-            "INSERT INTO jobs (id, name, state, priority, spec, spec_hash, idempotency_key, ground_friction, inner_friction, created_at) \
-             VALUES ($1, $2, 'queued', $3, $4, $5, $6, $7, $8, $9)",
+            "INSERT INTO jobs (id, name, state, priority, spec, spec_hash, idempotency_key, ground_friction, inner_friction, created_at, max_attempts) \
+             VALUES ($1, $2, 'queued', $3, $4, $5, $6, $7, $8, $9, $10)",
         )
         .bind(&new.id)
         .bind(&new.name)
@@ -182,6 +209,7 @@ impl Store {
         .bind(&new.ground_friction)
         .bind(&new.inner_friction)
         .bind(new.created_at)
+        .bind(new.max_attempts)
         .execute(&mut *tx)
         .await?;
         let row = job_by_id(&mut *tx, &new.id)
@@ -209,7 +237,7 @@ impl Store {
     /// by a case-insensitive substring of the job's name.
     pub async fn list_jobs(
         &self,
-        state: Option<&str>,
+        state: Option<JobState>,
         name: Option<&str>,
         limit: i64,
         before: Option<&str>,
@@ -272,18 +300,20 @@ impl Store {
     }
 
     /// Stores the result and marks the job succeeded, if the lease is still ours.
+    /// Takes the result by value: the series is encoded once and dropped, never copied.
     pub async fn finish_success(
         &self,
         id: &str,
         owner: &str,
-        result: &SimResult,
+        mut result: SimResult,
     ) -> ApiResult<bool> {
         let summary = serde_json::to_string(&result.summary)?;
-        let (columns, len, blob) = encode_series(&result.series);
-        let mut rest = result.clone();
-        rest.series = Series::default();
-        let rest = serde_json::to_string(&rest)?;
-        let mut tx = self.write.begin().await?;
+        let series = std::mem::take(&mut result.series);
+        let (columns, len, blob) = encode_series(&series);
+        drop(series);
+        let rest = serde_json::to_string(&result)?;
+        drop(result);
+        let mut tx = self.write.begin_with(BEGIN).await?;
         let r = sqlx::query(
             "UPDATE jobs SET state = 'succeeded', finished_at = $1, summary = $2, error = NULL, lease_owner = NULL, lease_expires_at = NULL \
              WHERE id = $3 AND lease_owner = $4 AND state = 'running'",
@@ -309,21 +339,13 @@ impl Store {
         Ok(true)
     }
 
-    /// Ends a job as failed or cancelled, if the lease is still ours.
-    pub async fn finish_terminal(
-        &self,
-        id: &str,
-        owner: &str,
-        state: &str,
-        error: Option<&str>,
-    ) -> ApiResult<bool> {
+    /// Ends a job as cancelled, if the lease is still ours.
+    pub async fn finish_cancelled(&self, id: &str, owner: &str) -> ApiResult<bool> {
         let r = sqlx::query(
-            "UPDATE jobs SET state = $1, finished_at = $2, error = $3, lease_owner = NULL, lease_expires_at = NULL \
-             WHERE id = $4 AND lease_owner = $5 AND state = 'running'",
+            "UPDATE jobs SET state = 'cancelled', finished_at = $1, lease_owner = NULL, lease_expires_at = NULL \
+             WHERE id = $2 AND lease_owner = $3 AND state = 'running'",
         )
-        .bind(state)
         .bind(now_ms())
-        .bind(error)
         .bind(id)
         .bind(owner)
         .execute(&self.write)
@@ -331,21 +353,59 @@ impl Store {
         Ok(r.rows_affected() == 1)
     }
 
-    /// Puts a running job back in the queue (infrastructure failure or shutdown), claimable
-    /// again from `not_before` [unix ms].
-    pub async fn requeue(
+    /// Ends a job as failed with `error` (also kept in its error list), if the lease is
+    /// still ours.
+    pub async fn finish_failed(&self, id: &str, owner: &str, error: &str) -> ApiResult<bool> {
+        let q = format!(
+            "UPDATE jobs SET state = 'failed', finished_at = $1, error = $2, errors = {}, \
+             lease_owner = NULL, lease_expires_at = NULL \
+             WHERE id = $3 AND lease_owner = $4 AND state = 'running'",
+            append_error("$2", "$1")
+        );
+        let r = sqlx::query(sqlx::AssertSqlSafe(q))
+            .bind(now_ms())
+            .bind(error)
+            .bind(id)
+            .bind(owner)
+            .execute(&self.write)
+            .await?;
+        Ok(r.rows_affected() == 1)
+    }
+
+    /// Puts a running job back in the queue after a failed attempt (kept in its error list),
+    /// claimable again from `not_before` [unix ms].
+    pub async fn retry_later(
         &self,
         id: &str,
         owner: &str,
         not_before: i64,
-        error: Option<&str>,
+        error: &str,
     ) -> ApiResult<bool> {
-        let r = sqlx::query(
-            "UPDATE jobs SET state = 'queued', not_before = $1, error = $2, lease_owner = NULL, lease_expires_at = NULL \
+        let q = format!(
+            "UPDATE jobs SET state = 'queued', not_before = $1, error = $2, errors = {}, \
+             lease_owner = NULL, lease_expires_at = NULL \
              WHERE id = $3 AND lease_owner = $4 AND state = 'running'",
+            append_error("$2", "$5")
+        );
+        let r = sqlx::query(sqlx::AssertSqlSafe(q))
+            .bind(not_before)
+            .bind(error)
+            .bind(id)
+            .bind(owner)
+            .bind(now_ms())
+            .execute(&self.write)
+            .await?;
+        Ok(r.rows_affected() == 1)
+    }
+
+    /// Puts a running job back in the queue at once without spending its attempt (this
+    /// server is shutting down; the job did nothing wrong).
+    pub async fn requeue_unspent(&self, id: &str, owner: &str) -> ApiResult<bool> {
+        let r = sqlx::query(
+            "UPDATE jobs SET state = 'queued', not_before = 0, attempts = MAX(attempts - 1, 0), \
+             lease_owner = NULL, lease_expires_at = NULL \
+             WHERE id = $1 AND lease_owner = $2 AND state = 'running'",
         )
-        .bind(not_before)
-        .bind(error)
         .bind(id)
         .bind(owner)
         .execute(&self.write)
@@ -353,16 +413,38 @@ impl Store {
         Ok(r.rows_affected() == 1)
     }
 
-    /// Jobs whose lease expired (their server died) go back to the queue. Returns how many.
-    pub async fn requeue_expired(&self) -> ApiResult<u64> {
-        let r = sqlx::query(
-            "UPDATE jobs SET state = 'queued', lease_owner = NULL, lease_expires_at = NULL \
+    /// Jobs whose lease expired (their worker died: crash, kill, out of memory) lose that
+    /// attempt: they go back to the queue while attempts < max_attempts and fail otherwise,
+    /// with "worker lost" in their error list either way.
+    pub async fn sweep_expired(&self) -> ApiResult<Swept> {
+        let now = now_ms();
+        let lost = "'worker lost (its lease expired at ' || strftime('%Y-%m-%dT%H:%M:%fZ', lease_expires_at / 1000.0, 'unixepoch') || ')'";
+        let mut tx = self.write.begin_with(BEGIN).await?;
+        let q = format!(
+            "UPDATE jobs SET state = 'failed', finished_at = $1, \
+             error = 'worker lost ' || attempts || ' times (max_attempts ' || max_attempts || '), last on ' || \
+                     COALESCE(worker, '?') || ' at ' || strftime('%Y-%m-%dT%H:%M:%fZ', lease_expires_at / 1000.0, 'unixepoch'), \
+             errors = {}, lease_owner = NULL, lease_expires_at = NULL \
+             WHERE state = 'running' AND lease_expires_at < $1 AND attempts >= max_attempts",
+            append_error(lost, "$1")
+        );
+        let failed = sqlx::query(sqlx::AssertSqlSafe(q))
+            .bind(now)
+            .execute(&mut *tx)
+            .await?
+            .rows_affected();
+        let q = format!(
+            "UPDATE jobs SET state = 'queued', error = {lost}, errors = {}, lease_owner = NULL, lease_expires_at = NULL \
              WHERE state = 'running' AND lease_expires_at < $1",
-        )
-        .bind(now_ms())
-        .execute(&self.write)
-        .await?;
-        Ok(r.rows_affected())
+            append_error(lost, "$1")
+        );
+        let requeued = sqlx::query(sqlx::AssertSqlSafe(q))
+            .bind(now)
+            .execute(&mut *tx)
+            .await?
+            .rows_affected();
+        tx.commit().await?;
+        Ok(Swept { requeued, failed })
     }
 
     /// Cancels a queued job at once; flags a running one (its worker stops at the next check).
@@ -381,8 +463,8 @@ impl Store {
             .ok_or_else(|| ApiError::NotFound(format!("job {id}")))
     }
 
-    pub async fn counts_by_state(&self) -> ApiResult<Vec<(String, i64)>> {
-        Ok(sqlx::query_as::<_, (String, i64)>(
+    pub async fn counts_by_state(&self) -> ApiResult<Vec<(JobState, i64)>> {
+        Ok(sqlx::query_as::<_, (JobState, i64)>(
             "SELECT state, COUNT(*) FROM jobs GROUP BY state ORDER BY state",
         )
         .fetch_all(&self.read)

@@ -9,16 +9,17 @@ use std::sync::atomic::{AtomicU8, Ordering};
 use std::time::{Duration, Instant};
 
 use capsubot_sim::database::{Database, DatabaseSpec};
+use capsubot_sim::footprint::{self, Footprint};
 use capsubot_sim::{JobSpec, Observer, Progress, SimError, simulate};
 use tokio::sync::watch;
 use tracing::Instrument;
 
+use crate::error::ApiError;
 use crate::hub::{JobEvent, ProgressView};
-use crate::service::{AppState, RUN, STOP_CANCEL, STOP_LEASE_LOST, STOP_SHUTDOWN, STOP_STEP_LIMIT};
+use crate::service::{
+    AppState, RUN, STOP_CANCEL, STOP_LEASE_LOST, STOP_RESULT_LIMIT, STOP_SHUTDOWN, STOP_STEP_LIMIT,
+};
 use crate::store::{self, Claimed};
-
-/// Most attempts of a job that keeps failing for infrastructure reasons.
-const MAX_ATTEMPTS: i64 = 5;
 
 /// Starts `n` workers; they stop claiming when `stop` turns true and return once idle.
 pub fn spawn(
@@ -69,6 +70,9 @@ struct JobObserver {
     id: String,
     flag: Arc<AtomicU8>,
     max_steps: u64,
+    /// Series columns of the job, and the result limit [bytes].
+    columns: u64,
+    max_result_bytes: u64,
     started: Instant,
     last: Option<Instant>,
 }
@@ -79,6 +83,19 @@ impl Observer for JobObserver {
             let _ = self.flag.compare_exchange(
                 RUN,
                 STOP_STEP_LIMIT,
+                Ordering::SeqCst,
+                Ordering::SeqCst,
+            );
+        }
+        let size = Footprint {
+            samples: p.samples,
+            columns: self.columns,
+            records: p.records,
+        };
+        if size.bytes() > self.max_result_bytes {
+            let _ = self.flag.compare_exchange(
+                RUN,
+                STOP_RESULT_LIMIT,
                 Ordering::SeqCst,
                 Ordering::SeqCst,
             );
@@ -200,12 +217,18 @@ async fn execute(
         Err(e) => return Outcome::Failed(format!("stored spec is invalid: {e}")),
     };
     let db: Option<Database> = if spec.path.is_some() {
-        match state.database_for(&DatabaseSpec::for_job(&spec)).await {
+        let built = state
+            .database_for(&DatabaseSpec::for_job(&spec), flag.clone())
+            .await;
+        if let Some(stopped) = stopped_by_flag(&flag, 0.0, state.config.max_steps) {
+            return stopped;
+        }
+        match built {
             Ok((body, _)) => match serde_json::from_str(&body) {
                 Ok(db) => Some(db),
                 Err(e) => return Outcome::Failed(format!("stored database is unreadable: {e}")),
             },
-            Err(crate::error::ApiError::InvalidArgument { field, reason }) => {
+            Err(ApiError::InvalidArgument { field, reason }) => {
                 return Outcome::Failed(format!("{field}: {reason}"));
             }
             Err(e) => return Outcome::Retry(format!("profile database: {e}")),
@@ -214,11 +237,14 @@ async fn execute(
         None
     };
     let max_steps = state.config.max_steps;
+    let max_result_bytes = state.config.max_result_bytes;
     let mut observer = JobObserver {
         state: state.clone(),
         id: id.to_string(),
         flag: flag.clone(),
         max_steps,
+        columns: footprint::columns(&spec),
+        max_result_bytes,
         started,
         last: None,
     };
@@ -228,19 +254,29 @@ async fn execute(
     .await;
     match run {
         Ok(Ok(result)) => Outcome::Succeeded(Box::new(result)),
-        Ok(Err(SimError::Cancelled { t })) => match flag.load(Ordering::SeqCst) {
-            STOP_CANCEL => Outcome::Cancelled,
-            STOP_LEASE_LOST => Outcome::LeaseLost,
-            STOP_SHUTDOWN => Outcome::Requeue,
-            STOP_STEP_LIMIT => Outcome::Failed(format!(
-                "step limit exceeded at t = {t} s: more than this server's max-steps {max_steps}"
-            )),
-            _ => Outcome::Failed(format!("stopped at t = {t} s")),
-        },
+        Ok(Err(SimError::Cancelled { t })) => stopped_by_flag(&flag, t, max_steps)
+            .unwrap_or_else(|| Outcome::Failed(format!("stopped at t = {t} s"))),
         Ok(Err(e)) => Outcome::Failed(e.to_string()),
         Err(e) if e.is_panic() => Outcome::Failed("internal error: the simulation panicked".into()),
         Err(e) => Outcome::Retry(format!("worker task: {e}")),
     }
+}
+
+/// The outcome a stop flag asks for; None while it says RUN.
+fn stopped_by_flag(flag: &AtomicU8, t: f64, max_steps: u64) -> Option<Outcome> {
+    Some(match flag.load(Ordering::SeqCst) {
+        RUN => return None,
+        STOP_CANCEL => Outcome::Cancelled,
+        STOP_LEASE_LOST => Outcome::LeaseLost,
+        STOP_SHUTDOWN => Outcome::Requeue,
+        STOP_STEP_LIMIT => Outcome::Failed(format!(
+            "step limit exceeded at t = {t} s: more than this server's max-steps {max_steps}"
+        )),
+        STOP_RESULT_LIMIT => Outcome::Failed(format!(
+            "result limit exceeded at t = {t} s: the result would be larger than this server's max-result-bytes"
+        )),
+        other => Outcome::Failed(format!("stopped at t = {t} s (flag {other})")),
+    })
 }
 
 async fn finish(state: &AppState, owner: &str, claimed: &Claimed, outcome: Outcome, secs: f64) {
@@ -249,25 +285,34 @@ async fn finish(state: &AppState, owner: &str, claimed: &Claimed, outcome: Outco
     let written = match outcome {
         Outcome::Succeeded(result) => {
             state.metrics.job_finished(secs, result.summary.steps);
-            match store.finish_success(id, owner, &result).await {
+            match store.finish_success(id, owner, *result).await {
                 Ok(w) => w,
+                // The same result would fail the same way again: final.
+                Err(e) if e.is_deterministic() => {
+                    let msg = format!("storing the result: {e}");
+                    tracing::warn!(error = %msg, "failed");
+                    store
+                        .finish_failed(id, owner, &msg)
+                        .await
+                        .unwrap_or_else(|e| store_failed(&e))
+                }
                 Err(e) => retry(state, owner, claimed, &format!("storing the result: {e}")).await,
             }
         }
         Outcome::Failed(msg) => {
             tracing::warn!(error = %msg, "failed");
             store
-                .finish_terminal(id, owner, store::FAILED, Some(&msg))
+                .finish_failed(id, owner, &msg)
                 .await
                 .unwrap_or_else(|e| store_failed(&e))
         }
         Outcome::Cancelled => store
-            .finish_terminal(id, owner, store::CANCELLED, None)
+            .finish_cancelled(id, owner)
             .await
             .unwrap_or_else(|e| store_failed(&e)),
         Outcome::Retry(msg) => retry(state, owner, claimed, &msg).await,
         Outcome::Requeue => {
-            if let Err(e) = store.requeue(id, owner, 0, None).await {
+            if let Err(e) = store.requeue_unspent(id, owner).await {
                 store_failed(&e);
             }
             tracing::info!("requeued for the next start");
@@ -280,29 +325,30 @@ async fn finish(state: &AppState, owner: &str, claimed: &Claimed, outcome: Outco
     };
     if written && let Ok(job) = state.job_view(id).await {
         tracing::info!(state = %job.state, seconds = secs, "finished");
-        if store::is_terminal(&job.state) {
+        if job.state.is_terminal() {
             state.hub.publish(id, JobEvent::finished_from(&job));
             state.hub.close(id);
         }
     }
 }
 
-/// Capped exponential backoff for infrastructure failures; after MAX_ATTEMPTS the job fails.
+/// Capped exponential backoff for infrastructure failures; after the job's max_attempts it
+/// fails.
 async fn retry(state: &AppState, owner: &str, claimed: &Claimed, msg: &str) -> bool {
     let id = &claimed.job.id;
     tracing::warn!(error = %msg, attempt = claimed.job.attempts, "infrastructure failure");
-    if claimed.job.attempts >= MAX_ATTEMPTS {
+    if claimed.job.attempts >= claimed.job.max_attempts {
         let m = format!("gave up after {} attempts: {msg}", claimed.job.attempts);
         return state
             .store
-            .finish_terminal(id, owner, store::FAILED, Some(&m))
+            .finish_failed(id, owner, &m)
             .await
             .unwrap_or_else(|e| store_failed(&e));
     }
     let backoff_ms = (1000i64 << claimed.job.attempts.clamp(0, 6)).min(60_000);
     if let Err(e) = state
         .store
-        .requeue(id, owner, store::now_ms() + backoff_ms, Some(msg))
+        .retry_later(id, owner, store::now_ms() + backoff_ms, msg)
         .await
     {
         store_failed(&e);

@@ -16,12 +16,16 @@ pub const BYTES_PER_VALUE: u64 = 25;
 /// Bytes of one cycle/segment/event record in the served JSON document (typical).
 pub const BYTES_PER_RECORD: u64 = 400;
 
+/// Mode-switch events allowed for in the estimate, per cycle.
+pub const EVENTS_PER_CYCLE: u64 = 8;
+
 /// Sizes of a result: series samples and columns, and records.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct Footprint {
     pub samples: u64,
     pub columns: u64,
-    /// Cycles and segments expected (events cannot be known before the run).
+    /// Cycle, segment and event records expected. Events cannot be known before the run;
+    /// the estimate allows [`EVENTS_PER_CYCLE`] a cycle (a stick-slip cycle has four to six).
     pub records: u64,
 }
 
@@ -50,7 +54,8 @@ pub fn estimate(spec: &JobSpec) -> Footprint {
             let shortest = shortest_cycle(spec, &spec.planner.utorque_grid, true)
                 .min(shortest_cycle(spec, &spec.planner.contrarium_grid, false));
             let segments = to_count(duration / spec.planner.segment_time) + 1;
-            segments.saturating_add(to_count(duration / shortest))
+            let cycles = to_count(duration / shortest);
+            segments.saturating_add(cycles.saturating_mul(1 + EVENTS_PER_CYCLE))
         }
         (None, Some(blocks)) => {
             let dp =
@@ -68,7 +73,7 @@ pub fn estimate(spec: &JobSpec) -> Footprint {
                     break;
                 }
             }
-            n
+            n.saturating_mul(1 + EVENTS_PER_CYCLE)
         }
         (None, None) => 0,
     };
@@ -109,8 +114,12 @@ fn to_count(x: f64) -> u64 {
     }
 }
 
+/// Rows of one grid: small values x big values.
+pub fn grid_rows(g: &GridSpec) -> u64 {
+    (grid_count(g.small) as u64) * (grid_count(g.big) as u64)
+}
+
 /// Rows of a database spec's two grids.
 pub fn database_rows(utorque: &GridSpec, contrarium: &GridSpec) -> u64 {
-    let rows = |g: &GridSpec| (grid_count(g.small) as u64) * (grid_count(g.big) as u64);
-    rows(utorque) + rows(contrarium)
+    grid_rows(utorque) + grid_rows(contrarium)
 }

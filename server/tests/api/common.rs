@@ -56,8 +56,15 @@ pub fn local_result_bytes(spec: &str) -> Vec<u8> {
     serde_json::to_vec(&capsubot_sim::simulate(&s).unwrap()).unwrap()
 }
 
+/// A client that sends JSON bodies, as the API requires of every POST.
 pub fn http() -> reqwest::Client {
+    let mut headers = reqwest::header::HeaderMap::new();
+    headers.insert(
+        reqwest::header::CONTENT_TYPE,
+        reqwest::header::HeaderValue::from_static("application/json"),
+    );
     reqwest::Client::builder()
+        .default_headers(headers)
         .timeout(Duration::from_secs(60))
         .build()
         .unwrap()

@@ -102,7 +102,7 @@ async fn invalid_specs_are_rejected_with_the_field_and_nothing_is_stored() {
     v["plant"]["capsule_mass"] = Value::from(-1);
     for (body, field) in [
         (v.to_string(), "plant.capsule_mass"),
-        ("{\"plant\": ".to_string(), "plant"),
+        ("{\"plant\": ".to_string(), "(document)"),
         (
             example("thesis_triangle_coulomb.json")
                 .replace("\"rk4\"", "\"x\"")
@@ -125,8 +125,12 @@ async fn invalid_specs_are_rejected_with_the_field_and_nothing_is_stored() {
     let r = post_body(format!("{base}/v1/jobs"), v.to_string()).await;
     assert_eq!(r.status(), 400);
     let e: Value = r.json().await.unwrap();
+    assert_eq!(e["error"]["field"], "integrator.max_steps", "{e}");
     assert!(
-        e["error"]["reason"].as_str().unwrap().contains("max-steps"),
+        e["error"]["reason"]
+            .as_str()
+            .unwrap()
+            .contains("integration steps, more than the spec's own integrator.max_steps"),
         "{e}"
     );
     let list: Value = get(format!("{base}/v1/jobs")).await.json().await.unwrap();
@@ -423,9 +427,21 @@ async fn numerical_failures_are_final_and_the_step_limit_is_enforced_while_runni
         "{j}"
     );
     assert_eq!(j["attempts"], 1, "a deterministic failure is not retried");
-    // The spec's own step limit is a numerical failure too.
+    // The spec's own step limit is checked at the door against the same estimate...
     let mut v: Value = serde_json::from_str(&example("utorque_forward_cycle.json")).unwrap();
     v["integrator"] = serde_json::json!({"max_steps": 10});
+    let r = post_body(format!("{base}/v1/jobs"), v.to_string()).await;
+    assert_eq!(r.status(), 400);
+    let e: Value = r.json().await.unwrap();
+    assert_eq!(e["error"]["field"], "integrator.max_steps", "{e}");
+    assert!(
+        e["error"]["reason"].as_str().unwrap().contains(
+            "at least 186 integration steps, more than the spec's own integrator.max_steps 10"
+        ),
+        "{e}"
+    );
+    // ...and, above the estimate, is a numerical failure while running.
+    v["integrator"] = serde_json::json!({"max_steps": 187});
     let id = submit_id(&base, &v.to_string()).await;
     let j = wait_for(&base, &id, 30.0, terminal).await;
     assert_eq!(j["state"], "failed");
@@ -452,10 +468,13 @@ async fn shutdown_leaves_unfinished_jobs_queued_for_the_next_start() {
     let store = capsubot_server::store::Store::open(&url).await.unwrap();
     assert_eq!(
         store.get_job(&id).await.unwrap().state,
-        "queued",
+        capsubot_server::job::JobState::Queued,
         "the running job went back to the queue"
     );
-    assert_eq!(store.get_job(&queued).await.unwrap().state, "queued");
+    assert_eq!(
+        store.get_job(&queued).await.unwrap().state,
+        capsubot_server::job::JobState::Queued
+    );
     // The next start runs both to completion.
     let s = capsubot_server::start(c).await.unwrap();
     let base = format!("http://{}", s.addr);

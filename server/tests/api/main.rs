@@ -5,4 +5,5 @@ mod common;
 mod crash;
 mod dashboard;
 mod grpc;
+mod hardening;
 mod http;

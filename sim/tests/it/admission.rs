@@ -225,7 +225,7 @@ fn footprint_estimates_match_the_run() {
         let r = simulate_with(&spec, &mut last).unwrap();
         let samples = r.series.t.len() as u64;
         let columns = r.series.columns().len() as u64;
-        let records = (r.cycles.len() + r.segments.len()) as u64;
+        let records = (r.cycles.len() + r.segments.len() + r.events.len()) as u64;
         // Samples sit at i output_dt: the count is exact, up to the final sample at t_end.
         assert!(
             est.samples.abs_diff(samples) <= 1,
@@ -233,16 +233,22 @@ fn footprint_estimates_match_the_run() {
             est.samples
         );
         assert_eq!(est.columns, columns);
-        // Records: an upper bound (the shortest cycle everywhere), within a factor of 5.
-        assert!(
-            est.records >= records && est.records <= 5 * records + 2,
-            "{} vs {records}",
-            est.records
-        );
+        // Records: an upper bound. For motion jobs (known cycles, eight events a cycle)
+        // within a factor of 3; for path jobs it assumes the shortest cycle of the grid
+        // everywhere, while the planner picks longer cycles and holds: loose, and a record
+        // is small (400 bytes) next to the series.
+        assert!(est.records >= records, "{} vs {records}", est.records);
+        if spec.motion.is_some() {
+            assert!(
+                est.records <= 3 * records + 2,
+                "{} vs {records}",
+                est.records
+            );
+        }
         // The observer's running counts end at the result's.
         let p = last.0.unwrap();
         assert_eq!(p.samples, samples);
-        assert!(p.records <= records + r.events.len() as u64);
+        assert!(p.records <= records);
         // The served document is no larger than the estimate says (values, not records).
         let series_json = serde_json::to_vec(&r.series).unwrap().len() as u64;
         assert!(series_json <= samples * columns * footprint::BYTES_PER_VALUE);

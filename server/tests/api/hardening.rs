@@ -1,0 +1,412 @@
+//! The door: every request that would make the server spend too much is refused before any
+//! work, every bad input names its field, and every answer carries the security headers.
+
+use capsubot_proto::v1 as pb;
+use capsubot_sim::footprint;
+use serde_json::{Value, json};
+
+use crate::common::*;
+
+async fn rejected(base: &str, body: String) -> Value {
+    let r = post_body(format!("{base}/v1/jobs"), body).await;
+    assert_eq!(r.status(), 400);
+    r.json().await.unwrap()
+}
+
+async fn job_count(base: &str) -> usize {
+    let page: Value = get(format!("{base}/v1/jobs?limit=500"))
+        .await
+        .json()
+        .await
+        .unwrap();
+    page["jobs"].as_array().unwrap().len()
+}
+
+fn edited(file: &str, edit: impl Fn(&mut Value)) -> String {
+    let mut v: Value = serde_json::from_str(&example(file)).unwrap();
+    edit(&mut v);
+    v.to_string()
+}
+
+/// The memory bomb: 13 s sampled every microsecond (~13 million samples).
+fn memory_bomb() -> String {
+    edited("utorque_forward_cycle.json", |v| {
+        v["duration"] = json!(13);
+        v["motion"][0]["cycles"] = json!(100_000);
+        v["integrator"] = json!({"output_dt": 1e-6});
+    })
+}
+
+fn bytes_of(spec: &str) -> u64 {
+    let s = capsubot_sim::JobSpec::from_json(spec)
+        .unwrap()
+        .normalize()
+        .unwrap();
+    footprint::estimate(&s).bytes()
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_memory_bomb_is_refused_at_the_door_and_a_job_just_under_the_limit_runs() {
+    let s = start().await;
+    let base = format!("http://{}", s.addr);
+    let e = rejected(&base, memory_bomb()).await;
+    assert_eq!(e["error"]["field"], "integrator.output_dt", "{e}");
+    let reason = e["error"]["reason"].as_str().unwrap();
+    assert!(
+        reason.contains("13000001 samples x 10 columns")
+            && reason.contains("max-result-bytes 268435456"),
+        "{e}"
+    );
+    assert_eq!(job_count(&base).await, 0, "nothing stored");
+    s.shutdown().await.unwrap();
+
+    // A server whose limit is exactly one job's estimate runs it, and refuses a job with
+    // slightly finer sampling.
+    let under = edited("utorque_forward_cycle.json", |v| {
+        v["motion"][0]["cycles"] = json!(3);
+        v["integrator"] = json!({"output_dt": 1e-4});
+    });
+    let over = edited("utorque_forward_cycle.json", |v| {
+        v["motion"][0]["cycles"] = json!(3);
+        v["integrator"] = json!({"output_dt": 0.9e-4});
+    });
+    let limit = bytes_of(&under);
+    assert!(bytes_of(&over) > limit);
+    let s = start_with(|c| c.max_result_bytes = limit).await;
+    let base = format!("http://{}", s.addr);
+    let id = submit_id(&base, &under).await;
+    let j = wait_for(&base, &id, 30.0, terminal).await;
+    assert_eq!(j["state"], "succeeded", "{j}");
+    let body = get(format!("{base}/v1/jobs/{id}/result"))
+        .await
+        .bytes()
+        .await
+        .unwrap();
+    assert!(
+        body.len() as u64 <= limit,
+        "the estimate bounds the served document"
+    );
+    let e = rejected(&base, over).await;
+    assert_eq!(e["error"]["field"], "integrator.output_dt", "{e}");
+    let m = get(format!("{base}/metrics")).await.text().await.unwrap();
+    assert!(m.contains("capsubot_jobs_rejected_limits_total 1\n"), "{m}");
+    s.shutdown().await.unwrap();
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_huge_grid_is_refused_at_submission_and_by_the_database_endpoint() {
+    let s = start().await;
+    let base = format!("http://{}", s.addr);
+    let grid = json!({"small": [1, 1001, 1], "big": [1, 1001, 1]});
+    let e = rejected(
+        &base,
+        edited("thesis_triangle_coulomb.json", |v| {
+            v["planner"]["utorque_grid"] = grid.clone()
+        }),
+    )
+    .await;
+    assert_eq!(e["error"]["field"], "planner.utorque_grid", "{e}");
+    assert!(
+        e["error"]["reason"]
+            .as_str()
+            .unwrap()
+            .contains("1002274 rows")
+            && e["error"]["reason"]
+                .as_str()
+                .unwrap()
+                .contains("max-database-rows 100000"),
+        "{e}"
+    );
+    let r = post_body(
+        format!("{base}/v1/database"),
+        edited("database_coulomb.json", |v| {
+            v["utorque_grid"] = grid.clone()
+        }),
+    )
+    .await;
+    assert_eq!(r.status(), 400);
+    let e: Value = r.json().await.unwrap();
+    assert_eq!(e["error"]["field"], "utorque_grid", "{e}");
+    let dbs: Value = get(format!("{base}/v1/databases"))
+        .await
+        .json()
+        .await
+        .unwrap();
+    assert_eq!(dbs["databases"].as_array().unwrap().len(), 0);
+    s.shutdown().await.unwrap();
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn bad_documents_and_fields_are_named_and_nothing_is_stored() {
+    let s = start().await;
+    let base = format!("http://{}", s.addr);
+    let spec = example("utorque_forward_cycle.json");
+    // Trailing data.
+    for body in [format!("{spec} xyz"), format!("{spec}{spec}")] {
+        let e = rejected(&base, body).await;
+        assert_eq!(e["error"]["field"], "(document)");
+        assert!(
+            e["error"]["reason"]
+                .as_str()
+                .unwrap()
+                .starts_with("invalid JSON: trailing characters at line"),
+            "{e}"
+        );
+    }
+    // A null inside a tagged friction block names the field.
+    let e = rejected(
+        &base,
+        edited("utorque_forward_cycle.json", |v| {
+            v["friction"]["inner"]["mu"] = Value::Null
+        }),
+    )
+    .await;
+    assert_eq!(e["error"]["field"], "friction.inner.mu", "{e}");
+    // Absurd but finite values.
+    for (ptr, field) in [
+        ("/plant/capsule_mass", "plant.capsule_mass"),
+        ("/friction/ground/mu", "friction.ground.mu"),
+        ("/motion/0/accelerations/1", "motion[0].accelerations[1]"),
+    ] {
+        let e = rejected(
+            &base,
+            edited("utorque_forward_cycle.json", |v| {
+                *v.pointer_mut(ptr).unwrap() = json!(1e308)
+            }),
+        )
+        .await;
+        assert_eq!(e["error"]["field"], field, "{e}");
+        assert!(
+            e["error"]["reason"]
+                .as_str()
+                .unwrap()
+                .contains("must be within")
+        );
+    }
+    // Names are bounded.
+    let e = rejected(
+        &base,
+        edited("utorque_forward_cycle.json", |v| {
+            v["name"] = json!("x".repeat(3_900_000))
+        }),
+    )
+    .await;
+    assert_eq!(e["error"]["field"], "name", "{e}");
+    // Idempotency keys: visible ASCII, at most 200 characters.
+    for key in ["clé", "a b", &"k".repeat(201)] {
+        let r = http()
+            .post(format!("{base}/v1/jobs"))
+            .header(
+                "idempotency-key",
+                reqwest::header::HeaderValue::from_bytes(key.as_bytes()).unwrap(),
+            )
+            .body(spec.clone())
+            .send()
+            .await
+            .unwrap();
+        assert_eq!(r.status(), 400, "key {key:?}");
+        let e: Value = r.json().await.unwrap();
+        assert!(
+            e["error"]["field"]
+                .as_str()
+                .unwrap()
+                .eq_ignore_ascii_case("idempotency-key")
+                || e["error"]["field"] == "idempotency_key",
+            "{e}"
+        );
+    }
+    // Non-JSON content types (a cross-site form or text/plain POST) are refused.
+    for ct in [
+        "text/plain",
+        "application/x-www-form-urlencoded",
+        "multipart/form-data; boundary=x",
+    ] {
+        for path in ["/v1/jobs", "/v1/design", "/v1/database", "/v1/linearize"] {
+            let r = reqwest::Client::new()
+                .post(format!("{base}{path}"))
+                .header("content-type", ct)
+                .body(spec.clone())
+                .send()
+                .await
+                .unwrap();
+            assert_eq!(r.status(), 415, "{ct} {path}");
+        }
+    }
+    let r = reqwest::Client::new()
+        .post(format!("{base}/v1/jobs"))
+        .body(spec.clone())
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 415, "no content type at all");
+    let r = reqwest::Client::new()
+        .post(format!("{base}/v1/jobs"))
+        .header("content-type", "application/json; charset=utf-8")
+        .body(spec.clone())
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 202, "JSON with a charset is fine");
+    assert_eq!(
+        job_count(&base).await,
+        1,
+        "only the last submission was stored"
+    );
+    s.shutdown().await.unwrap();
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn grpc_refuses_undecodable_messages_and_trailing_data_as_invalid_argument() {
+    let s = start().await;
+    let base = format!("http://{}", s.addr);
+    // A frame whose payload is not a protobuf message (field 15, wire type 7 does not exist).
+    let frame: Vec<u8> = vec![0, 0, 0, 0, 4, 0xff, 0xff, 0xff, 0xff];
+    let client = reqwest::Client::builder()
+        .http2_prior_knowledge()
+        .build()
+        .unwrap();
+    let r = client
+        .post(format!("{base}/capsubot.v1.Simulation/SubmitJob"))
+        .header("content-type", "application/grpc")
+        .header("te", "trailers")
+        .body(frame)
+        .send()
+        .await
+        .unwrap();
+    let status = r
+        .headers()
+        .get("grpc-status")
+        .map(|v| v.to_str().unwrap().to_string());
+    assert_eq!(
+        status.as_deref(),
+        Some("3"),
+        "INVALID_ARGUMENT: {:?}",
+        r.headers()
+    );
+
+    let mut c = pb::simulation_client::SimulationClient::connect(base.clone())
+        .await
+        .unwrap();
+    let spec = example("utorque_forward_cycle.json");
+    for bad in [format!("{spec} xyz"), "{\n \"plant\": ,}".to_string()] {
+        let e = c
+            .submit_job(pb::SubmitJobRequest {
+                spec_json: bad,
+                ..Default::default()
+            })
+            .await
+            .unwrap_err();
+        assert_eq!(e.code(), tonic::Code::InvalidArgument);
+        assert!(
+            e.message().starts_with("(document): invalid JSON:") && e.message().contains("line"),
+            "{}",
+            e.message()
+        );
+    }
+    s.shutdown().await.unwrap();
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn every_answer_carries_the_security_headers() {
+    let s = start().await;
+    let base = format!("http://{}", s.addr);
+    for path in ["/", "/databases", "/v1/jobs", "/v1/jobs/nope"] {
+        let r = get(format!("{base}{path}")).await;
+        let h = r.headers();
+        let csp = h["content-security-policy"].to_str().unwrap();
+        assert!(
+            csp.contains("default-src 'none'") && csp.contains("frame-ancestors 'none'"),
+            "{csp}"
+        );
+        assert!(csp.contains(&capsubot_server::guard::csp_hash(
+            capsubot_server::dashboard::LIVE_SCRIPT
+        )));
+        assert_eq!(h["x-content-type-options"], "nosniff");
+        assert_eq!(h["x-frame-options"], "DENY");
+    }
+    s.shutdown().await.unwrap();
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn read_authentication_guards_specs_results_and_the_dashboard() {
+    let s = start_with(|c| {
+        c.auth_token = Some("s3cret".into());
+        c.auth_reads = true;
+    })
+    .await;
+    let base = format!("http://{}", s.addr);
+    let bare = reqwest::Client::builder()
+        .redirect(reqwest::redirect::Policy::none())
+        .build()
+        .unwrap();
+    for path in ["/v1/jobs", "/v1/databases", "/openapi.json"] {
+        let r = bare.get(format!("{base}{path}")).send().await.unwrap();
+        assert_eq!(r.status(), 401, "{path}");
+    }
+    for path in ["/healthz", "/readyz", "/metrics", "/login"] {
+        let r = bare.get(format!("{base}{path}")).send().await.unwrap();
+        assert_eq!(r.status(), 200, "{path} stays open");
+    }
+    let r = bare.get(format!("{base}/")).send().await.unwrap();
+    assert_eq!(r.status(), 303);
+    assert_eq!(r.headers()["location"], "/login");
+    let r = bare
+        .get(format!("{base}/v1/jobs"))
+        .bearer_auth("s3cret")
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 200);
+    // Signing in keeps the token in an HttpOnly cookie that opens the dashboard.
+    let r = bare
+        .post(format!("{base}/login"))
+        .form(&[("token", "wrong")])
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 401);
+    let r = bare
+        .post(format!("{base}/login"))
+        .form(&[("token", "s3cret")])
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 303);
+    let cookie = r.headers()["set-cookie"].to_str().unwrap().to_string();
+    assert!(
+        cookie.contains("HttpOnly") && cookie.contains("SameSite=Strict"),
+        "{cookie}"
+    );
+    let pair = cookie.split(';').next().unwrap().to_string();
+    let r = bare
+        .get(format!("{base}/"))
+        .header("cookie", &pair)
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 200);
+    // The cookie opens reads only: a mutation needs the bearer header.
+    let r = bare
+        .post(format!("{base}/v1/jobs"))
+        .header("cookie", &pair)
+        .header("content-type", "application/json")
+        .body(example("utorque_forward_cycle.json"))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 401);
+    // gRPC reads need the token too.
+    let mut c = pb::simulation_client::SimulationClient::connect(base.clone())
+        .await
+        .unwrap();
+    let e = c
+        .list_jobs(pb::ListJobsRequest::default())
+        .await
+        .unwrap_err();
+    assert_eq!(e.code(), tonic::Code::Unauthenticated);
+    let mut req = tonic::Request::new(pb::ListJobsRequest::default());
+    req.metadata_mut()
+        .insert("authorization", "Bearer s3cret".parse().unwrap());
+    c.list_jobs(req).await.unwrap();
+    s.shutdown().await.unwrap();
+}
