@@ -308,17 +308,35 @@ async fn job_page(
     let _ = write!(
         b,
         "<table><tbody><tr><th scope=\"row\">Created</th><td>{}</td></tr><tr><th scope=\"row\">Started</th><td>{}</td></tr>\
-         <tr><th scope=\"row\">Finished</th><td>{}</td></tr><tr><th scope=\"row\">Worker</th><td>{}</td></tr><tr><th scope=\"row\">Attempts</th><td>{}</td></tr>\
+         <tr><th scope=\"row\">Finished</th><td>{}</td></tr><tr><th scope=\"row\">Worker</th><td>{}</td></tr><tr><th scope=\"row\">Attempts</th><td>{} of {}</td></tr>\
          <tr><th scope=\"row\">Friction</th><td>ground {}, inner {}</td></tr><tr><th scope=\"row\">Spec hash</th><td><code>{}</code></td></tr></tbody></table>",
         esc(&job.created_at),
         esc(job.started_at.as_deref().unwrap_or("")),
         esc(job.finished_at.as_deref().unwrap_or("")),
         esc(job.worker.as_deref().unwrap_or("")),
         job.attempts,
+        job.max_attempts,
         esc(&job.ground_friction),
         esc(&job.inner_friction),
         esc(&job.spec_hash)
     );
+    if !job.errors.is_empty() {
+        b.push_str(
+            "<h3>Failed attempts</h3><table class=\"errors\"><thead><tr><th scope=\"col\">Attempt</th>\
+             <th scope=\"col\">Ended</th><th scope=\"col\">Worker</th><th scope=\"col\">Error</th></tr></thead><tbody>",
+        );
+        for e in &job.errors {
+            let _ = write!(
+                b,
+                "<tr><td class=\"num\">{}</td><td>{}</td><td>{}</td><td>{}</td></tr>",
+                e.attempt,
+                esc(&e.at),
+                esc(e.worker.as_deref().unwrap_or("")),
+                esc(&e.error)
+            );
+        }
+        b.push_str("</tbody></table>");
+    }
     let spec_json = serde_json::to_string_pretty(&spec).unwrap_or_default();
     let _ = write!(
         b,

@@ -31,6 +31,17 @@ fn job_pb(j: JobView) -> pb::Job {
         ground_friction: j.ground_friction,
         inner_friction: j.inner_friction,
         summary_json: j.summary.map(|s| s.to_string()).unwrap_or_default(),
+        max_attempts: j.max_attempts as i32,
+        errors: j
+            .errors
+            .into_iter()
+            .map(|e| pb::AttemptError {
+                attempt: e.attempt as i32,
+                at: e.at,
+                worker: e.worker.unwrap_or_default(),
+                error: e.error,
+            })
+            .collect(),
     }
 }
 

@@ -7,3 +7,5 @@ mod dashboard;
 mod grpc;
 mod hardening;
 mod http;
+mod processes;
+mod readme;

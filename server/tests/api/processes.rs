@@ -1,0 +1,184 @@
+//! Against the real binary: slow clients cannot exhaust the server, and two processes on one
+//! SQLite file share the queue without errors.
+
+use std::time::{Duration, Instant};
+
+use futures::StreamExt;
+use serde_json::Value;
+use tokio::io::{AsyncReadExt, AsyncWriteExt};
+use tokio::net::TcpStream;
+
+use crate::common::*;
+use crate::crash::{address, spawn_server_with};
+
+/// True once the server has closed the socket (EOF or reset), waiting at most `within`.
+async fn closed_within(s: &mut TcpStream, within: Duration) -> bool {
+    let mut buf = [0u8; 512];
+    let deadline = Instant::now() + within;
+    loop {
+        let left = deadline.saturating_duration_since(Instant::now());
+        match tokio::time::timeout(left, s.read(&mut buf)).await {
+            Err(_) => return false,
+            Ok(Ok(0)) | Ok(Err(_)) => return true,
+            Ok(Ok(_)) => continue,
+        }
+    }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn half_open_connections_are_closed_by_the_header_timeout_while_healthz_answers() {
+    rlimit::increase_nofile_limit(4096).unwrap();
+    let (db, dir) = temp_db();
+    let addr_file = dir.join("addr");
+    // A soft limit of 1024 descriptors, as many systems start services with; the server
+    // raises it to the hard limit itself.
+    let _ = std::fs::remove_file(&addr_file);
+    let mut child = std::process::Command::new("sh")
+        .arg("-c")
+        .arg(format!(
+            "ulimit -S -n 1024 && exec {} --listen 127.0.0.1:0 --database {db} --workers 1 \
+             --header-timeout-seconds 2 --addr-file {}",
+            env!("CARGO_BIN_EXE_capsubot-server"),
+            addr_file.display()
+        ))
+        .env("RUST_LOG", "warn")
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::null())
+        .spawn()
+        .unwrap();
+    let base = address(&addr_file).await;
+    let addr = base.trim_start_matches("http://").to_string();
+    let opened = Instant::now();
+    let mut socks = Vec::new();
+    for i in 0..1000 {
+        let mut s = TcpStream::connect(&addr).await.unwrap();
+        if i % 2 == 0 {
+            // Half a request header, never finished.
+            s.write_all(b"GET /v1/jobs HTTP/1.1\r\nHost: x\r\nX-Slow: ")
+                .await
+                .unwrap();
+        }
+        socks.push(s);
+    }
+    // Every one of them is still held open, and a new client is served at once.
+    for _ in 0..5 {
+        let t = Instant::now();
+        let r = reqwest::Client::new()
+            .get(format!("{base}/healthz"))
+            .timeout(Duration::from_secs(2))
+            .send()
+            .await
+            .unwrap();
+        assert_eq!(r.status(), 200);
+        assert!(
+            t.elapsed() < Duration::from_secs(1),
+            "healthz took {:?}",
+            t.elapsed()
+        );
+    }
+    let m = get(format!("{base}/metrics")).await.text().await.unwrap();
+    assert!(m.contains("capsubot_connections_refused_total 0\n"), "{m}");
+    // All closed by the server within the 2 s header timeout (plus the watchdog's tick and
+    // scheduling slack).
+    let mut still_open = 0;
+    for s in &mut socks {
+        let left = Duration::from_secs(5).saturating_sub(opened.elapsed());
+        if !closed_within(s, left).await {
+            still_open += 1;
+        }
+    }
+    assert_eq!(
+        still_open, 0,
+        "connections the server did not close in time"
+    );
+    let r = get(format!("{base}/healthz")).await;
+    assert_eq!(r.status(), 200);
+    child.kill().unwrap();
+    child.wait().unwrap();
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn beyond_max_connections_new_connections_are_refused_quickly() {
+    let (db, dir) = temp_db();
+    let addr_file = dir.join("addr");
+    let mut child = spawn_server_with(&db, &addr_file, &["--max-connections", "20"]);
+    let base = address(&addr_file).await;
+    let addr = base.trim_start_matches("http://").to_string();
+    let mut held = Vec::new();
+    for _ in 0..20 {
+        held.push(TcpStream::connect(&addr).await.unwrap());
+    }
+    tokio::time::sleep(Duration::from_millis(200)).await;
+    let mut extra = TcpStream::connect(&addr).await.unwrap();
+    assert!(
+        closed_within(&mut extra, Duration::from_secs(1)).await,
+        "the 21st connection is closed at once, not left waiting"
+    );
+    drop(held);
+    tokio::time::sleep(Duration::from_millis(300)).await;
+    let m = get(format!("{base}/metrics")).await.text().await.unwrap();
+    assert!(!m.contains("capsubot_connections_refused_total 0\n"), "{m}");
+    child.kill().unwrap();
+    child.wait().unwrap();
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn two_processes_on_one_sqlite_file_take_concurrent_submissions_without_errors() {
+    let (db, dir) = temp_db();
+    let (fa, fb) = (dir.join("a"), dir.join("b"));
+    let mut a = spawn_server_with(&db, &fa, &["--workers", "1"]);
+    let base_a = address(&fa).await;
+    let mut b = spawn_server_with(&db, &fb, &["--workers", "1"]);
+    let base_b = address(&fb).await;
+    let spec: Value = serde_json::from_str(&example("utorque_forward_cycle.json")).unwrap();
+    let n = 500;
+    let statuses: Vec<(u16, String)> = futures::stream::iter(0..n)
+        .map(|i| {
+            let base = if i % 2 == 0 { &base_a } else { &base_b };
+            let mut s = spec.clone();
+            s["name"] = Value::from(format!("two processes {i}"));
+            let url = format!("{base}/v1/jobs");
+            async move {
+                let r = post_body(url, s.to_string()).await;
+                let status = r.status().as_u16();
+                let body: Value = r.json().await.unwrap_or_default();
+                (status, body["id"].as_str().unwrap_or_default().to_string())
+            }
+        })
+        .buffer_unordered(32)
+        .collect()
+        .await;
+    let bad: Vec<_> = statuses.iter().filter(|(s, _)| *s != 202).collect();
+    assert!(
+        bad.is_empty(),
+        "{} submissions failed: {:?}",
+        bad.len(),
+        &bad[..bad.len().min(5)]
+    );
+    for (_, id) in &statuses {
+        let j = wait_for(&base_a, id, 120.0, terminal).await;
+        assert_eq!(j["state"], "succeeded", "{j}");
+        assert_eq!(j["attempts"], 1, "run once: {j}");
+    }
+    // Both processes did work.
+    let page: Value = get(format!("{base_b}/v1/jobs?limit=500"))
+        .await
+        .json()
+        .await
+        .unwrap();
+    let workers: std::collections::HashSet<_> = page["jobs"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .filter_map(|j| {
+            j["worker"]
+                .as_str()
+                .map(|w| w.split('/').next().unwrap().to_string())
+        })
+        .collect();
+    assert_eq!(workers.len(), 2, "{workers:?}");
+    for c in [&mut a, &mut b] {
+        c.kill().unwrap();
+        c.wait().unwrap();
+    }
+}
