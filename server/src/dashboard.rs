@@ -15,7 +15,7 @@ use capsubot_sim::{JobSpec, SimResult};
 use serde::Deserialize;
 
 use crate::error::{ApiError, ApiResult};
-use crate::job::JobState;
+use crate::job::{JobKind, JobState};
 use crate::service::{AppState, JobView};
 
 pub fn router() -> Router<AppState> {
@@ -258,6 +258,59 @@ fn metrics_rows(r: &SimResult) -> Vec<(&'static str, String)> {
     rows
 }
 
+/// A database build: its state and progress, its failed attempts, and the database once built.
+fn database_job_page(job: &JobView) -> Html<String> {
+    let mut b = format!(
+        "<h2>{}</h2><p>Database job <code>{}</code>: {}",
+        esc(&job.name),
+        esc(&job.id),
+        state_cell(job)
+    );
+    if let Some(e) = &job.error {
+        let _ = write!(b, " &mdash; <span class=\"failed\">{}</span>", esc(e));
+    }
+    b.push_str("</p>");
+    if job.state == JobState::Succeeded {
+        let _ = write!(
+            b,
+            "<p><a href=\"/databases/{k}\">The database</a> (key <code>{k}</code>).</p>",
+            k = esc(&job.spec_hash)
+        );
+    }
+    attempts_table(&mut b, job);
+    let mut head = String::new();
+    if !job.state.is_terminal() {
+        b.push_str(&live_js());
+        head.push_str("<noscript><meta http-equiv=\"refresh\" content=\"5\"></noscript>");
+    }
+    let Html(mut html) = page(&job.name, &b, &head);
+    if !job.state.is_terminal() {
+        html = html.replacen("<body>", "<body data-reload-on-finish=\"1\">", 1);
+    }
+    Html(html)
+}
+
+fn attempts_table(b: &mut String, job: &JobView) {
+    if job.errors.is_empty() {
+        return;
+    }
+    b.push_str(
+        "<h3>Failed attempts</h3><table class=\"errors\"><thead><tr><th scope=\"col\">Attempt</th>\
+         <th scope=\"col\">Ended</th><th scope=\"col\">Worker</th><th scope=\"col\">Error</th></tr></thead><tbody>",
+    );
+    for e in &job.errors {
+        let _ = write!(
+            b,
+            "<tr><td class=\"num\">{}</td><td>{}</td><td>{}</td><td>{}</td></tr>",
+            e.attempt,
+            esc(&e.at),
+            esc(e.worker.as_deref().unwrap_or("")),
+            esc(&e.error)
+        );
+    }
+    b.push_str("</tbody></table>");
+}
+
 async fn load_run(state: &AppState, id: &str) -> ApiResult<(JobView, JobSpec, Option<SimResult>)> {
     let job = state.job_view(id).await?;
     let spec = JobSpec::from_json(&state.store.get_spec(id).await?)
@@ -274,6 +327,11 @@ async fn job_page(
     State(state): State<AppState>,
     Path(id): Path<String>,
 ) -> Result<Response, ApiError> {
+    if let Ok(job) = state.job_view(&id).await
+        && job.kind == JobKind::Database
+    {
+        return Ok(database_job_page(&job).into_response());
+    }
     let (job, spec, result) = match load_run(&state, &id).await {
         Err(ApiError::NotFound(what)) => {
             return Ok((
@@ -320,23 +378,7 @@ async fn job_page(
         esc(&job.inner_friction),
         esc(&job.spec_hash)
     );
-    if !job.errors.is_empty() {
-        b.push_str(
-            "<h3>Failed attempts</h3><table class=\"errors\"><thead><tr><th scope=\"col\">Attempt</th>\
-             <th scope=\"col\">Ended</th><th scope=\"col\">Worker</th><th scope=\"col\">Error</th></tr></thead><tbody>",
-        );
-        for e in &job.errors {
-            let _ = write!(
-                b,
-                "<tr><td class=\"num\">{}</td><td>{}</td><td>{}</td><td>{}</td></tr>",
-                e.attempt,
-                esc(&e.at),
-                esc(e.worker.as_deref().unwrap_or("")),
-                esc(&e.error)
-            );
-        }
-        b.push_str("</tbody></table>");
-    }
+    attempts_table(&mut b, &job);
     let spec_json = serde_json::to_string_pretty(&spec).unwrap_or_default();
     let _ = write!(
         b,

@@ -185,6 +185,14 @@ impl pb::simulation_server::Simulation for GrpcService {
     ) -> Result<Response<pb::GetResultResponse>, Status> {
         self.authorize_read(&req)?;
         let r = req.into_inner();
+        let job = self.state.job_view(&r.id).await?;
+        if job.kind == crate::job::JobKind::Database && job.state == crate::job::JobState::Succeeded
+        {
+            return Ok(Response::new(pb::GetResultResponse {
+                content_type: "application/json".into(),
+                body: self.state.database_result(&job).await?.into_bytes(),
+            }));
+        }
         let result = self.state.result(&r.id).await?;
         let (content_type, body) = match r.format.as_str() {
             "" | "json" => (
@@ -221,9 +229,21 @@ impl pb::simulation_server::Simulation for GrpcService {
         req: Request<pb::JsonRequest>,
     ) -> Result<Response<pb::JsonResponse>, Status> {
         self.authorize(&req)?;
-        Ok(Response::new(pb::JsonResponse {
-            json: self.state.database(&req.into_inner().json).await?,
-        }))
+        let answer = self
+            .state
+            .database(&req.into_inner().json, std::time::Duration::from_secs(30))
+            .await?;
+        match answer {
+            crate::service::DatabaseAnswer::Ready(json) => {
+                Ok(Response::new(pb::JsonResponse { json }))
+            }
+            crate::service::DatabaseAnswer::Pending(job) => {
+                Err(Status::deadline_exceeded(format!(
+                    "database job {} is still {} after 30 s; follow it with WatchJob and fetch it with GetResult",
+                    job.id, job.state
+                )))
+            }
+        }
     }
 
     async fn linearize(

@@ -19,7 +19,8 @@ use serde_json::json;
 use crate::error::ErrorBody;
 use crate::error::{ApiError, ApiResult};
 use crate::hub;
-use crate::service::{AppState, SubmitOptions};
+use crate::job::{JobKind, JobState};
+use crate::service::{AppState, DatabaseAnswer, MAX_DATABASE_WAIT_SECONDS, SubmitOptions};
 use crate::service::{JobPage, JobView};
 
 pub fn router(state: AppState) -> Router {
@@ -191,6 +192,16 @@ pub(crate) async fn result(
     q: Result<Query<ResultQuery>, QueryRejection>,
 ) -> ApiResult<Response> {
     let Query(q) = q.map_err(query_error)?;
+    let job = state.job_view(&id).await?;
+    if job.kind == JobKind::Database && job.state == JobState::Succeeded {
+        return match q.format.as_deref().unwrap_or("json") {
+            "json" => Ok(json_text(state.database_result(&job).await?)),
+            other => Err(ApiError::invalid(
+                "format",
+                format!("a database job's result is JSON only, got {other:?}"),
+            )),
+        };
+    }
     let r = state.result(&id).await?;
     match q.format.as_deref().unwrap_or("json") {
         "json" => Ok((
@@ -259,14 +270,47 @@ pub(crate) async fn linearize(State(state): State<AppState>, body: Bytes) -> Api
     Ok(json_text(state.linearize(body_text(&body)?).await?))
 }
 
-/// Build, or fetch the stored, profile database for a database spec.
+/// Fetch the stored profile database for a database spec, or build it as a job (queued on the
+/// worker pool, cancellable, with progress) and wait for it up to `?wait=SECONDS`.
 #[utoipa::path(post, path = "/v1/database", tag = "databases",
+    params(("wait" = Option<f64>, Query, description = "Most seconds to wait for a build, 0..=300, default 30")),
     request_body(content = Object, description = "A database spec", content_type = "application/json"),
-    responses((status = 200, description = "The database"), (status = 400, description = "Invalid spec", body = ErrorBody),
+    responses((status = 200, description = "The database"), (status = 202, description = "Still building: the database job", body = JobView),
+              (status = 400, description = "Invalid spec", body = ErrorBody), (status = 409, description = "The build failed or was cancelled", body = ErrorBody),
               (status = 401, description = "Missing or wrong bearer token", body = ErrorBody)),
     security((), ("bearer" = [])))]
-pub(crate) async fn database(State(state): State<AppState>, body: Bytes) -> ApiResult<Response> {
-    Ok(json_text(state.database(body_text(&body)?).await?))
+pub(crate) async fn database(
+    State(state): State<AppState>,
+    q: Result<Query<DatabaseQuery>, QueryRejection>,
+    body: Bytes,
+) -> ApiResult<Response> {
+    let Query(q) = q.map_err(query_error)?;
+    let wait = q.wait.unwrap_or(30.0);
+    if !(0.0..=MAX_DATABASE_WAIT_SECONDS).contains(&wait) {
+        return Err(ApiError::invalid(
+            "wait",
+            format!("must be within 0..={MAX_DATABASE_WAIT_SECONDS} s, got {wait}"),
+        ));
+    }
+    match state
+        .database(body_text(&body)?, Duration::from_secs_f64(wait))
+        .await?
+    {
+        DatabaseAnswer::Ready(body) => Ok(json_text(body)),
+        DatabaseAnswer::Pending(job) => Ok((
+            StatusCode::ACCEPTED,
+            [(header::LOCATION, format!("/v1/jobs/{}", job.id))],
+            Json(*job),
+        )
+            .into_response()),
+    }
+}
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub(crate) struct DatabaseQuery {
+    /// Most seconds to wait for a build, 0..=300 (default 30).
+    wait: Option<f64>,
 }
 
 /// Stored profile databases.

@@ -62,6 +62,29 @@ impl std::fmt::Display for JobState {
     }
 }
 
+/// What a job computes.
+#[derive(
+    Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize, sqlx::Type, utoipa::ToSchema,
+)]
+#[serde(rename_all = "lowercase")]
+#[sqlx(type_name = "TEXT", rename_all = "lowercase")]
+pub enum JobKind {
+    /// A simulation: the spec is a job spec, the result a simulation result.
+    Simulation,
+    /// A profile-database build: the spec is a database spec, the result the stored
+    /// database (`GET /v1/databases/{key}`; the job's spec_hash is the key).
+    Database,
+}
+
+impl JobKind {
+    pub fn as_str(self) -> &'static str {
+        match self {
+            JobKind::Simulation => "simulation",
+            JobKind::Database => "database",
+        }
+    }
+}
+
 /// The error of one failed attempt, as kept in the job's `errors` list.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize, utoipa::ToSchema)]
 pub struct AttemptError {

@@ -18,7 +18,7 @@ use tokio::sync::Notify;
 use crate::config::Config;
 use crate::error::{ApiError, ApiResult};
 use crate::hub::Hub;
-use crate::job::{AttemptError, JobState};
+use crate::job::{AttemptError, JobKind, JobState};
 use crate::metrics::Metrics;
 use crate::store::{self, JobRow, NewJob, Store, StoredAttemptError};
 
@@ -51,6 +51,7 @@ pub type AppState = Arc<Shared>;
 #[derive(Debug, Clone, PartialEq, Serialize, utoipa::ToSchema)]
 pub struct JobView {
     pub id: String,
+    pub kind: JobKind,
     pub name: String,
     pub state: JobState,
     pub priority: i64,
@@ -104,6 +105,7 @@ impl From<JobRow> for JobView {
             started_at: r.started_at.map(rfc3339),
             finished_at: r.finished_at.map(rfc3339),
             id: r.id,
+            kind: r.kind,
             name: r.name,
             state: r.state,
             priority: r.priority,
@@ -170,6 +172,7 @@ impl Shared {
         }
         let new = NewJob {
             id: uuid::Uuid::now_v7().to_string(),
+            kind: JobKind::Simulation,
             name: spec.name.clone(),
             priority: opts.priority,
             spec_json: serde_json::to_string(&spec)?,
@@ -181,6 +184,11 @@ impl Shared {
             created_at: store::now_ms(),
             max_attempts: self.config.max_attempts,
         };
+        self.enqueue(new).await
+    }
+
+    /// Inserts a validated job (or finds the existing one) and wakes a worker.
+    async fn enqueue(&self, new: NewJob) -> ApiResult<(JobView, bool)> {
         let (row, existing) = match self.store.insert_job(&new, self.config.queue_limit).await {
             Err(e @ ApiError::QueueFull { .. }) => {
                 self.metrics
@@ -261,6 +269,14 @@ impl Shared {
         Ok(row.into())
     }
 
+    /// The stored database a succeeded database job built (its spec_hash is the key).
+    pub async fn database_result(&self, job: &JobView) -> ApiResult<String> {
+        self.store
+            .get_database(&job.spec_hash)
+            .await?
+            .ok_or_else(|| ApiError::Internal(format!("database of job {} is missing", job.id)))
+    }
+
     /// The stored result of a job: 404 for an unknown job, 409 while it is not succeeded.
     pub async fn result(&self, id: &str) -> ApiResult<SimResult> {
         let job = self.store.get_job(id).await?;
@@ -287,11 +303,85 @@ impl Shared {
     }
 
     /// Returns the stored database for a spec, building and storing it first if needed.
-    pub async fn database(&self, text: &str) -> ApiResult<String> {
+    /// A stored database is answered at once; otherwise a database job is queued (or the
+    /// identical one already queued or running is joined) and awaited for at most `wait`.
+    pub async fn database(
+        self: &Arc<Self>,
+        text: &str,
+        wait: std::time::Duration,
+    ) -> ApiResult<DatabaseAnswer> {
+        if self.shutting_down.load(Ordering::Relaxed) {
+            return Err(ApiError::Unavailable);
+        }
         let spec = DatabaseSpec::from_json(text)?.normalize()?;
         self.admit_database(&spec.utorque_grid, &spec.contrarium_grid, "")?;
-        let flag = Arc::new(AtomicU8::new(RUN));
-        self.database_for(&spec, flag).await.map(|(body, _)| body)
+        let key = spec.key();
+        if let Some(body) = self.store.get_database(&key).await? {
+            self.metrics
+                .databases_reused
+                .fetch_add(1, Ordering::Relaxed);
+            return Ok(DatabaseAnswer::Ready(body));
+        }
+        let rows = footprint::database_rows(&spec.utorque_grid, &spec.contrarium_grid);
+        let source = match spec.source {
+            capsubot_sim::spec::DatabaseSource::Analytic => "analytic",
+            capsubot_sim::spec::DatabaseSource::Simulated => "simulated",
+        };
+        let new = NewJob {
+            id: uuid::Uuid::now_v7().to_string(),
+            kind: JobKind::Database,
+            name: format!("{source} database, {rows} rows"),
+            priority: 0,
+            spec_json: serde_json::to_string(&spec)?,
+            spec_hash: key.clone(),
+            idempotency_key: None,
+            dedupe: true,
+            ground_friction: spec.friction.ground.model_name().to_string(),
+            inner_friction: spec.friction.inner.model_name().to_string(),
+            created_at: store::now_ms(),
+            max_attempts: self.config.max_attempts,
+        };
+        let (job, _) = self.enqueue(new).await?;
+        let job = self.await_terminal(&job.id, wait).await?;
+        match job.state {
+            JobState::Succeeded => self
+                .store
+                .get_database(&key)
+                .await?
+                .map(DatabaseAnswer::Ready)
+                .ok_or_else(|| {
+                    ApiError::Internal(format!("database {key} of job {} is missing", job.id))
+                }),
+            JobState::Failed => Err(ApiError::Conflict(format!(
+                "database job {} failed: {}",
+                job.id,
+                job.error.as_deref().unwrap_or("unknown error")
+            ))),
+            JobState::Cancelled => Err(ApiError::Conflict(format!(
+                "database job {} was cancelled",
+                job.id
+            ))),
+            JobState::Queued | JobState::Running => Ok(DatabaseAnswer::Pending(Box::new(job))),
+        }
+    }
+
+    /// The job once it is terminal, or as it is when `wait` runs out.
+    pub async fn await_terminal(
+        self: &Arc<Self>,
+        id: &str,
+        wait: std::time::Duration,
+    ) -> ApiResult<JobView> {
+        use futures::StreamExt;
+        let mut events = crate::hub::watch(self.clone(), id.to_string());
+        let _ = tokio::time::timeout(wait, async {
+            while let Some(ev) = events.next().await {
+                if matches!(ev, crate::hub::JobEvent::Finished { .. }) {
+                    break;
+                }
+            }
+        })
+        .await;
+        self.job_view(id).await
     }
 
     /// Refuses, before any work, a job whose steps, result or database would exceed this
@@ -381,9 +471,10 @@ impl Shared {
     /// (database JSON, built now) for a normalized database spec. The build stops when `flag`
     /// leaves RUN, and fails when its rows take more than max-steps integration steps.
     pub async fn database_for(
-        &self,
+        self: &Arc<Self>,
         spec: &DatabaseSpec,
         flag: Arc<AtomicU8>,
+        progress_of: Option<&str>,
     ) -> ApiResult<(String, bool)> {
         let key = spec.key();
         if let Some(body) = self.store.get_database(&key).await? {
@@ -397,6 +488,14 @@ impl Shared {
             flag,
             steps: AtomicU64::new(0),
             max_steps: self.config.max_steps,
+            rows_done: AtomicU64::new(0),
+            rows: footprint::database_rows(&spec.utorque_grid, &spec.contrarium_grid),
+            progress: progress_of.map(|id| BuildProgress {
+                state: self.clone(),
+                id: id.to_string(),
+                started: std::time::Instant::now(),
+                last: Mutex::new(None),
+            }),
         };
         let db = tokio::task::spawn_blocking(move || {
             let r = database::build_observed(&s, &limit);
@@ -431,16 +530,71 @@ impl Shared {
     }
 }
 
-/// Stops a database build at the step limit or when its job is stopped.
+/// What `POST /v1/database` answers: the database, or its job while it is being built.
+#[derive(Debug)]
+pub enum DatabaseAnswer {
+    Ready(String),
+    Pending(Box<JobView>),
+}
+
+/// Longest wait of `POST /v1/database` for its build [s].
+pub const MAX_DATABASE_WAIT_SECONDS: f64 = 300.0;
+
+/// Stops a database build at the step limit or when its job is stopped, and reports the
+/// rows done as the job's progress (at most five times a second).
 struct BuildLimit {
     flag: Arc<AtomicU8>,
     steps: AtomicU64,
     max_steps: u64,
+    rows_done: AtomicU64,
+    rows: u64,
+    progress: Option<BuildProgress>,
+}
+
+struct BuildProgress {
+    state: AppState,
+    id: String,
+    started: std::time::Instant,
+    last: Mutex<Option<std::time::Instant>>,
+}
+
+impl BuildLimit {
+    fn report(&self, done: u64, steps: u64) {
+        let Some(p) = &self.progress else { return };
+        let now = std::time::Instant::now();
+        {
+            let mut last = p.last.lock().expect("progress lock");
+            if last.is_some_and(|l| now - l < std::time::Duration::from_millis(200))
+                && done < self.rows
+            {
+                return;
+            }
+            *last = Some(now);
+        }
+        let secs = (now - p.started).as_secs_f64();
+        p.state.hub.publish(
+            &p.id,
+            crate::hub::JobEvent::Progress(crate::hub::ProgressView {
+                fraction: if self.rows > 0 {
+                    done as f64 / self.rows as f64
+                } else {
+                    1.0
+                },
+                simulated_time: 0.0,
+                segment: None,
+                tracking_error: None,
+                steps_per_second: if secs > 0.0 { steps as f64 / secs } else { 0.0 },
+                steps,
+            }),
+        );
+    }
 }
 
 impl BuildObserver for BuildLimit {
     fn on_row(&self, steps: u64) -> ControlFlow<()> {
         let total = self.steps.fetch_add(steps, Ordering::SeqCst) + steps;
+        let done = self.rows_done.fetch_add(1, Ordering::SeqCst) + 1;
+        self.report(done, total);
         if total > self.max_steps || self.flag.load(Ordering::SeqCst) != RUN {
             ControlFlow::Break(())
         } else {

@@ -20,12 +20,13 @@ use sqlx::sqlite::{
 };
 
 use crate::error::{ApiError, ApiResult};
-use crate::job::JobState;
+use crate::job::{JobKind, JobState};
 
 /// A job as stored (without its spec).
 #[derive(Debug, Clone, PartialEq, Serialize, sqlx::FromRow)]
 pub struct JobRow {
     pub id: String,
+    pub kind: JobKind,
     pub name: String,
     pub state: JobState,
     pub priority: i64,
@@ -58,7 +59,7 @@ pub struct StoredAttemptError {
     pub error: String,
 }
 
-const JOB_COLUMNS: &str = "id, name, state, priority, spec_hash, idempotency_key, ground_friction, inner_friction, \
+const JOB_COLUMNS: &str = "id, kind, name, state, priority, spec_hash, idempotency_key, ground_friction, inner_friction, \
      created_at, started_at, finished_at, worker, attempts, max_attempts, error, errors, summary, cancel_requested";
 
 /// SQL expression: `errors` with one more element for the current attempt; `$E` is the error
@@ -75,6 +76,7 @@ const BEGIN: &str = "BEGIN IMMEDIATE";
 #[derive(Debug, Clone)]
 pub struct NewJob {
     pub id: String,
+    pub kind: JobKind,
     pub name: String,
     pub priority: i64,
     pub spec_json: String,
@@ -197,8 +199,8 @@ impl Store {
             });
         }
         sqlx::query(
-            "INSERT INTO jobs (id, name, state, priority, spec, spec_hash, idempotency_key, ground_friction, inner_friction, created_at, max_attempts) \
-             VALUES ($1, $2, 'queued', $3, $4, $5, $6, $7, $8, $9, $10)",
+            "INSERT INTO jobs (id, name, state, priority, spec, spec_hash, idempotency_key, ground_friction, inner_friction, created_at, max_attempts, kind) \
+             VALUES ($1, $2, 'queued', $3, $4, $5, $6, $7, $8, $9, $10, $11)",
         )
         .bind(&new.id)
         .bind(&new.name)
@@ -210,6 +212,7 @@ impl Store {
         .bind(&new.inner_friction)
         .bind(new.created_at)
         .bind(new.max_attempts)
+        .bind(new.kind)
         .execute(&mut *tx)
         .await?;
         let row = job_by_id(&mut *tx, &new.id)
@@ -337,6 +340,22 @@ impl Store {
             .await?;
         tx.commit().await?;
         Ok(true)
+    }
+
+    /// Marks a database job succeeded (its database is stored under its spec_hash), if the
+    /// lease is still ours. `summary` is the job's summary JSON (key, rows).
+    pub async fn finish_database(&self, id: &str, owner: &str, summary: &str) -> ApiResult<bool> {
+        let r = sqlx::query(
+            "UPDATE jobs SET state = 'succeeded', finished_at = $1, summary = $2, error = NULL, lease_owner = NULL, lease_expires_at = NULL \
+             WHERE id = $3 AND lease_owner = $4 AND state = 'running' AND kind = 'database'",
+        )
+        .bind(now_ms())
+        .bind(summary)
+        .bind(id)
+        .bind(owner)
+        .execute(&self.write)
+        .await?;
+        Ok(r.rows_affected() == 1)
     }
 
     /// Ends a job as cancelled, if the lease is still ours.

@@ -16,6 +16,7 @@ use tracing::Instrument;
 
 use crate::error::ApiError;
 use crate::hub::{JobEvent, ProgressView};
+use crate::job::JobKind;
 use crate::service::{
     AppState, RUN, STOP_CANCEL, STOP_LEASE_LOST, STOP_RESULT_LIMIT, STOP_SHUTDOWN, STOP_STEP_LIMIT,
 };
@@ -133,6 +134,8 @@ impl Observer for JobObserver {
 /// How a run ended, before it is written to the store.
 enum Outcome {
     Succeeded(Box<capsubot_sim::SimResult>),
+    /// A database job's database is stored; its summary (key, rows, built).
+    Database(String),
     /// Final: numerical failure, bad spec, step limit, panic.
     Failed(String),
     Cancelled,
@@ -212,13 +215,16 @@ async fn execute(
     if claimed.job.cancel_requested {
         return Outcome::Cancelled;
     }
+    if claimed.job.kind == JobKind::Database {
+        return build_database(state, id, claimed, flag).await;
+    }
     let spec = match JobSpec::from_json(&claimed.spec_json).and_then(JobSpec::normalize) {
         Ok(s) => s,
         Err(e) => return Outcome::Failed(format!("stored spec is invalid: {e}")),
     };
     let db: Option<Database> = if spec.path.is_some() {
         let built = state
-            .database_for(&DatabaseSpec::for_job(&spec), flag.clone())
+            .database_for(&DatabaseSpec::for_job(&spec), flag.clone(), None)
             .await;
         if let Some(stopped) = stopped_by_flag(&flag, 0.0, state.config.max_steps) {
             return stopped;
@@ -262,6 +268,35 @@ async fn execute(
     }
 }
 
+/// A database job: build (bounded by max-steps, stopped by the flag) and store the database.
+async fn build_database(
+    state: &AppState,
+    id: &str,
+    claimed: &Claimed,
+    flag: Arc<AtomicU8>,
+) -> Outcome {
+    let spec = match DatabaseSpec::from_json(&claimed.spec_json).and_then(DatabaseSpec::normalize) {
+        Ok(s) => s,
+        Err(e) => return Outcome::Failed(format!("stored spec is invalid: {e}")),
+    };
+    let built = state.database_for(&spec, flag.clone(), Some(id)).await;
+    if let Some(stopped) = stopped_by_flag(&flag, 0.0, state.config.max_steps) {
+        return stopped;
+    }
+    match built {
+        Ok((_, built)) => Outcome::Database(
+            serde_json::json!({
+                "key": spec.key(),
+                "rows": footprint::database_rows(&spec.utorque_grid, &spec.contrarium_grid),
+                "built": built,
+            })
+            .to_string(),
+        ),
+        Err(e) if e.is_deterministic() => Outcome::Failed(e.to_string()),
+        Err(e) => Outcome::Retry(format!("profile database: {e}")),
+    }
+}
+
 /// The outcome a stop flag asks for; None while it says RUN.
 fn stopped_by_flag(flag: &AtomicU8, t: f64, max_steps: u64) -> Option<Outcome> {
     Some(match flag.load(Ordering::SeqCst) {
@@ -299,6 +334,10 @@ async fn finish(state: &AppState, owner: &str, claimed: &Claimed, outcome: Outco
                 Err(e) => retry(state, owner, claimed, &format!("storing the result: {e}")).await,
             }
         }
+        Outcome::Database(summary) => store
+            .finish_database(id, owner, &summary)
+            .await
+            .unwrap_or_else(|e| store_failed(&e)),
         Outcome::Failed(msg) => {
             tracing::warn!(error = %msg, "failed");
             store

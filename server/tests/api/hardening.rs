@@ -410,3 +410,134 @@ async fn read_authentication_guards_specs_results_and_the_dashboard() {
     c.list_jobs(req).await.unwrap();
     s.shutdown().await.unwrap();
 }
+
+/// A simulated database slow enough to watch and cancel: RK4 at 1 us on every row.
+fn slow_database() -> String {
+    edited("database_coulomb.json", |v| {
+        v["source"] = json!("simulated");
+        v["integrator"] = json!({"method": "rk4", "dt": 1e-6});
+    })
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn database_builds_are_jobs_with_progress_cancel_and_a_bounded_wait() {
+    let s = start_with(|c| c.max_steps = 2_000_000_000).await;
+    let base = format!("http://{}", s.addr);
+    // wait=0: the build is queued as a job and answered at once with 202 and its id.
+    let r = post_body(format!("{base}/v1/database?wait=0"), slow_database()).await;
+    assert_eq!(r.status(), 202);
+    let j: Value = r.json().await.unwrap();
+    assert_eq!(j["kind"], "database", "{j}");
+    let id = j["id"].as_str().unwrap().to_string();
+    // The same request again joins the same job instead of building twice.
+    let again: Value = post_body(format!("{base}/v1/database?wait=0"), slow_database())
+        .await
+        .json()
+        .await
+        .unwrap();
+    assert_eq!(again["id"], id.as_str());
+    // Progress arrives as rows are built (SSE, the same stream as simulations).
+    let mut events = http()
+        .get(format!("{base}/v1/jobs/{id}/events"))
+        .send()
+        .await
+        .unwrap();
+    let mut seen = String::new();
+    while !seen.contains("event: progress") {
+        let chunk = tokio::time::timeout(std::time::Duration::from_secs(30), events.chunk())
+            .await
+            .expect("progress within 30 s")
+            .unwrap()
+            .expect("stream open");
+        seen.push_str(&String::from_utf8_lossy(&chunk));
+    }
+    assert!(seen.contains("\"fraction\":"), "{seen}");
+    // Cancellable like any job.
+    let r = post_body(format!("{base}/v1/jobs/{id}/cancel"), "").await;
+    assert_eq!(r.status(), 200);
+    let j = wait_for(&base, &id, 30.0, terminal).await;
+    assert_eq!(j["state"], "cancelled", "{j}");
+    let dbs: Value = get(format!("{base}/v1/databases"))
+        .await
+        .json()
+        .await
+        .unwrap();
+    assert_eq!(
+        dbs["databases"].as_array().unwrap().len(),
+        0,
+        "nothing stored"
+    );
+    // A bad wait is named.
+    let r = post_body(
+        format!("{base}/v1/database?wait=301"),
+        example("database_coulomb.json"),
+    )
+    .await;
+    assert_eq!(r.status(), 400);
+    // A small build within the wait answers 200 with the database, the same as a local build;
+    // its job's result is the same database.
+    let small = edited("database_coulomb.json", |v| {
+        v["source"] = json!("simulated")
+    });
+    let r = post_body(format!("{base}/v1/database?wait=60"), small.clone()).await;
+    assert_eq!(r.status(), 200);
+    let served: Value = r.json().await.unwrap();
+    let spec = capsubot_sim::database::DatabaseSpec::from_json(&small)
+        .unwrap()
+        .normalize()
+        .unwrap();
+    let local = serde_json::to_value(capsubot_sim::database::build(&spec).unwrap()).unwrap();
+    assert_eq!(served, local);
+    let page: Value = get(format!("{base}/v1/jobs?limit=10"))
+        .await
+        .json()
+        .await
+        .unwrap();
+    let done = page["jobs"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|j| j["kind"] == "database" && j["state"] == "succeeded")
+        .expect("the small build's job")
+        .clone();
+    let body: Value = get(format!(
+        "{base}/v1/jobs/{}/result",
+        done["id"].as_str().unwrap()
+    ))
+    .await
+    .json()
+    .await
+    .unwrap();
+    assert_eq!(body, local);
+    let html = get(format!("{base}/jobs/{}", done["id"].as_str().unwrap()))
+        .await
+        .text()
+        .await
+        .unwrap();
+    assert!(
+        html.contains(&format!("/databases/{}", spec.key())),
+        "the job page links the database"
+    );
+    s.shutdown().await.unwrap();
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_simulated_database_over_max_steps_fails_without_being_stored() {
+    let s = start_with(|c| c.max_steps = 1_000_000).await;
+    let base = format!("http://{}", s.addr);
+    let r = post_body(format!("{base}/v1/database?wait=60"), slow_database()).await;
+    assert_eq!(r.status(), 409);
+    let e: Value = r.json().await.unwrap();
+    let msg = e["error"]["message"].as_str().unwrap();
+    assert!(
+        msg.contains("failed") && msg.contains("max-steps 1000000"),
+        "{e}"
+    );
+    let dbs: Value = get(format!("{base}/v1/databases"))
+        .await
+        .json()
+        .await
+        .unwrap();
+    assert_eq!(dbs["databases"].as_array().unwrap().len(), 0);
+    s.shutdown().await.unwrap();
+}
