@@ -14,13 +14,28 @@ pub struct Config {
     /// Address to listen on (HTTP/1.1, h2c and gRPC on the same port). Port 0 picks a free one.
     #[arg(long, env = "CAPSUBOT_LISTEN", default_value = "127.0.0.1:8080")]
     pub listen: SocketAddr,
-    /// SQLite database URL; the file is created if missing.
+    /// Database URL: `sqlite://FILE` (created if missing; the embedded default) or
+    /// `postgres://USER@HOST/DB` (several replicas sharing one queue).
     #[arg(
         long,
         env = "CAPSUBOT_DATABASE",
         default_value = "sqlite://capsubot.db"
     )]
     pub database: String,
+    /// What this replica does: `all` (APIs, dashboard and jobs), `api` (APIs and dashboard,
+    /// runs no jobs) or `worker` (runs jobs; serves only /healthz, /readyz and /metrics).
+    #[arg(long, env = "CAPSUBOT_ROLE", value_enum, default_value_t = Role::All)]
+    pub role: Role,
+    /// Most PostgreSQL connections of this replica.
+    #[arg(long, env = "CAPSUBOT_DATABASE_CONNECTIONS", default_value_t = 10)]
+    pub database_connections: u32,
+    /// Longest PostgreSQL statement [s]; 0 = no limit.
+    #[arg(
+        long,
+        env = "CAPSUBOT_STATEMENT_TIMEOUT_SECONDS",
+        default_value_t = 30.0
+    )]
+    pub statement_timeout_seconds: f64,
     /// Simulation workers. Default: the number of available cores.
     #[arg(long, env = "CAPSUBOT_WORKERS")]
     pub workers: Option<usize>,
@@ -78,6 +93,24 @@ pub struct Config {
     pub addr_file: Option<PathBuf>,
 }
 
+/// What a replica does.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum Role {
+    All,
+    Api,
+    Worker,
+}
+
+impl Role {
+    pub fn runs_jobs(self) -> bool {
+        matches!(self, Role::All | Role::Worker)
+    }
+
+    pub fn serves_api(self) -> bool {
+        matches!(self, Role::All | Role::Api)
+    }
+}
+
 impl Config {
     /// Defaults for an in-process server (tests): port 0, the given database.
     pub fn for_tests(database: &str) -> Config {
@@ -104,6 +137,14 @@ impl Config {
 }
 
 impl Config {
+    pub fn pool_options(&self) -> crate::store::PoolOptions {
+        crate::store::PoolOptions {
+            max_connections: self.database_connections,
+            statement_timeout_ms: (self.statement_timeout_seconds.max(0.0) * 1e3) as u64,
+            acquire_timeout: Duration::from_secs(10),
+        }
+    }
+
     pub fn header_timeout(&self) -> Duration {
         Duration::from_secs_f64(self.header_timeout_seconds.max(0.1))
     }

@@ -56,6 +56,16 @@ pub fn router(state: AppState) -> Router {
         .with_state(state)
 }
 
+/// The whole HTTP surface of a `--role worker` replica: probes and metrics.
+pub fn probes(state: AppState) -> Router {
+    Router::new()
+        .route("/healthz", get(healthz))
+        .route("/readyz", get(readyz))
+        .route("/metrics", get(metrics))
+        .layer(middleware::from_fn(crate::guard::security_headers))
+        .with_state(state)
+}
+
 /// A malformed or unknown query parameter is bad input like any other: a JSON 400.
 fn query_error(e: QueryRejection) -> ApiError {
     ApiError::invalid("(query)", e.body_text())

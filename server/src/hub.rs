@@ -5,7 +5,10 @@
 use std::collections::HashMap;
 use std::sync::Mutex;
 
-use serde::Serialize;
+use std::sync::OnceLock;
+use std::time::Duration;
+
+use serde::{Deserialize, Serialize};
 use tokio::sync::{broadcast, mpsc};
 use tokio_stream::wrappers::ReceiverStream;
 
@@ -13,7 +16,7 @@ use crate::job::JobState;
 use crate::service::{AppState, JobView};
 
 /// One event of a job's life, as sent over SSE (`event:` = the variant) and gRPC.
-#[derive(Debug, Clone, PartialEq, Serialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum JobEvent {
     Snapshot(Box<JobView>),
@@ -56,7 +59,7 @@ impl JobEvent {
     }
 }
 
-#[derive(Debug, Clone, PartialEq, Serialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct ProgressView {
     /// 0..1 of the simulated duration.
     pub fraction: f64,
@@ -70,13 +73,17 @@ pub struct ProgressView {
     pub steps: u64,
 }
 
-/// Broadcast channels by job id.
+/// Broadcast channels by job id, and (with PostgreSQL) the way out to the other replicas.
 #[derive(Debug, Default)]
 pub struct Hub {
     channels: Mutex<HashMap<String, broadcast::Sender<JobEvent>>>,
+    outbox: OnceLock<mpsc::UnboundedSender<crate::notify::Outgoing>>,
 }
 
 const CAPACITY: usize = 64;
+
+/// How often a watcher asks the store whether its job has ended.
+const STORE_CHECK: Duration = Duration::from_secs(2);
 
 impl Hub {
     fn sender(&self, id: &str) -> broadcast::Sender<JobEvent> {
@@ -90,8 +97,36 @@ impl Hub {
         self.sender(id).subscribe()
     }
 
+    /// Publishes to this replica's watchers and, when replicas share a queue, to theirs.
     pub fn publish(&self, id: &str, event: JobEvent) {
+        if let Some(out) = self.outbox.get() {
+            let msg = match &event {
+                // The store holds the final view; the others read it from there.
+                JobEvent::Finished { .. } => crate::notify::Outgoing::Finished { job: id.into() },
+                _ => crate::notify::Outgoing::Event {
+                    job: id.into(),
+                    event: event.clone(),
+                },
+            };
+            let _ = out.send(msg);
+        }
+        self.publish_local(id, event);
+    }
+
+    /// Publishes to this replica's watchers only (events that came from another replica).
+    pub fn publish_local(&self, id: &str, event: JobEvent) {
         let _ = self.sender(id).send(event);
+    }
+
+    /// Sends what other replicas must hear (a queued job, a cancel) when there are any.
+    pub fn tell_replicas(&self, msg: crate::notify::Outgoing) {
+        if let Some(out) = self.outbox.get() {
+            let _ = out.send(msg);
+        }
+    }
+
+    pub fn set_outbox(&self, out: mpsc::UnboundedSender<crate::notify::Outgoing>) {
+        let _ = self.outbox.set(out);
     }
 
     /// Drops the channel after the terminal event; receivers still drain what was sent.
@@ -121,8 +156,25 @@ pub fn watch(state: AppState, id: String) -> ReceiverStream<JobEvent> {
             let _ = tx.send(finished).await;
             return;
         }
+        // A terminal event from another replica may be lost (NOTIFY is not stored): the store
+        // is asked every few seconds too, so the terminal event always comes.
+        let mut check = tokio::time::interval(STORE_CHECK);
+        check.tick().await;
         loop {
-            match live.recv().await {
+            let next = tokio::select! {
+                ev = live.recv() => ev,
+                _ = check.tick() => {
+                    match state.job_view(&id).await {
+                        Ok(job) if job.state.is_terminal() => {
+                            let _ = tx.send(JobEvent::finished_from(&job)).await;
+                            return;
+                        }
+                        Ok(_) => continue,
+                        Err(_) => return,
+                    }
+                }
+            };
+            match next {
                 Ok(ev) => {
                     let done = matches!(ev, JobEvent::Finished { .. });
                     if tx.send(ev).await.is_err() || done {

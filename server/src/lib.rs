@@ -11,6 +11,7 @@ pub mod hub;
 pub mod job;
 pub mod listener;
 pub mod metrics;
+pub mod notify;
 pub mod openapi;
 pub mod service;
 pub mod store;
@@ -63,6 +64,9 @@ impl RunningServer {
 /// to tonic's router, everything else to the HTTP router. (`Router::merge` does not work:
 /// tonic installs its own fallback.)
 pub fn app(state: AppState) -> Router {
+    if !state.config.role.serves_api() {
+        return http::probes(state);
+    }
     let (health, health_svc) = tonic_health::server::health_reporter();
     tokio::spawn(async move {
         health
@@ -103,7 +107,7 @@ pub fn app(state: AppState) -> Router {
 
 /// Opens the store, requeues expired leases, starts the workers and the listener.
 pub async fn start(config: Config) -> anyhow::Result<RunningServer> {
-    let store = store::Store::open(&config.database).await?;
+    let store = store::Store::open_with(&config.database, config.pool_options()).await?;
     let swept = store.sweep_expired().await?;
     if swept != store::Swept::default() {
         tracing::warn!(
@@ -112,7 +116,11 @@ pub async fn start(config: Config) -> anyhow::Result<RunningServer> {
             "jobs whose lease expired: queued again, or failed after their last attempt"
         );
     }
-    let workers = config.worker_count();
+    let workers = if config.role.runs_jobs() {
+        config.worker_count()
+    } else {
+        0
+    };
     let state: AppState = Arc::new(Shared {
         store,
         hub: hub::Hub::default(),
@@ -130,6 +138,9 @@ pub async fn start(config: Config) -> anyhow::Result<RunningServer> {
     }
     tracing::info!(%addr, workers, database = %state.config.database, "listening (HTTP and gRPC)");
     let (stop_tx, stop_rx) = watch::channel(false);
+    if let Some(pool) = state.store.postgres() {
+        notify::start(&state, pool.clone());
+    }
     let worker_handles = worker::spawn(&state, workers, stop_rx.clone());
 
     let sweeper = {

@@ -48,7 +48,7 @@ pub struct Shared {
 pub type AppState = Arc<Shared>;
 
 /// A job as the APIs show it. Times are RFC 3339 (UTC, milliseconds).
-#[derive(Debug, Clone, PartialEq, Serialize, utoipa::ToSchema)]
+#[derive(Debug, Clone, PartialEq, Serialize, serde::Deserialize, utoipa::ToSchema)]
 pub struct JobView {
     pub id: String,
     pub kind: JobKind,
@@ -203,6 +203,7 @@ impl Shared {
         } else {
             self.metrics.submitted.fetch_add(1, Ordering::Relaxed);
             self.wake.notify_one();
+            self.hub.tell_replicas(crate::notify::Outgoing::Queued);
         }
         tracing::info!(job = %row.id, existing, "submitted");
         Ok((row.into(), existing))
@@ -254,10 +255,18 @@ impl Shared {
 
     pub async fn cancel(&self, id: &str) -> ApiResult<JobView> {
         let row = self.store.cancel(id).await?;
-        if row.state == JobState::Running
-            && let Some(flag) = self.running.lock().expect("running lock").get(id)
-        {
-            let _ = flag.compare_exchange(RUN, STOP_CANCEL, Ordering::SeqCst, Ordering::SeqCst);
+        if row.state == JobState::Running {
+            let here = self.running.lock().expect("running lock").get(id).cloned();
+            match here {
+                Some(flag) => {
+                    let _ =
+                        flag.compare_exchange(RUN, STOP_CANCEL, Ordering::SeqCst, Ordering::SeqCst);
+                }
+                // Another replica runs it: tell it now rather than at its next heartbeat.
+                None => self.hub.tell_replicas(crate::notify::Outgoing::Cancel {
+                    job: id.to_string(),
+                }),
+            }
         }
         if row.state == JobState::Cancelled {
             // A queued job ended here: tell its watchers.

@@ -40,6 +40,12 @@ pub fn spawn(
 async fn worker_loop(state: AppState, index: usize, mut stop: watch::Receiver<bool>) {
     let owner = format!("{}/w{index}", state.instance);
     let lease_ms = state.config.lease().as_millis() as i64;
+    // With PostgreSQL, NOTIFY wakes idle workers; the poll is only the fallback.
+    let idle_poll = if state.store.postgres().is_some() {
+        Duration::from_secs(2)
+    } else {
+        Duration::from_millis(250)
+    };
     loop {
         if *stop.borrow() {
             return;
@@ -52,7 +58,7 @@ async fn worker_loop(state: AppState, index: usize, mut stop: watch::Receiver<bo
             Ok(None) => {
                 tokio::select! {
                     _ = state.wake.notified() => {}
-                    _ = tokio::time::sleep(Duration::from_millis(250)) => {}
+                    _ = tokio::time::sleep(idle_poll) => {}
                     _ = stop.changed() => {}
                 }
             }

@@ -132,3 +132,63 @@ pub async fn post_body(
 pub async fn get(url: impl reqwest::IntoUrl) -> reqwest::Response {
     http().get(url).send().await.unwrap()
 }
+
+/// A database of its own on the test PostgreSQL server, dropped by [`PgDb::drop_db`].
+#[derive(Debug)]
+pub struct PgDb {
+    pub url: String,
+    admin: String,
+    name: String,
+}
+
+/// The environment variable naming the test PostgreSQL server (an admin URL, e.g.
+/// `postgres://postgres@127.0.0.1:5432/postgres`).
+pub const PG_ENV: &str = "CAPSUBOT_TEST_POSTGRES_URL";
+
+/// A fresh PostgreSQL database, or None (with one line saying how to enable the tests) when
+/// no server is configured. Under CI=true a missing or unreachable server fails the test.
+pub async fn postgres_db() -> Option<PgDb> {
+    let ci = std::env::var("CI").is_ok_and(|v| v == "true");
+    let admin = match std::env::var(PG_ENV) {
+        Ok(u) if !u.is_empty() => u,
+        _ => {
+            assert!(
+                !ci,
+                "CI=true but {PG_ENV} is not set: the PostgreSQL tests must run"
+            );
+            eprintln!(
+                "skipping the PostgreSQL half of this test: set {PG_ENV}=postgres://postgres@127.0.0.1:5432/postgres to run it"
+            );
+            return None;
+        }
+    };
+    use sqlx::Connection;
+    let mut conn = sqlx::PgConnection::connect(&admin)
+        .await
+        .unwrap_or_else(|e| panic!("{PG_ENV}={admin} is unreachable: {e}"));
+    let name = format!("capsubot_test_{}", uuid_like().replace('-', "_"));
+    sqlx::query(sqlx::AssertSqlSafe(format!("CREATE DATABASE {name}")))
+        .execute(&mut conn)
+        .await
+        .unwrap();
+    let base = admin.rsplit_once('/').map_or(admin.as_str(), |(b, _)| b);
+    Some(PgDb {
+        url: format!("{base}/{name}"),
+        admin,
+        name,
+    })
+}
+
+impl PgDb {
+    pub async fn drop_db(self) {
+        use sqlx::Connection;
+        let mut conn = sqlx::PgConnection::connect(&self.admin).await.unwrap();
+        sqlx::query(sqlx::AssertSqlSafe(format!(
+            "DROP DATABASE IF EXISTS {} WITH (FORCE)",
+            self.name
+        )))
+        .execute(&mut conn)
+        .await
+        .unwrap();
+    }
+}

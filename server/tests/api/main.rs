@@ -2,6 +2,7 @@
 //! per test (and, for the crash test, the real binary killed with SIGKILL).
 
 mod common;
+mod conformance;
 mod crash;
 mod dashboard;
 mod grpc;
@@ -9,3 +10,4 @@ mod hardening;
 mod http;
 mod processes;
 mod readme;
+mod replicas;

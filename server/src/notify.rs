@@ -1,0 +1,138 @@
+//! Replicas on one PostgreSQL queue hear each other through LISTEN/NOTIFY on one channel: a
+//! queued job wakes idle workers everywhere, a cancel reaches the replica that runs the job,
+//! and progress events reach watchers on every replica. NOTIFY is lossy (nothing is kept for a
+//! listener that is reconnecting), so each use has a fallback: workers still poll slowly,
+//! heartbeats read `cancel_requested`, watchers ask the store for the terminal state.
+//! Payloads are small (ids and progress), far below PostgreSQL's 8000-byte limit.
+
+use std::sync::atomic::Ordering;
+use std::time::Duration;
+
+use serde::{Deserialize, Serialize};
+use sqlx::postgres::{PgListener, PgPool};
+use tokio::sync::mpsc;
+
+use crate::hub::JobEvent;
+use crate::service::{AppState, RUN, STOP_CANCEL};
+
+pub const CHANNEL: &str = "capsubot_events";
+
+/// Largest payload sent [bytes]; longer ones are dropped (they are progress ticks).
+const MAX_PAYLOAD: usize = 7900;
+
+/// What one replica tells the others.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(tag = "k", rename_all = "snake_case")]
+pub enum Outgoing {
+    /// A job was queued: wake an idle worker.
+    Queued,
+    /// Cancel this job if you run it.
+    Cancel { job: String },
+    /// A started or progress event of a job.
+    Event { job: String, event: JobEvent },
+    /// The job reached a terminal state (read it from the store).
+    Finished { job: String },
+}
+
+#[derive(Debug, Serialize, Deserialize)]
+struct Wire {
+    /// The sending replica's instance id.
+    o: String,
+    #[serde(flatten)]
+    m: Outgoing,
+}
+
+/// Starts the sender and the listener of this replica.
+pub fn start(state: &AppState, pool: PgPool) {
+    let (tx, rx) = mpsc::unbounded_channel();
+    state.hub.set_outbox(tx);
+    tokio::spawn(send_loop(state.instance.clone(), pool.clone(), rx));
+    tokio::spawn(listen_loop(state.clone(), pool));
+}
+
+async fn send_loop(origin: String, pool: PgPool, mut rx: mpsc::UnboundedReceiver<Outgoing>) {
+    while let Some(m) = rx.recv().await {
+        let Ok(payload) = serde_json::to_string(&Wire {
+            o: origin.clone(),
+            m,
+        }) else {
+            continue;
+        };
+        if payload.len() > MAX_PAYLOAD {
+            continue;
+        }
+        if let Err(e) = sqlx::query("SELECT pg_notify($1, $2)")
+            .bind(CHANNEL)
+            .bind(&payload)
+            .execute(&pool)
+            .await
+        {
+            tracing::warn!(error = %e, "notify failed; other replicas fall back to polling");
+        }
+    }
+}
+
+async fn listen_loop(state: AppState, pool: PgPool) {
+    loop {
+        let mut listener = match PgListener::connect_with(&pool).await {
+            Ok(l) => l,
+            Err(e) => {
+                tracing::warn!(error = %e, "cannot listen for other replicas; retrying");
+                tokio::time::sleep(Duration::from_secs(1)).await;
+                continue;
+            }
+        };
+        if let Err(e) = listener.listen(CHANNEL).await {
+            tracing::warn!(error = %e, "LISTEN failed; retrying");
+            tokio::time::sleep(Duration::from_secs(1)).await;
+            continue;
+        }
+        loop {
+            match listener.recv().await {
+                Ok(n) => handle(&state, n.payload()).await,
+                Err(e) => {
+                    // sqlx reconnects on the next recv; what was sent meanwhile is lost, and the
+                    // fallbacks cover it. Wake the workers in case a job was queued.
+                    tracing::warn!(error = %e, "listener connection lost");
+                    state.wake.notify_waiters();
+                    tokio::time::sleep(Duration::from_millis(200)).await;
+                    break;
+                }
+            }
+        }
+    }
+}
+
+async fn handle(state: &AppState, payload: &str) {
+    let Ok(w) = serde_json::from_str::<Wire>(payload) else {
+        return;
+    };
+    if w.o == state.instance {
+        return;
+    }
+    match w.m {
+        Outgoing::Queued => state.wake.notify_one(),
+        Outgoing::Cancel { job } => {
+            let flag = state
+                .running
+                .lock()
+                .expect("running lock")
+                .get(&job)
+                .cloned();
+            if let Some(flag) = flag {
+                let _ = flag.compare_exchange(RUN, STOP_CANCEL, Ordering::SeqCst, Ordering::SeqCst);
+            }
+        }
+        Outgoing::Event { job, event } => state.hub.publish_local(&job, event),
+        Outgoing::Finished { job } => {
+            if let Ok(view) = state.job_view(&job).await
+                && view.state.is_terminal()
+            {
+                state
+                    .hub
+                    .publish_local(&job, JobEvent::finished_from(&view));
+                state.hub.close(&job);
+            }
+        }
+    }
+}

@@ -1,0 +1,314 @@
+//! One store API, two backends, one behaviour: every test here runs against SQLite and, when
+//! a test server is configured (`CAPSUBOT_TEST_POSTGRES_URL`), PostgreSQL.
+
+use std::time::Duration;
+
+use capsubot_server::error::ApiError;
+use capsubot_server::job::{JobKind, JobState};
+use capsubot_server::store::{NewJob, Store, now_ms};
+
+use crate::common::*;
+
+/// Runs `test` on a fresh store of each backend.
+async fn on_each_backend<F, Fut>(test: F)
+where
+    F: Fn(Store, &'static str) -> Fut,
+    Fut: std::future::Future<Output = ()>,
+{
+    let (url, dir) = temp_db();
+    test(Store::open(&url).await.unwrap(), "sqlite").await;
+    let _ = std::fs::remove_dir_all(dir);
+    if let Some(pg) = postgres_db().await {
+        test(Store::open(&pg.url).await.unwrap(), "postgres").await;
+        pg.drop_db().await;
+    }
+}
+
+fn new_job(n: u32, priority: i64) -> NewJob {
+    NewJob {
+        id: format!("{:020}-{n:04}", now_ms()),
+        kind: JobKind::Simulation,
+        name: format!("job {n}"),
+        priority,
+        spec_json: "{}".into(),
+        spec_hash: format!("hash-{n}"),
+        idempotency_key: None,
+        dedupe: false,
+        ground_friction: "coulomb".into(),
+        inner_friction: "none".into(),
+        created_at: now_ms() + i64::from(n),
+        max_attempts: 3,
+    }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn claims_go_by_priority_then_age_and_spend_attempts() {
+    on_each_backend(|store, be| async move {
+        for (n, p) in [(0, 0), (1, 5), (2, 0), (3, 5)] {
+            store.insert_job(&new_job(n, p), 100).await.unwrap();
+        }
+        let mut order = Vec::new();
+        while let Some(c) = store.claim("w", 10_000).await.unwrap() {
+            assert_eq!(c.job.state, JobState::Running, "{be}");
+            assert_eq!(c.job.attempts, 1, "{be}");
+            assert_eq!(c.job.worker.as_deref(), Some("w"), "{be}");
+            order.push(c.job.name);
+        }
+        assert_eq!(order, ["job 1", "job 3", "job 0", "job 2"], "{be}");
+    })
+    .await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn every_worker_update_is_fenced_by_the_lease_owner() {
+    on_each_backend(|store, be| async move {
+        store.insert_job(&new_job(0, 0), 100).await.unwrap();
+        let c = store.claim("a", 10_000).await.unwrap().unwrap();
+        let id = c.job.id.as_str();
+        assert!(store.heartbeat(id, "a", 10_000).await.unwrap(), "{be}");
+        assert!(!store.heartbeat(id, "b", 10_000).await.unwrap(), "{be}");
+        assert!(!store.finish_failed(id, "b", "x").await.unwrap(), "{be}");
+        assert!(!store.finish_cancelled(id, "b").await.unwrap(), "{be}");
+        assert!(!store.retry_later(id, "b", 0, "x").await.unwrap(), "{be}");
+        assert!(!store.requeue_unspent(id, "b").await.unwrap(), "{be}");
+        assert_eq!(store.get_job(id).await.unwrap().state, JobState::Running);
+        assert!(
+            store.finish_failed(id, "a", "numerical").await.unwrap(),
+            "{be}"
+        );
+        let j = store.get_job(id).await.unwrap();
+        assert_eq!(j.state, JobState::Failed, "{be}");
+        assert_eq!(j.error.as_deref(), Some("numerical"));
+        assert!(j.errors.contains("\"numerical\""), "{be}: {}", j.errors);
+        // Terminal states never change.
+        assert!(!store.finish_cancelled(id, "a").await.unwrap(), "{be}");
+    })
+    .await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn lost_leases_spend_attempts_until_max_attempts_then_fail() {
+    on_each_backend(|store, be| async move {
+        let mut j = new_job(0, 0);
+        j.max_attempts = 2;
+        store.insert_job(&j, 100).await.unwrap();
+        for round in 1..=2 {
+            let c = store.claim("dead", 1).await.unwrap().unwrap();
+            assert_eq!(c.job.attempts, round, "{be}");
+            tokio::time::sleep(Duration::from_millis(20)).await;
+            let swept = store.sweep_expired().await.unwrap();
+            let expect = if round < 2 { (1, 0) } else { (0, 1) };
+            assert_eq!((swept.requeued, swept.failed), expect, "{be} round {round}");
+        }
+        let row = store.get_job(&j.id).await.unwrap();
+        assert_eq!(row.state, JobState::Failed, "{be}");
+        let error = row.error.unwrap();
+        assert!(
+            error.starts_with("worker lost 2 times (max_attempts 2), last on dead at 20"),
+            "{be}: {error}"
+        );
+        let errors: Vec<serde_json::Value> = serde_json::from_str(&row.errors).unwrap();
+        assert_eq!(errors.len(), 2, "{be}: {errors:?}");
+        assert_eq!(errors[0]["attempt"], 1);
+        assert_eq!(errors[1]["attempt"], 2);
+        assert_eq!(errors[1]["worker"], "dead");
+        assert!(
+            errors[0]["error"]
+                .as_str()
+                .unwrap()
+                .starts_with("worker lost (its lease expired at 20")
+        );
+        // A retry later is not claimable before its time; an unspent requeue gives the attempt back.
+        store.insert_job(&new_job(1, 0), 100).await.unwrap();
+        let c = store.claim("w", 10_000).await.unwrap().unwrap();
+        assert!(
+            store
+                .retry_later(&c.job.id, "w", now_ms() + 60_000, "db down")
+                .await
+                .unwrap()
+        );
+        assert!(
+            store.claim("w", 10_000).await.unwrap().is_none(),
+            "{be}: backoff respected"
+        );
+        store.insert_job(&new_job(2, 0), 100).await.unwrap();
+        let c = store.claim("w", 10_000).await.unwrap().unwrap();
+        assert!(store.requeue_unspent(&c.job.id, "w").await.unwrap());
+        assert_eq!(store.get_job(&c.job.id).await.unwrap().attempts, 0, "{be}");
+    })
+    .await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn idempotency_keys_dedupe_and_the_queue_limit() {
+    on_each_backend(|store, be| async move {
+        let mut a = new_job(0, 0);
+        a.idempotency_key = Some("key-1".into());
+        let (row, existing) = store.insert_job(&a, 100).await.unwrap();
+        assert!(!existing);
+        let mut again = new_job(1, 0);
+        again.idempotency_key = Some("key-1".into());
+        again.spec_hash = a.spec_hash.clone();
+        let (same, existing) = store.insert_job(&again, 100).await.unwrap();
+        assert!(existing && same.id == row.id, "{be}");
+        again.spec_hash = "other".into();
+        assert!(
+            matches!(
+                store.insert_job(&again, 100).await,
+                Err(ApiError::Conflict(_))
+            ),
+            "{be}"
+        );
+        let mut d = new_job(2, 0);
+        d.spec_hash = a.spec_hash.clone();
+        d.dedupe = true;
+        let (dd, existing) = store.insert_job(&d, 100).await.unwrap();
+        assert!(existing && dd.id == row.id, "{be}: dedupe by spec hash");
+        store.insert_job(&new_job(3, 0), 2).await.unwrap();
+        assert!(
+            matches!(
+                store.insert_job(&new_job(4, 0), 2).await,
+                Err(ApiError::QueueFull {
+                    queued: 2,
+                    limit: 2
+                })
+            ),
+            "{be}"
+        );
+    })
+    .await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn concurrent_inserts_with_one_key_make_one_job_and_concurrent_claims_take_each_job_once() {
+    on_each_backend(|store, be| async move {
+        let inserts = (0..16).map(|n| {
+            let store = store.clone();
+            async move {
+                let mut j = new_job(100 + n, 0);
+                j.idempotency_key = Some("race".into());
+                j.spec_hash = "same".into();
+                store.insert_job(&j, 1000).await.unwrap().0.id
+            }
+        });
+        let ids = futures::future::join_all(inserts).await;
+        assert!(ids.iter().all(|i| *i == ids[0]), "{be}: {ids:?}");
+        for n in 0..40 {
+            store.insert_job(&new_job(n, 0), 1000).await.unwrap();
+        }
+        let claimers = (0..8).map(|w| {
+            let store = store.clone();
+            tokio::spawn(async move {
+                let mut got = Vec::new();
+                while let Some(c) = store.claim(&format!("w{w}"), 10_000).await.unwrap() {
+                    got.push(c.job.id);
+                }
+                got
+            })
+        });
+        let mut all: Vec<String> = Vec::new();
+        for h in claimers {
+            all.extend(h.await.unwrap());
+        }
+        let n = all.len();
+        all.sort();
+        all.dedup();
+        assert_eq!(
+            (n, all.len()),
+            (41, 41),
+            "{be}: every job claimed exactly once"
+        );
+    })
+    .await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn pagination_filters_results_databases_and_cancel() {
+    on_each_backend(|store, be| async move {
+        for n in 0..7 {
+            let mut j = new_job(n, 0);
+            j.name = if n % 2 == 0 {
+                format!("Even {n}")
+            } else {
+                format!("odd {n}")
+            };
+            store.insert_job(&j, 100).await.unwrap();
+        }
+        let mut seen = Vec::new();
+        let mut before: Option<String> = None;
+        loop {
+            let page = store
+                .list_jobs(None, None, 3, before.as_deref())
+                .await
+                .unwrap();
+            if page.is_empty() {
+                break;
+            }
+            before = page.last().map(|j| j.id.clone());
+            seen.extend(page.into_iter().map(|j| j.id));
+        }
+        assert_eq!(seen.len(), 7, "{be}");
+        assert!(seen.windows(2).all(|w| w[0] > w[1]), "{be}: newest first");
+        let even = store.list_jobs(None, Some("even"), 10, None).await.unwrap();
+        assert_eq!(even.len(), 4, "{be}: case-insensitive name filter");
+        // Result round trip, byte for byte.
+        let c = store.claim("w", 10_000).await.unwrap().unwrap();
+        let spec =
+            capsubot_sim::JobSpec::from_json(&example("utorque_forward_cycle.json")).unwrap();
+        let result = capsubot_sim::simulate(&spec).unwrap();
+        assert!(
+            store
+                .finish_success(&c.job.id, "w", result.clone())
+                .await
+                .unwrap()
+        );
+        assert_eq!(
+            store.get_result(&c.job.id).await.unwrap().unwrap(),
+            result,
+            "{be}"
+        );
+        let queued = store
+            .list_jobs(Some(JobState::Queued), None, 10, None)
+            .await
+            .unwrap();
+        assert_eq!(queued.len(), 6, "{be}");
+        // Cancel: a queued job at once, a running one by flag.
+        let q = store.cancel(&queued[0].id).await.unwrap();
+        assert_eq!(q.state, JobState::Cancelled, "{be}");
+        let running = store.claim("w", 10_000).await.unwrap().unwrap();
+        let r = store.cancel(&running.job.id).await.unwrap();
+        assert_eq!(r.state, JobState::Running);
+        assert!(
+            store.cancel_requested(&running.job.id).await.unwrap(),
+            "{be}"
+        );
+        let counts = store.counts_by_state().await.unwrap();
+        assert!(
+            counts.contains(&(JobState::Succeeded, 1))
+                && counts.contains(&(JobState::Cancelled, 1)),
+            "{be}: {counts:?}"
+        );
+        // Profile databases: stored once per key.
+        let dspec =
+            capsubot_sim::database::DatabaseSpec::from_json(&example("database_coulomb.json"))
+                .unwrap()
+                .normalize()
+                .unwrap();
+        let db = capsubot_sim::database::build(&dspec).unwrap();
+        assert!(store.put_database("{}", &db).await.unwrap(), "{be}");
+        assert!(
+            !store.put_database("{}", &db).await.unwrap(),
+            "{be}: once per key"
+        );
+        let body = store.get_database(&db.key).await.unwrap().unwrap();
+        assert_eq!(body, serde_json::to_string(&db).unwrap());
+        let list = store.list_databases().await.unwrap();
+        assert_eq!(list.len(), 1);
+        assert_eq!(
+            list[0].rows as usize,
+            db.utorque.len() + db.contrarium.len()
+        );
+        assert!(store.ping().await);
+    })
+    .await;
+}

@@ -1,0 +1,198 @@
+//! The server on PostgreSQL, and several replicas sharing one queue (in-process servers on
+//! one test database). Skipped, with one line, without `CAPSUBOT_TEST_POSTGRES_URL`.
+
+use std::time::{Duration, Instant};
+
+use capsubot_server::config::Role;
+use serde_json::Value;
+
+use crate::common::*;
+
+/// A replica with a 30 s lease: heartbeats (which also read cancel flags) come every 10 s, so
+/// anything faster travelled by NOTIFY.
+async fn replica(url: &str, role: Role, workers: usize) -> capsubot_server::RunningServer {
+    let mut c = capsubot_server::Config::for_tests(url);
+    c.role = role;
+    c.workers = Some(workers);
+    c.lease_seconds = 30.0;
+    c.shutdown_grace_seconds = 1.0;
+    capsubot_server::start(c).await.unwrap()
+}
+
+fn base(s: &capsubot_server::RunningServer) -> String {
+    format!("http://{}", s.addr)
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_service_runs_on_postgres_with_identical_results() {
+    let Some(pg) = postgres_db().await else {
+        return;
+    };
+    let s = replica(&pg.url, Role::All, 2).await;
+    let b = base(&s);
+    let spec = example("thesis_triangle_coulomb.json");
+    let id = submit_id(&b, &spec).await;
+    let j = wait_for(&b, &id, 60.0, terminal).await;
+    assert_eq!(j["state"], "succeeded", "{j}");
+    let body = get(format!("{b}/v1/jobs/{id}/result"))
+        .await
+        .bytes()
+        .await
+        .unwrap();
+    assert!(
+        body.as_ref() == local_result_bytes(&spec).as_slice(),
+        "result differs from the local run"
+    );
+    // The second job with the same database reuses it.
+    let mut v: Value = serde_json::from_str(&spec).unwrap();
+    v["name"] = Value::from("again");
+    let id2 = submit_id(&b, &v.to_string()).await;
+    assert_eq!(
+        wait_for(&b, &id2, 60.0, terminal).await["state"],
+        "succeeded"
+    );
+    let m = get(format!("{b}/metrics")).await.text().await.unwrap();
+    assert!(
+        m.contains("capsubot_databases_built_total 1\n")
+            && m.contains("capsubot_databases_reused_total 1\n"),
+        "{m}"
+    );
+    s.shutdown().await.unwrap();
+    pg.drop_db().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn submitted_on_one_replica_watched_on_a_second_cancelled_on_a_third() {
+    let Some(pg) = postgres_db().await else {
+        return;
+    };
+    let a = replica(&pg.url, Role::Api, 0).await;
+    let b = replica(&pg.url, Role::Api, 0).await;
+    let c = replica(&pg.url, Role::Api, 0).await;
+    let w = replica(&pg.url, Role::Worker, 1).await;
+    // A worker replica serves only the probes.
+    assert_eq!(get(format!("{}/v1/jobs", base(&w))).await.status(), 404);
+    assert_eq!(get(format!("{}/healthz", base(&w))).await.status(), 200);
+    let id = submit_id(&base(&a), &slow_spec("across replicas")).await;
+    let mut events = http()
+        .get(format!("{}/v1/jobs/{id}/events", base(&b)))
+        .send()
+        .await
+        .unwrap();
+    let mut seen = String::new();
+    let deadline = Instant::now() + Duration::from_secs(30);
+    while !(seen.contains("event: started") && seen.contains("event: progress")) {
+        let left = deadline.saturating_duration_since(Instant::now());
+        let chunk = tokio::time::timeout(left, events.chunk())
+            .await
+            .expect("started and progress through the second replica")
+            .unwrap()
+            .expect("stream open");
+        seen.push_str(&String::from_utf8_lossy(&chunk));
+    }
+    assert!(
+        seen.starts_with("event: snapshot"),
+        "snapshot first: {seen}"
+    );
+    let t = Instant::now();
+    let r = post_body(format!("{}/v1/jobs/{id}/cancel", base(&c)), "").await;
+    assert_eq!(r.status(), 200);
+    let j = wait_for(&base(&a), &id, 10.0, terminal).await;
+    assert_eq!(j["state"], "cancelled", "{j}");
+    let took = t.elapsed();
+    assert!(
+        took < Duration::from_secs(1),
+        "cancel reached the worker replica in {took:?}"
+    );
+    // The watcher on the second replica gets the terminal event.
+    while !seen.contains("event: finished") {
+        let chunk = tokio::time::timeout(Duration::from_secs(10), events.chunk())
+            .await
+            .expect("finished through the second replica")
+            .unwrap()
+            .expect("stream open until finished");
+        seen.push_str(&String::from_utf8_lossy(&chunk));
+    }
+    assert!(seen.contains("\"state\":\"cancelled\""), "{seen}");
+    for s in [a, b, c, w] {
+        s.shutdown().await.unwrap();
+    }
+    pg.drop_db().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn replicas_share_work_keys_and_database_builds() {
+    let Some(pg) = postgres_db().await else {
+        return;
+    };
+    let a = replica(&pg.url, Role::All, 1).await;
+    let b = replica(&pg.url, Role::All, 1).await;
+    let (ba, bb) = (base(&a), base(&b));
+    // One idempotency key sent to both at the same moment: one job.
+    let spec = example("utorque_forward_cycle.json");
+    let send = |b: String| {
+        let spec = spec.clone();
+        async move {
+            let r = http()
+                .post(format!("{b}/v1/jobs"))
+                .header("idempotency-key", "same-moment")
+                .body(spec)
+                .send()
+                .await
+                .unwrap();
+            let v: Value = r.json().await.unwrap();
+            v["id"].as_str().unwrap().to_string()
+        }
+    };
+    let (x, y) = tokio::join!(send(ba.clone()), send(bb.clone()));
+    assert_eq!(x, y, "one job for one key");
+    // Work spreads over both replicas.
+    let mut ids = Vec::new();
+    for i in 0..30 {
+        let mut v: Value = serde_json::from_str(&example("utorque_forward_cycle.json")).unwrap();
+        v["name"] = Value::from(format!("spread {i}"));
+        v["integrator"] = serde_json::json!({"method": "rk4", "dt": 2e-6});
+        ids.push(submit_id(if i % 2 == 0 { &ba } else { &bb }, &v.to_string()).await);
+    }
+    let mut owners = std::collections::HashSet::new();
+    for id in &ids {
+        let j = wait_for(&ba, id, 60.0, terminal).await;
+        assert_eq!(j["state"], "succeeded", "{j}");
+        assert_eq!(j["attempts"], 1, "{j}");
+        owners.insert(
+            j["worker"]
+                .as_str()
+                .unwrap()
+                .split('/')
+                .next()
+                .unwrap()
+                .to_string(),
+        );
+    }
+    assert_eq!(owners.len(), 2, "both replicas ran jobs: {owners:?}");
+    // Two replicas asked for the same database at once: one build, both answers equal.
+    let db = example("database_coulomb.json").replace("\"analytic\"", "\"simulated\"");
+    let (ra, rb) = tokio::join!(
+        post_body(format!("{ba}/v1/database?wait=60"), db.clone()),
+        post_body(format!("{bb}/v1/database?wait=60"), db.clone())
+    );
+    assert_eq!((ra.status().as_u16(), rb.status().as_u16()), (200, 200));
+    let (da, dbody) = (ra.text().await.unwrap(), rb.text().await.unwrap());
+    assert_eq!(da, dbody);
+    let page: Value = get(format!("{ba}/v1/jobs?limit=100"))
+        .await
+        .json()
+        .await
+        .unwrap();
+    let builds = page["jobs"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .filter(|j| j["kind"] == "database")
+        .count();
+    assert_eq!(builds, 1, "one database job for one key");
+    for s in [a, b] {
+        s.shutdown().await.unwrap();
+    }
+    pg.drop_db().await;
+}
