@@ -128,6 +128,7 @@ pub async fn start(config: Config) -> anyhow::Result<RunningServer> {
         instance: uuid::Uuid::now_v7().simple().to_string()[20..].to_string(),
         wake: Notify::new(),
         running: Mutex::new(HashMap::new()),
+        build_locks: Mutex::new(HashMap::new()),
         shutting_down: AtomicBool::new(false),
         config,
     });

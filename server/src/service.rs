@@ -42,6 +42,9 @@ pub struct Shared {
     pub wake: Notify,
     /// Stop flags of the jobs this server runs, by job id.
     pub running: Mutex<HashMap<String, Arc<AtomicU8>>>,
+    /// One lock per database key: workers of this replica that need the same missing
+    /// database build it once (the store's key lock does the same across replicas).
+    pub build_locks: Mutex<HashMap<String, Arc<tokio::sync::Mutex<()>>>>,
     pub shutting_down: AtomicBool,
 }
 
@@ -486,6 +489,22 @@ impl Shared {
         progress_of: Option<&str>,
     ) -> ApiResult<(String, bool)> {
         let key = spec.key();
+        if let Some(body) = self.store.get_database(&key).await? {
+            self.metrics
+                .databases_reused
+                .fetch_add(1, Ordering::Relaxed);
+            return Ok((body, false));
+        }
+        // Build once: whoever holds the key's locks builds, the others wait and reuse.
+        let local = self
+            .build_locks
+            .lock()
+            .expect("build locks")
+            .entry(key.clone())
+            .or_default()
+            .clone();
+        let _local = local.lock().await;
+        let _remote = self.store.lock_key(&key).await?;
         if let Some(body) = self.store.get_database(&key).await? {
             self.metrics
                 .databases_reused

@@ -216,6 +216,19 @@ pub struct Store {
     dialect: &'static Dialect,
 }
 
+/// A lock taken by [`Store::lock_key`].
+#[derive(Debug)]
+pub struct KeyLock(Option<sqlx::pool::PoolConnection<sqlx::Postgres>>);
+
+impl Drop for KeyLock {
+    fn drop(&mut self) {
+        if let Some(conn) = self.0.take() {
+            // Out of the pool and closed: PostgreSQL releases the session's locks.
+            drop(conn.detach());
+        }
+    }
+}
+
 /// Pool sizes and timeouts of the store (PostgreSQL; SQLite uses one writer and four readers).
 #[derive(Debug, Clone, Copy)]
 pub struct PoolOptions {
@@ -304,6 +317,21 @@ impl Store {
             Pools::Postgres(p) => Some(p),
             Pools::Sqlite { .. } => None,
         }
+    }
+
+    /// Holds a session-level advisory lock on `key` across replicas until dropped (PostgreSQL;
+    /// on SQLite one process owns the file's work and the lock is a no-op). Dropping closes the
+    /// lock's connection, which releases the lock even if the holder panicked.
+    pub async fn lock_key(&self, key: &str) -> ApiResult<KeyLock> {
+        let Pools::Postgres(pool) = &self.pools else {
+            return Ok(KeyLock(None));
+        };
+        let mut conn = pool.acquire().await?;
+        sqlx::query("SELECT pg_advisory_lock(hashtextextended($1, 1))")
+            .bind(key)
+            .execute(&mut *conn)
+            .await?;
+        Ok(KeyLock(Some(conn)))
     }
 
     pub async fn ping(&self) -> bool {

@@ -182,3 +182,132 @@ async fn two_processes_on_one_sqlite_file_take_concurrent_submissions_without_er
         c.wait().unwrap();
     }
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn three_replicas_on_postgres_survive_a_kill_with_every_job_succeeding_once() {
+    let Some(pg) = postgres_db().await else {
+        return;
+    };
+    let dir = std::env::temp_dir().join(format!("capsubot-replicas-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let flags = ["--workers", "1"];
+    let files: Vec<_> = (0..3).map(|i| dir.join(format!("addr{i}"))).collect();
+    let mut children = Vec::new();
+    let mut bases = Vec::new();
+    for f in &files {
+        children.push(spawn_server_with(&pg.url, f, &flags));
+        bases.push(address(f).await);
+    }
+    // Ten distinct specs, thirty jobs each (~20 ms of work apiece), round-robin.
+    let specs: Vec<String> = (0..10)
+        .map(|i| {
+            let mut v: Value =
+                serde_json::from_str(&example("utorque_forward_cycle.json")).unwrap();
+            v["name"] = Value::from(format!("replicated {i}"));
+            v["integrator"] = serde_json::json!({"method": "rk4", "dt": 1e-6});
+            v.to_string()
+        })
+        .collect();
+    let mut jobs = Vec::new();
+    for n in 0..300 {
+        let spec = n % specs.len();
+        jobs.push((submit_id(&bases[n % 3], &specs[spec]).await, spec));
+    }
+    // Kill one replica while the queue is busy, and start it again.
+    tokio::time::sleep(Duration::from_millis(500)).await;
+    children[1].kill().unwrap();
+    children[1].wait().unwrap();
+    children[1] = spawn_server_with(&pg.url, &files[1], &flags);
+    bases[1] = address(&files[1]).await;
+    let locals: Vec<Vec<u8>> = specs.iter().map(|s| local_result_bytes(s)).collect();
+    let mut owners = std::collections::HashMap::<String, usize>::new();
+    let mut rerun = 0;
+    for (id, spec) in &jobs {
+        let j = wait_for(&bases[0], id, 120.0, terminal).await;
+        assert_eq!(j["state"], "succeeded", "{j}");
+        let attempts = j["attempts"].as_i64().unwrap();
+        assert!(attempts <= 2, "{j}");
+        if attempts == 2 {
+            rerun += 1;
+            assert!(
+                j["errors"][0]["error"]
+                    .as_str()
+                    .unwrap()
+                    .starts_with("worker lost"),
+                "{j}"
+            );
+        }
+        *owners
+            .entry(
+                j["worker"]
+                    .as_str()
+                    .unwrap()
+                    .split('/')
+                    .next()
+                    .unwrap()
+                    .to_string(),
+            )
+            .or_default() += 1;
+        let body = get(format!("{}/v1/jobs/{id}/result", bases[2]))
+            .await
+            .bytes()
+            .await
+            .unwrap();
+        assert!(
+            body.as_ref() == locals[*spec].as_slice(),
+            "job {id}: result differs from the local run"
+        );
+    }
+    // The killed replica's instance id changes on restart, so up to four owners.
+    assert!(
+        owners.len() >= 3,
+        "work spread over the replicas: {owners:?}"
+    );
+    eprintln!(
+        "300 jobs on 3 replicas, one killed: {rerun} ran twice after the kill, owners {owners:?}"
+    );
+    for c in &mut children {
+        c.kill().unwrap();
+        c.wait().unwrap();
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+    pg.drop_db().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_server_recovers_when_its_postgres_connections_are_killed() {
+    let Some(pg) = postgres_db().await else {
+        return;
+    };
+    let dir = std::env::temp_dir().join(format!("capsubot-pgkill-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let f = dir.join("addr");
+    let mut child = spawn_server_with(&pg.url, &f, &["--workers", "1"]);
+    let base = address(&f).await;
+    let running = submit_id(&base, &slow_spec("through a database outage")).await;
+    wait_for(&base, &running, 30.0, |j| j["state"] == "running").await;
+    // Kill every connection of the server (the listener's too).
+    use sqlx::Connection;
+    let mut admin = sqlx::PgConnection::connect(&pg.url).await.unwrap();
+    let killed: i64 = sqlx::query_scalar(
+        "SELECT count(*) FROM (SELECT pg_terminate_backend(pid) FROM pg_stat_activity \
+         WHERE datname = current_database() AND pid <> pg_backend_pid()) t",
+    )
+    .fetch_one(&mut admin)
+    .await
+    .unwrap();
+    assert!(killed >= 1, "the server had connections");
+    drop(admin);
+    // The running job finishes (its heartbeats and finish reconnect), and new work runs.
+    let j = wait_for(&base, &running, 60.0, terminal).await;
+    assert_eq!(j["state"], "succeeded", "{j}");
+    let id = submit_id(&base, &example("utorque_forward_cycle.json")).await;
+    assert_eq!(
+        wait_for(&base, &id, 30.0, terminal).await["state"],
+        "succeeded"
+    );
+    child.kill().unwrap();
+    child.wait().unwrap();
+    let _ = std::fs::remove_dir_all(&dir);
+    pg.drop_db().await;
+}

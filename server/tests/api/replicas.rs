@@ -196,3 +196,50 @@ async fn replicas_share_work_keys_and_database_builds() {
     }
     pg.drop_db().await;
 }
+
+fn metric(text: &str, name: &str) -> u64 {
+    text.lines()
+        .find_map(|l| l.strip_prefix(&format!("{name} ")))
+        .and_then(|v| v.trim().parse().ok())
+        .unwrap_or_else(|| panic!("{name} missing"))
+}
+
+/// Two path jobs that need the same missing (simulated) database, started at the same time:
+/// `bases` are the replicas they go to (one server with two workers, or two replicas).
+async fn built_once(bases: &[String]) {
+    let spec = example("canonical_lugre_triangle.json");
+    let mut ids = Vec::new();
+    for (i, b) in bases.iter().cycle().take(2).enumerate() {
+        let mut v: Value = serde_json::from_str(&spec).unwrap();
+        v["name"] = Value::from(format!("racer {i}"));
+        ids.push((b.clone(), submit_id(b, &v.to_string()).await));
+    }
+    for (b, id) in &ids {
+        let j = wait_for(b, id, 120.0, terminal).await;
+        assert_eq!(j["state"], "succeeded", "{j}");
+    }
+    let (mut built, mut reused) = (0, 0);
+    for b in bases {
+        let m = get(format!("{b}/metrics")).await.text().await.unwrap();
+        built += metric(&m, "capsubot_databases_built_total");
+        reused += metric(&m, "capsubot_databases_reused_total");
+    }
+    assert_eq!((built, reused), (1, 1), "one build, one reuse");
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_missing_database_is_built_once_by_racing_workers_and_replicas() {
+    let s = start().await;
+    built_once(&[base(&s)]).await;
+    s.shutdown().await.unwrap();
+    let Some(pg) = postgres_db().await else {
+        return;
+    };
+    let a = replica(&pg.url, Role::All, 1).await;
+    let b = replica(&pg.url, Role::All, 1).await;
+    built_once(&[base(&a), base(&b)]).await;
+    for s in [a, b] {
+        s.shutdown().await.unwrap();
+    }
+    pg.drop_db().await;
+}
