@@ -5,6 +5,7 @@ mod common;
 mod conformance;
 mod crash;
 mod dashboard;
+mod deploy;
 mod grpc;
 mod hardening;
 mod http;

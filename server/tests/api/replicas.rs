@@ -243,3 +243,32 @@ async fn a_missing_database_is_built_once_by_racing_workers_and_replicas() {
     }
     pg.drop_db().await;
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn replicas_starting_together_migrate_once() {
+    let Some(pg) = postgres_db().await else {
+        return;
+    };
+    let (a, b, c) = tokio::join!(
+        replica(&pg.url, Role::All, 1),
+        replica(&pg.url, Role::Api, 0),
+        replica(&pg.url, Role::Worker, 1)
+    );
+    let id = submit_id(&base(&b), &example("utorque_forward_cycle.json")).await;
+    assert_eq!(
+        wait_for(&base(&a), &id, 30.0, terminal).await["state"],
+        "succeeded"
+    );
+    use sqlx::Connection;
+    let mut conn = sqlx::PgConnection::connect(&pg.url).await.unwrap();
+    let applied: i64 = sqlx::query_scalar("SELECT count(*) FROM _sqlx_migrations")
+        .fetch_one(&mut conn)
+        .await
+        .unwrap();
+    assert_eq!(applied, 1, "the one PostgreSQL migration, applied once");
+    drop(conn);
+    for s in [a, b, c] {
+        s.shutdown().await.unwrap();
+    }
+    pg.drop_db().await;
+}
