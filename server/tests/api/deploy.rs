@@ -16,7 +16,7 @@ fn compose_files_and_the_env_sample_use_existing_settings() {
     let root = concat!(env!("CARGO_MANIFEST_DIR"), "/..");
     for file in [
         "docker/compose.yaml",
-        "docker/compose.postgres.yaml",
+        "docker/compose.sqlite.yaml",
         "docker/Dockerfile",
         ".env.sample",
     ] {
@@ -35,7 +35,7 @@ fn compose_files_and_the_env_sample_use_existing_settings() {
         }
         assert!(found > 0, "{file} sets nothing");
     }
-    let compose = std::fs::read_to_string(format!("{root}/docker/compose.postgres.yaml")).unwrap();
+    let compose = std::fs::read_to_string(format!("{root}/docker/compose.yaml")).unwrap();
     for role in ["CAPSUBOT_ROLE: api", "CAPSUBOT_ROLE: worker"] {
         assert!(compose.contains(role), "{role}");
     }
