@@ -82,6 +82,7 @@ impl Remote {
                 priority,
                 idempotency_key: key.unwrap_or_default(),
                 dedupe,
+                wait_seconds: 0.0,
             })
             .await
             .map_err(|s| status(&self.server, s))?

@@ -113,7 +113,8 @@ impl pb::simulation_server::Simulation for GrpcService {
         self.authorize(&req)?;
         let r = req.into_inner();
         let key = (!r.idempotency_key.is_empty()).then_some(r.idempotency_key);
-        let (job, existing) = self
+        let wait = crate::service::check_wait(r.wait_seconds)?;
+        let (mut job, existing) = self
             .state
             .submit(
                 &r.spec_json,
@@ -124,6 +125,9 @@ impl pb::simulation_server::Simulation for GrpcService {
                 },
             )
             .await?;
+        if !wait.is_zero() && !job.state.is_terminal() {
+            job = self.state.await_terminal(&job.id, wait).await?;
+        }
         Ok(Response::new(pb::SubmitJobResponse {
             job: Some(job_pb(job)),
             existing,

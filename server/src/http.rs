@@ -20,7 +20,7 @@ use crate::error::ErrorBody;
 use crate::error::{ApiError, ApiResult};
 use crate::hub;
 use crate::job::{JobKind, JobState};
-use crate::service::{AppState, DatabaseAnswer, MAX_DATABASE_WAIT_SECONDS, SubmitOptions};
+use crate::service::{AppState, DatabaseAnswer, SubmitOptions};
 use crate::service::{JobPage, JobView};
 
 pub fn router(state: AppState) -> Router {
@@ -83,6 +83,8 @@ pub(crate) struct SubmitQuery {
     #[serde(default)]
     dedupe: bool,
     idempotency_key: Option<String>,
+    /// Seconds to wait for the job to end (0..=300).
+    wait: Option<f64>,
 }
 
 /// Validate and queue a job spec.
@@ -92,6 +94,7 @@ pub(crate) struct SubmitQuery {
 #[utoipa::path(post, path = "/v1/jobs", tag = "jobs",
     params(("priority" = Option<i64>, Query, description = "Higher runs first, -1000..=1000"),
            ("dedupe" = Option<bool>, Query, description = "Return an existing job with the same spec hash"),
+           ("wait" = Option<f64>, Query, description = "Seconds (0..=300) to wait for the job to end: 200 with the finished job if it does, else 202"),
            ("Idempotency-Key" = Option<String>, Header, description = "The same key returns the same job")),
     request_body(content = Object, description = "A capsubot job spec", content_type = "application/json"),
     responses((status = 202, description = "Queued", body = JobView), (status = 200, description = "An existing job (idempotency key or dedupe)", body = JobView),
@@ -119,7 +122,8 @@ pub(crate) async fn submit(
         ),
         None => q.idempotency_key,
     };
-    let (job, existing) = state
+    let wait = crate::service::check_wait(q.wait.unwrap_or(0.0))?;
+    let (mut job, existing) = state
         .submit(
             body_text(&body)?,
             SubmitOptions {
@@ -129,7 +133,11 @@ pub(crate) async fn submit(
             },
         )
         .await?;
-    let status = if existing {
+    if !wait.is_zero() && !job.state.is_terminal() {
+        job = state.await_terminal(&job.id, wait).await?;
+    }
+    // A finished job (waited for, or found by key or dedupe) is 200; a queued one 202.
+    let status = if existing || job.state.is_terminal() {
         StatusCode::OK
     } else {
         StatusCode::ACCEPTED
@@ -295,17 +303,8 @@ pub(crate) async fn database(
     body: Bytes,
 ) -> ApiResult<Response> {
     let Query(q) = q.map_err(query_error)?;
-    let wait = q.wait.unwrap_or(30.0);
-    if !(0.0..=MAX_DATABASE_WAIT_SECONDS).contains(&wait) {
-        return Err(ApiError::invalid(
-            "wait",
-            format!("must be within 0..={MAX_DATABASE_WAIT_SECONDS} s, got {wait}"),
-        ));
-    }
-    match state
-        .database(body_text(&body)?, Duration::from_secs_f64(wait))
-        .await?
-    {
+    let wait = crate::service::check_wait(q.wait.unwrap_or(30.0))?;
+    match state.database(body_text(&body)?, wait).await? {
         DatabaseAnswer::Ready(body) => Ok(json_text(body)),
         DatabaseAnswer::Pending(job) => Ok((
             StatusCode::ACCEPTED,

@@ -565,8 +565,19 @@ pub enum DatabaseAnswer {
     Pending(Box<JobView>),
 }
 
-/// Longest wait of `POST /v1/database` for its build [s].
-pub const MAX_DATABASE_WAIT_SECONDS: f64 = 300.0;
+/// Longest wait of a synchronous call (`POST /v1/jobs?wait=`, `POST /v1/database?wait=`) [s].
+pub const MAX_WAIT_SECONDS: f64 = 300.0;
+
+/// A client's wait [s], checked: 0..=300.
+pub fn check_wait(seconds: f64) -> ApiResult<std::time::Duration> {
+    if !(0.0..=MAX_WAIT_SECONDS).contains(&seconds) {
+        return Err(ApiError::invalid(
+            "wait",
+            format!("must be within 0..={MAX_WAIT_SECONDS} s, got {seconds}"),
+        ));
+    }
+    Ok(std::time::Duration::from_secs_f64(seconds))
+}
 
 /// Stops a database build at the step limit or when its job is stopped, and reports the
 /// rows done as the job's progress (at most five times a second).

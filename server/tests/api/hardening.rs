@@ -541,3 +541,51 @@ async fn a_simulated_database_over_max_steps_fails_without_being_stored() {
     assert_eq!(dbs["databases"].as_array().unwrap().len(), 0);
     s.shutdown().await.unwrap();
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn synchronous_submission_returns_the_finished_job_or_the_queued_one() {
+    let s = start().await;
+    let base = format!("http://{}", s.addr);
+    let r = post_body(
+        format!("{base}/v1/jobs?wait=30"),
+        example("utorque_forward_cycle.json"),
+    )
+    .await;
+    assert_eq!(r.status(), 200);
+    let j: Value = r.json().await.unwrap();
+    assert_eq!(j["state"], "succeeded", "{j}");
+    assert!(j["summary"]["final"]["capsule_position"].is_number(), "{j}");
+    // A job longer than the wait: 202 with the job as it is.
+    let r = post_body(format!("{base}/v1/jobs?wait=0.2"), slow_spec("long")).await;
+    assert_eq!(r.status(), 202);
+    let j: Value = r.json().await.unwrap();
+    assert!(
+        matches!(j["state"].as_str(), Some("queued" | "running")),
+        "{j}"
+    );
+    let r = post_body(
+        format!("{base}/v1/jobs?wait=301"),
+        example("utorque_forward_cycle.json"),
+    )
+    .await;
+    assert_eq!(r.status(), 400);
+    let e: Value = r.json().await.unwrap();
+    assert_eq!(e["error"]["field"], "wait");
+    // gRPC: the same with wait_seconds.
+    let mut c = pb::simulation_client::SimulationClient::connect(base.clone())
+        .await
+        .unwrap();
+    let mut v: Value = serde_json::from_str(&example("utorque_backward_cycle.json")).unwrap();
+    v["name"] = json!("grpc sync");
+    let r = c
+        .submit_job(pb::SubmitJobRequest {
+            spec_json: v.to_string(),
+            wait_seconds: 30.0,
+            ..Default::default()
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(r.job.unwrap().state, "succeeded");
+    s.shutdown().await.unwrap();
+}
