@@ -192,3 +192,8 @@ impl PgDb {
         .unwrap();
     }
 }
+
+/// GET a JSON document.
+pub async fn get_json(url: impl reqwest::IntoUrl) -> Value {
+    get(url).await.json().await.unwrap()
+}

@@ -14,12 +14,15 @@ async fn rejected(base: &str, body: String) -> Value {
 }
 
 async fn job_count(base: &str) -> usize {
-    let page: Value = get(format!("{base}/v1/jobs?limit=500"))
-        .await
-        .json()
-        .await
-        .unwrap();
+    let page: Value = get_json(format!("{base}/v1/jobs?limit=500")).await;
     page["jobs"].as_array().unwrap().len()
+}
+
+async fn database_count(base: &str) -> usize {
+    get_json(format!("{base}/v1/databases")).await["databases"]
+        .as_array()
+        .unwrap()
+        .len()
 }
 
 fn edited(file: &str, edit: impl Fn(&mut Value)) -> String {
@@ -127,12 +130,7 @@ async fn a_huge_grid_is_refused_at_submission_and_by_the_database_endpoint() {
     assert_eq!(r.status(), 400);
     let e: Value = r.json().await.unwrap();
     assert_eq!(e["error"]["field"], "utorque_grid", "{e}");
-    let dbs: Value = get(format!("{base}/v1/databases"))
-        .await
-        .json()
-        .await
-        .unwrap();
-    assert_eq!(dbs["databases"].as_array().unwrap().len(), 0);
+    assert_eq!(database_count(&base).await, 0, "nothing stored");
     s.shutdown().await.unwrap();
 }
 
@@ -457,16 +455,7 @@ async fn database_builds_are_jobs_with_progress_cancel_and_a_bounded_wait() {
     assert_eq!(r.status(), 200);
     let j = wait_for(&base, &id, 30.0, terminal).await;
     assert_eq!(j["state"], "cancelled", "{j}");
-    let dbs: Value = get(format!("{base}/v1/databases"))
-        .await
-        .json()
-        .await
-        .unwrap();
-    assert_eq!(
-        dbs["databases"].as_array().unwrap().len(),
-        0,
-        "nothing stored"
-    );
+    assert_eq!(database_count(&base).await, 0, "nothing stored");
     // A bad wait is named.
     let r = post_body(
         format!("{base}/v1/database?wait=301"),
@@ -488,11 +477,7 @@ async fn database_builds_are_jobs_with_progress_cancel_and_a_bounded_wait() {
         .unwrap();
     let local = serde_json::to_value(capsubot_sim::database::build(&spec).unwrap()).unwrap();
     assert_eq!(served, local);
-    let page: Value = get(format!("{base}/v1/jobs?limit=10"))
-        .await
-        .json()
-        .await
-        .unwrap();
+    let page: Value = get_json(format!("{base}/v1/jobs?limit=10")).await;
     let done = page["jobs"]
         .as_array()
         .unwrap()
@@ -500,14 +485,11 @@ async fn database_builds_are_jobs_with_progress_cancel_and_a_bounded_wait() {
         .find(|j| j["kind"] == "database" && j["state"] == "succeeded")
         .expect("the small build's job")
         .clone();
-    let body: Value = get(format!(
+    let body: Value = get_json(format!(
         "{base}/v1/jobs/{}/result",
         done["id"].as_str().unwrap()
     ))
-    .await
-    .json()
-    .await
-    .unwrap();
+    .await;
     assert_eq!(body, local);
     let html = get(format!("{base}/jobs/{}", done["id"].as_str().unwrap()))
         .await
@@ -533,12 +515,7 @@ async fn a_simulated_database_over_max_steps_fails_without_being_stored() {
         msg.contains("failed") && msg.contains("max-steps 1000000"),
         "{e}"
     );
-    let dbs: Value = get(format!("{base}/v1/databases"))
-        .await
-        .json()
-        .await
-        .unwrap();
-    assert_eq!(dbs["databases"].as_array().unwrap().len(), 0);
+    assert_eq!(database_count(&base).await, 0, "nothing stored");
     s.shutdown().await.unwrap();
 }
 

@@ -161,11 +161,7 @@ async fn two_processes_on_one_sqlite_file_take_concurrent_submissions_without_er
         assert_eq!(j["attempts"], 1, "run once: {j}");
     }
     // Both processes did work.
-    let page: Value = get(format!("{base_b}/v1/jobs?limit=500"))
-        .await
-        .json()
-        .await
-        .unwrap();
+    let page: Value = get_json(format!("{base_b}/v1/jobs?limit=500")).await;
     let workers: std::collections::HashSet<_> = page["jobs"]
         .as_array()
         .unwrap()

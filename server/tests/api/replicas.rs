@@ -179,11 +179,7 @@ async fn replicas_share_work_keys_and_database_builds() {
     assert_eq!((ra.status().as_u16(), rb.status().as_u16()), (200, 200));
     let (da, dbody) = (ra.text().await.unwrap(), rb.text().await.unwrap());
     assert_eq!(da, dbody);
-    let page: Value = get(format!("{ba}/v1/jobs?limit=100"))
-        .await
-        .json()
-        .await
-        .unwrap();
+    let page: Value = get_json(format!("{ba}/v1/jobs?limit=100")).await;
     let builds = page["jobs"]
         .as_array()
         .unwrap()
