@@ -197,3 +197,13 @@ impl PgDb {
 pub async fn get_json(url: impl reqwest::IntoUrl) -> Value {
     get(url).await.json().await.unwrap()
 }
+
+/// The served result document of a job.
+pub async fn result_bytes(base: &str, id: &str) -> Vec<u8> {
+    get(format!("{base}/v1/jobs/{id}/result"))
+        .await
+        .bytes()
+        .await
+        .unwrap()
+        .to_vec()
+}

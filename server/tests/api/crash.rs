@@ -67,13 +67,9 @@ async fn a_killed_server_restarts_and_finishes_every_job_identically() {
     for (id, spec) in ids.iter().zip(&specs) {
         let j = wait_for(&base, id, 120.0, terminal).await;
         assert_eq!(j["state"], "succeeded", "{j}");
-        let body = get(format!("{base}/v1/jobs/{id}/result"))
-            .await
-            .bytes()
-            .await
-            .unwrap();
+        let body = result_bytes(&base, id).await;
         assert!(
-            body.as_ref() == local_result_bytes(spec).as_slice(),
+            body == local_result_bytes(spec),
             "job {id}: result differs from an uninterrupted run"
         );
     }

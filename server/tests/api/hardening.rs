@@ -80,11 +80,7 @@ async fn a_memory_bomb_is_refused_at_the_door_and_a_job_just_under_the_limit_run
     let id = submit_id(&base, &under).await;
     let j = wait_for(&base, &id, 30.0, terminal).await;
     assert_eq!(j["state"], "succeeded", "{j}");
-    let body = get(format!("{base}/v1/jobs/{id}/result"))
-        .await
-        .bytes()
-        .await
-        .unwrap();
+    let body = result_bytes(&base, &id).await;
     assert!(
         body.len() as u64 <= limit,
         "the estimate bounds the served document"

@@ -75,13 +75,9 @@ async fn submit_watch_over_sse_and_fetch_the_same_result_as_the_core() {
         ["snapshot", "finished"]
     );
     // The stored result is byte for byte the core's local result.
-    let body = get(format!("{base}/v1/jobs/{id}/result"))
-        .await
-        .bytes()
-        .await
-        .unwrap();
+    let body = result_bytes(&base, &id).await;
     assert!(
-        body.as_ref() == local_result_bytes(&spec).as_slice(),
+        body == local_result_bytes(&spec),
         "result bytes differ from the local run"
     );
     let csv = get(format!("{base}/v1/jobs/{id}/result?format=csv"))

@@ -34,13 +34,9 @@ async fn the_service_runs_on_postgres_with_identical_results() {
     let id = submit_id(&b, &spec).await;
     let j = wait_for(&b, &id, 60.0, terminal).await;
     assert_eq!(j["state"], "succeeded", "{j}");
-    let body = get(format!("{b}/v1/jobs/{id}/result"))
-        .await
-        .bytes()
-        .await
-        .unwrap();
+    let body = result_bytes(&b, &id).await;
     assert!(
-        body.as_ref() == local_result_bytes(&spec).as_slice(),
+        body == local_result_bytes(&spec),
         "result differs from the local run"
     );
     // The second job with the same database reuses it.
