@@ -308,22 +308,42 @@ async fn run(cli: Cli) -> anyhow::Result<ExitCode> {
                 .map(|s| local::read_spec(s))
                 .collect::<anyhow::Result<_>>()?;
             let mut r = remote(&cli).await?;
+            let batch = texts
+                .into_iter()
+                .enumerate()
+                .map(|(i, spec_json)| pb::BatchJob {
+                    spec_json,
+                    priority: *priority,
+                    idempotency_key: key
+                        .as_ref()
+                        .map(|k| {
+                            if specs.len() == 1 {
+                                k.clone()
+                            } else {
+                                format!("{k}-{i}")
+                            }
+                        })
+                        .unwrap_or_default(),
+                    dedupe: *dedupe,
+                })
+                .collect();
+            // One batch: the valid specs are queued together, each bad one is named.
             let mut jobs = Vec::new();
-            for (i, (text, name)) in texts.into_iter().zip(specs).enumerate() {
-                let k = key.as_ref().map(|k| {
-                    if specs.len() == 1 {
-                        k.clone()
-                    } else {
-                        format!("{k}-{i}")
-                    }
-                });
-                let (job, _) = r.submit(text, *priority, k, *dedupe).await.map_err(|e| {
-                    match e.downcast::<BadInput>() {
-                        Ok(b) => bad(format!("{name}: {b}")),
-                        Err(e) => e,
-                    }
-                })?;
-                jobs.push(job);
+            let mut bad_specs = Vec::new();
+            for (answer, name) in r.submit_batch(batch).await?.into_iter().zip(specs) {
+                match answer {
+                    Ok((job, _)) => jobs.push(job),
+                    Err(e) => match e.downcast::<BadInput>() {
+                        Ok(b) => bad_specs.push(format!("{name}: {b}")),
+                        Err(e) => return Err(e.context(name.clone())),
+                    },
+                }
+            }
+            if !bad_specs.is_empty() {
+                for j in &jobs {
+                    eprintln!("capsubot: queued {}", j.id);
+                }
+                return Err(bad(bad_specs.join("\n")));
             }
             if !*watch {
                 match cli.output_mode {
@@ -465,29 +485,37 @@ async fn run_sweep(
     tokio::pin!(interrupt);
     let mut interrupted = false;
     loop {
-        while tasks.len() < concurrency && next < total {
-            let p = &points[next];
-            let (job, existing) = r
-                .submit(
-                    serde_json::to_string(&p.spec)?,
-                    0,
-                    Some(p.key.clone()),
-                    false,
-                )
-                .await?;
-            reused += usize::from(existing);
-            if matches!(job.state.as_str(), "succeeded" | "failed" | "cancelled") {
-                jobs.insert(next, job);
-                bar.inc(1);
-            } else {
-                let mut rc = r.clone();
-                let i = next;
-                tasks.spawn(async move {
-                    rc.watch(&job.id, &ProgressBar::hidden()).await?;
-                    Ok::<_, anyhow::Error>((i, rc.job(&job.id).await?))
-                });
+        // Free slots are filled with one batch request: one round trip and one transaction
+        // on the server for up to `concurrency` jobs.
+        let free = concurrency.saturating_sub(tasks.len()).min(total - next);
+        if free > 0 {
+            let batch = points[next..next + free]
+                .iter()
+                .map(|p| {
+                    Ok(pb::BatchJob {
+                        spec_json: serde_json::to_string(&p.spec)?,
+                        priority: 0,
+                        idempotency_key: p.key.clone(),
+                        dedupe: false,
+                    })
+                })
+                .collect::<anyhow::Result<Vec<_>>>()?;
+            for (offset, answer) in r.submit_batch(batch).await?.into_iter().enumerate() {
+                let i = next + offset;
+                let (job, existing) = answer?;
+                reused += usize::from(existing);
+                if matches!(job.state.as_str(), "succeeded" | "failed" | "cancelled") {
+                    jobs.insert(i, job);
+                    bar.inc(1);
+                } else {
+                    let mut rc = r.clone();
+                    tasks.spawn(async move {
+                        rc.watch(&job.id, &ProgressBar::hidden()).await?;
+                        Ok::<_, anyhow::Error>((i, rc.job(&job.id).await?))
+                    });
+                }
             }
-            next += 1;
+            next += free;
         }
         if tasks.is_empty() {
             break;
@@ -498,6 +526,12 @@ async fn run_sweep(
                     let (i, job) = done??;
                     jobs.insert(i, job);
                     bar.inc(1);
+                    // Take every other job that ended meanwhile, so the next batch is larger.
+                    while let Some(done) = tasks.try_join_next() {
+                        let (i, job) = done??;
+                        jobs.insert(i, job);
+                        bar.inc(1);
+                    }
                 }
             }
             _ = &mut interrupt => {

@@ -26,6 +26,9 @@ impl tonic::service::Interceptor for Auth {
 
 pub type Client = SimulationClient<InterceptedService<Channel, Auth>>;
 
+/// Jobs per batch request: below the server's default max-batch-jobs (1000).
+pub const BATCH: usize = 500;
+
 /// A connected client and the address it talks to (for messages).
 #[derive(Debug, Clone)]
 pub struct Remote {
@@ -68,29 +71,41 @@ fn source_chain(e: &dyn std::error::Error) -> String {
 }
 
 impl Remote {
-    pub async fn submit(
+    /// Submits jobs in batches of [`BATCH`] (one transaction each on the server), answering
+    /// one result per job in order.
+    pub async fn submit_batch(
         &mut self,
-        spec_json: String,
-        priority: i32,
-        key: Option<String>,
-        dedupe: bool,
-    ) -> anyhow::Result<(pb::Job, bool)> {
-        let r = self
-            .client
-            .submit_job(pb::SubmitJobRequest {
-                spec_json,
-                priority,
-                idempotency_key: key.unwrap_or_default(),
-                dedupe,
-                wait_seconds: 0.0,
-            })
-            .await
-            .map_err(|s| status(&self.server, s))?
-            .into_inner();
-        Ok((
-            r.job.ok_or_else(|| anyhow::anyhow!("server sent no job"))?,
-            r.existing,
-        ))
+        jobs: Vec<pb::BatchJob>,
+    ) -> anyhow::Result<Vec<anyhow::Result<(pb::Job, bool)>>> {
+        let mut out = Vec::with_capacity(jobs.len());
+        let mut jobs = jobs.into_iter().peekable();
+        while jobs.peek().is_some() {
+            let chunk: Vec<pb::BatchJob> = jobs.by_ref().take(BATCH).collect();
+            let n = chunk.len();
+            let r = self
+                .client
+                .submit_jobs(pb::SubmitJobsRequest { jobs: chunk })
+                .await
+                .map_err(|s| status(&self.server, s))?
+                .into_inner();
+            if r.results.len() != n {
+                anyhow::bail!("server answered {} results for {n} jobs", r.results.len());
+            }
+            for res in r.results {
+                out.push(match res.result {
+                    Some(pb::batch_result::Result::Job(j)) => j
+                        .job
+                        .map(|job| (job, j.existing))
+                        .ok_or_else(|| anyhow::anyhow!("server sent no job")),
+                    Some(pb::batch_result::Result::Error(e)) => Err(status(
+                        &self.server,
+                        tonic::Status::new(tonic::Code::from(e.code), e.message),
+                    )),
+                    None => Err(anyhow::anyhow!("server sent an empty result")),
+                });
+            }
+        }
+        Ok(out)
     }
 
     pub async fn job(&mut self, id: &str) -> anyhow::Result<pb::Job> {

@@ -369,3 +369,61 @@ async fn plot_writes_the_thesis_figures() {
     .await;
     assert_eq!(o.status.code(), Some(2));
 }
+
+/// `submit SPEC...` is one batch: the ids come back in the order of the files; with a bad
+/// file among them the good ones are still queued (and said so), the bad one is named with
+/// its field, and the exit code is 2.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn submit_of_several_specs_is_one_batch() {
+    let s = server("several", |c| {
+        c.role = capsubot_server::config::Role::Api;
+    })
+    .await;
+    let addr = format!("http://{}", s.addr);
+    let dir = tmp("several");
+    let mut bad: Value = serde_json::from_str(
+        &std::fs::read_to_string(format!("{}/examples/utorque_forward_cycle.json", root()))
+            .unwrap(),
+    )
+    .unwrap();
+    bad["plant"]["capsule_mass"] = Value::from(-1.0);
+    let bad_file = dir.join("bad.json");
+    std::fs::write(&bad_file, bad.to_string()).unwrap();
+    let good = "examples/utorque_forward_cycle.json";
+    let o = cli(
+        &addr,
+        &["submit", good, "examples/thesis_triangle_coulomb.json"],
+    )
+    .await;
+    assert!(o.status.success(), "{}", err(&o));
+    let ids: Vec<String> = out(&o).lines().map(str::to_string).collect();
+    assert_eq!(ids.len(), 2);
+    for (id, word) in ids.iter().zip(["utorque", "triangle"]) {
+        let job = s.state.store.get_job(id).await.unwrap();
+        assert!(
+            job.name.contains(word),
+            "{} should be the {word} job",
+            job.name
+        );
+    }
+    let o = cli(&addr, &["submit", good, bad_file.to_str().unwrap(), good]).await;
+    assert_eq!(o.status.code(), Some(2), "{}", err(&o));
+    let e = err(&o);
+    assert!(
+        e.contains("bad.json") && e.contains("plant.capsule_mass"),
+        "{e}"
+    );
+    assert_eq!(e.matches("queued ").count(), 2, "{e}");
+    let all = s
+        .state
+        .store
+        .list_jobs(None, None, 100, None)
+        .await
+        .unwrap();
+    assert_eq!(
+        all.len(),
+        4,
+        "the two good jobs of the second call were queued"
+    );
+    s.shutdown().await.unwrap();
+}

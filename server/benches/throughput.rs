@@ -1,23 +1,132 @@
-//! Throughput of tiny jobs through the whole service (a bench binary, not a test).
-//! Run: `cargo bench -p capsubot-server --bench throughput`.
+//! Per-job overhead of the service for tiny jobs (a bench binary, not a test):
 //!
-//! An in-process server (2 workers, fresh SQLite file) and a gRPC client on loopback:
-//! * sequential: submit -> WatchJob to the terminal event -> GetResult, one job at a time;
-//!   overhead per job = mean latency - the core's own time for the same job.
-//! * concurrent: 32 jobs in flight; jobs per second from first submit to last result.
+//!   CAPSUBOT_TEST_POSTGRES_URL=postgres://postgres@127.0.0.1:5432/postgres \
+//!     cargo bench -p capsubot-server --bench throughput
+//!
+//! The server runs as its own process (the release `capsubot-server` binary, 2 workers, a
+//! fresh database, its default logging sent to /dev/null), so its CPU time is read from
+//! /proc apart from the client's. The tiny job is one utorque cycle (examples/
+//! utorque_forward_cycle.json). Reported, per backend:
+//! * sequential latency, one job at a time: `POST /v1/jobs?wait=30` + `GET .../result` over
+//!   HTTP/1.1, and `SubmitJob{wait_seconds}` + `GetResult` over gRPC: median and p99;
+//! * server CPU per job in the sequential HTTP phase, and beyond the simulation itself (the
+//!   core's own time for the job, measured here);
+//! * jobs/s server-side for 3000 jobs submitted in batches of 500 (`POST /v1/jobs:batch`),
+//!   from the stored times (first created to last finished), and server CPU per job there.
+//!
+//! PostgreSQL runs two replicas (one worker each) on one queue; SQLite one server with two.
 
-use std::time::Instant;
+use std::net::SocketAddr;
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
 
 use capsubot_proto::v1 as pb;
-use capsubot_server::Config;
 use pb::simulation_client::SimulationClient;
+use serde_json::{Value, json};
 
-type Client = SimulationClient<tonic::transport::Channel>;
+const SEQUENTIAL: usize = 400;
+const BATCH_JOBS: usize = 3000;
+const BATCH_SIZE: usize = 500;
 
-async fn one(c: &mut Client, spec: &str) -> usize {
+struct Server {
+    child: Child,
+    addr: SocketAddr,
+}
+
+impl Server {
+    fn start(database: &str, workers: usize, tag: &str) -> Server {
+        let dir =
+            std::env::temp_dir().join(format!("capsubot-throughput-{}-{tag}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let addr_file = dir.join("addr");
+        let _ = std::fs::remove_file(&addr_file);
+        let child = Command::new(env!("CARGO_BIN_EXE_capsubot-server"))
+            .args(["--database", database, "--listen", "127.0.0.1:0"])
+            .arg("--addr-file")
+            .arg(&addr_file)
+            .args(["--workers", &workers.to_string()])
+            .args(["--queue-limit", "100000", "--max-batch-jobs", "1000"])
+            .stdout(Stdio::null())
+            .stderr(Stdio::null())
+            .spawn()
+            .unwrap();
+        let deadline = Instant::now() + Duration::from_secs(30);
+        let addr = loop {
+            if let Ok(s) = std::fs::read_to_string(&addr_file)
+                && let Ok(a) = s.trim().parse()
+            {
+                break a;
+            }
+            assert!(Instant::now() < deadline, "server did not start");
+            std::thread::sleep(Duration::from_millis(20));
+        };
+        Server { child, addr }
+    }
+
+    /// User + system CPU time of the server process so far [s].
+    fn cpu_seconds(&self) -> f64 {
+        let stat = std::fs::read_to_string(format!("/proc/{}/stat", self.child.id())).unwrap();
+        // Fields after the command name (which is in parentheses): utime is the 14th field.
+        let rest = &stat[stat.rfind(')').unwrap() + 2..];
+        let f: Vec<&str> = rest.split_whitespace().collect();
+        let ticks: f64 = f[11].parse::<f64>().unwrap() + f[12].parse::<f64>().unwrap();
+        ticks / clock_ticks()
+    }
+
+    fn base(&self) -> String {
+        format!("http://{}", self.addr)
+    }
+}
+
+impl Drop for Server {
+    fn drop(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}
+
+fn clock_ticks() -> f64 {
+    let out = Command::new("getconf").arg("CLK_TCK").output().unwrap();
+    String::from_utf8_lossy(&out.stdout).trim().parse().unwrap()
+}
+
+fn quantile(sorted: &[f64], q: f64) -> f64 {
+    sorted[((sorted.len() - 1) as f64 * q).round() as usize]
+}
+
+fn ms(v: &mut [f64]) -> (f64, f64) {
+    v.sort_by(f64::total_cmp);
+    (quantile(v, 0.5) * 1e3, quantile(v, 0.99) * 1e3)
+}
+
+async fn http_job(c: &reqwest::Client, base: &str, spec: &str) -> usize {
+    let r = c
+        .post(format!("{base}/v1/jobs?wait=30"))
+        .header("content-type", "application/json")
+        .body(spec.to_string())
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 200);
+    let job: Value = r.json().await.unwrap();
+    assert_eq!(job["state"], "succeeded", "{job}");
+    let id = job["id"].as_str().unwrap();
+    let body = c
+        .get(format!("{base}/v1/jobs/{id}/result"))
+        .send()
+        .await
+        .unwrap()
+        .bytes()
+        .await
+        .unwrap();
+    body.len()
+}
+
+async fn grpc_job(c: &mut SimulationClient<tonic::transport::Channel>, spec: &str) -> usize {
     let job = c
         .submit_job(pb::SubmitJobRequest {
             spec_json: spec.to_string(),
+            wait_seconds: 30.0,
             ..Default::default()
         })
         .await
@@ -25,16 +134,7 @@ async fn one(c: &mut Client, spec: &str) -> usize {
         .into_inner()
         .job
         .unwrap();
-    let mut s = c
-        .watch_job(pb::WatchJobRequest { id: job.id.clone() })
-        .await
-        .unwrap()
-        .into_inner();
-    while let Some(ev) = s.message().await.unwrap() {
-        if let Some(pb::job_event::Event::Finished(f)) = ev.event {
-            assert_eq!(f.state, "succeeded");
-        }
-    }
+    assert_eq!(job.state, "succeeded");
     c.get_result(pb::GetResultRequest {
         id: job.id,
         format: String::new(),
@@ -46,72 +146,217 @@ async fn one(c: &mut Client, spec: &str) -> usize {
     .len()
 }
 
+fn unix_ms(rfc3339: &str) -> f64 {
+    humantime::parse_rfc3339(rfc3339)
+        .unwrap()
+        .duration_since(std::time::UNIX_EPOCH)
+        .unwrap()
+        .as_secs_f64()
+        * 1e3
+}
+
+/// Submits BATCH_JOBS jobs in batches and waits for all; jobs/s from the stored times.
+async fn batch_phase(c: &reqwest::Client, base: &str, spec: &Value) -> f64 {
+    let mut ids = std::collections::HashSet::with_capacity(BATCH_JOBS);
+    for _ in 0..BATCH_JOBS / BATCH_SIZE {
+        let jobs: Vec<Value> = (0..BATCH_SIZE).map(|_| json!({ "spec": spec })).collect();
+        let r: Value = c
+            .post(format!("{base}/v1/jobs:batch"))
+            .json(&json!({ "jobs": jobs }))
+            .send()
+            .await
+            .unwrap()
+            .json()
+            .await
+            .unwrap();
+        for j in r["jobs"].as_array().unwrap() {
+            ids.insert(j["id"].as_str().expect("a queued job").to_string());
+        }
+    }
+    let deadline = Instant::now() + Duration::from_secs(600);
+    loop {
+        let m = c
+            .get(format!("{base}/metrics"))
+            .send()
+            .await
+            .unwrap()
+            .text()
+            .await
+            .unwrap();
+        let count = |state: &str| -> f64 {
+            m.lines()
+                .find_map(|l| l.strip_prefix(&format!("capsubot_jobs{{state=\"{state}\"}} ")))
+                .map_or(0.0, |v| v.parse().unwrap())
+        };
+        if count("queued") + count("running") == 0.0 {
+            break;
+        }
+        assert!(Instant::now() < deadline, "batch did not finish");
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    }
+    let (mut first, mut last) = (f64::INFINITY, 0f64);
+    let mut cursor: Option<String> = None;
+    let mut seen = 0;
+    loop {
+        let mut url = format!("{base}/v1/jobs?limit=500");
+        if let Some(c) = &cursor {
+            url.push_str(&format!("&cursor={c}"));
+        }
+        let page: Value = c.get(url).send().await.unwrap().json().await.unwrap();
+        for j in page["jobs"].as_array().unwrap() {
+            if !ids.contains(j["id"].as_str().unwrap()) {
+                continue;
+            }
+            assert_eq!(j["state"], "succeeded", "{j}");
+            seen += 1;
+            first = first.min(unix_ms(j["created_at"].as_str().unwrap()));
+            last = last.max(unix_ms(j["finished_at"].as_str().unwrap()));
+        }
+        match page["next_cursor"].as_str() {
+            Some(c) => cursor = Some(c.to_string()),
+            None => break,
+        }
+    }
+    assert_eq!(seen, BATCH_JOBS);
+    BATCH_JOBS as f64 / ((last - first).max(1.0) / 1e3)
+}
+
+struct Row {
+    backend: &'static str,
+    http: (f64, f64),
+    grpc: (f64, f64),
+    cpu_seq_ms: f64,
+    jobs_per_s: f64,
+    cpu_batch_ms: f64,
+}
+
+async fn measure(backend: &'static str, urls: &[String], workers: usize, spec: &str) -> Row {
+    let servers: Vec<Server> = urls
+        .iter()
+        .enumerate()
+        .map(|(i, u)| Server::start(u, workers, &format!("{backend}-{i}")))
+        .collect();
+    let s = &servers[0];
+    let base = s.base();
+    let http = reqwest::Client::new();
+    let mut grpc = SimulationClient::connect(base.clone()).await.unwrap();
+    for _ in 0..50 {
+        http_job(&http, &base, spec).await;
+        grpc_job(&mut grpc, spec).await;
+    }
+    let cpu = |servers: &[Server]| servers.iter().map(Server::cpu_seconds).sum::<f64>();
+    let mut lat = Vec::with_capacity(SEQUENTIAL);
+    let c0 = cpu(&servers);
+    for _ in 0..SEQUENTIAL {
+        let t = Instant::now();
+        http_job(&http, &base, spec).await;
+        lat.push(t.elapsed().as_secs_f64());
+    }
+    let cpu_seq_ms = (cpu(&servers) - c0) / SEQUENTIAL as f64 * 1e3;
+    let http_ms = ms(&mut lat);
+    lat.clear();
+    for _ in 0..SEQUENTIAL {
+        let t = Instant::now();
+        grpc_job(&mut grpc, spec).await;
+        lat.push(t.elapsed().as_secs_f64());
+    }
+    let grpc_ms = ms(&mut lat);
+    let spec_value: Value = serde_json::from_str(spec).unwrap();
+    let c0 = cpu(&servers);
+    let jobs_per_s = batch_phase(&http, &base, &spec_value).await;
+    let cpu_batch_ms = (cpu(&servers) - c0) / BATCH_JOBS as f64 * 1e3;
+    Row {
+        backend,
+        http: http_ms,
+        grpc: grpc_ms,
+        cpu_seq_ms,
+        jobs_per_s,
+        cpu_batch_ms,
+    }
+}
+
+async fn fresh_pg(admin: &str, name: &str) -> String {
+    use sqlx::Connection;
+    let mut conn = sqlx::PgConnection::connect(admin).await.unwrap();
+    for q in [
+        format!("DROP DATABASE IF EXISTS {name} WITH (FORCE)"),
+        format!("CREATE DATABASE {name}"),
+    ] {
+        sqlx::query(sqlx::AssertSqlSafe(q))
+            .execute(&mut conn)
+            .await
+            .unwrap();
+    }
+    let base = admin.rsplit_once('/').map_or(admin, |(b, _)| b);
+    format!("{base}/{name}")
+}
+
 #[tokio::main]
 async fn main() {
-    let spec = std::fs::read_to_string(format!(
-        "{}/../examples/utorque_forward_cycle.json",
-        env!("CARGO_MANIFEST_DIR")
+    let spec = std::fs::read_to_string(concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/../examples/utorque_forward_cycle.json"
     ))
     .unwrap();
-    let dir = std::env::temp_dir().join(format!("capsubot-bench-{}", std::process::id()));
-    std::fs::create_dir_all(&dir).unwrap();
-    let mut config = Config::for_tests(&format!("sqlite://{}/bench.db", dir.display()));
-    config.workers = Some(2);
-    config.queue_limit = 100_000;
-    let server = capsubot_server::start(config).await.unwrap();
-    let mut c = SimulationClient::connect(format!("http://{}", server.addr))
-        .await
-        .unwrap();
-
     let job = capsubot_sim::JobSpec::from_json(&spec).unwrap();
-    let n_core = 2000;
-    let t0 = Instant::now();
-    for _ in 0..n_core {
+    let mut core = Vec::new();
+    for _ in 0..1000 {
+        let t = Instant::now();
         std::hint::black_box(capsubot_sim::simulate(&job).unwrap());
+        core.push(t.elapsed().as_secs_f64());
     }
-    let core = t0.elapsed().as_secs_f64() / n_core as f64;
-
-    for _ in 0..20 {
-        one(&mut c, &spec).await;
+    let (core_ms, _) = ms(&mut core);
+    let dir = std::env::temp_dir().join(format!("capsubot-throughput-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let mut rows = vec![
+        measure(
+            "SQLite",
+            &[format!("sqlite://{}/bench.db", dir.display())],
+            2,
+            &spec,
+        )
+        .await,
+    ];
+    let pg_db = format!("capsubot_throughput_{}", std::process::id());
+    let pg = std::env::var("CAPSUBOT_TEST_POSTGRES_URL").ok();
+    if let Some(admin) = &pg {
+        let url = fresh_pg(admin, &pg_db).await;
+        rows.push(measure("PostgreSQL, 2 replicas", &[url.clone(), url], 1, &spec).await);
     }
-    let n_seq = 300;
-    let t0 = Instant::now();
-    let mut bytes = 0;
-    for _ in 0..n_seq {
-        bytes = one(&mut c, &spec).await;
-    }
-    let latency = t0.elapsed().as_secs_f64() / n_seq as f64;
-
-    let n_conc = 2000;
-    let in_flight = 32;
-    let t0 = Instant::now();
-    let mut tasks = Vec::new();
-    for k in 0..in_flight {
-        let mut c = c.clone();
-        let spec = spec.clone();
-        tasks.push(tokio::spawn(async move {
-            for _ in (k..n_conc).step_by(in_flight) {
-                one(&mut c, &spec).await;
-            }
-        }));
-    }
-    for t in tasks {
-        t.await.unwrap();
-    }
-    let wall = t0.elapsed().as_secs_f64();
     println!(
-        "tiny job: one utorque cycle, {bytes} result bytes, core time {:.1} us",
-        core * 1e6
+        "tiny job: one utorque cycle, core time {core_ms:.3} ms (median of 1000 in this process)"
     );
     println!(
-        "sequential: mean submit-to-result latency {:.2} ms, overhead beyond the simulation {:.2} ms per job",
-        latency * 1e3,
-        (latency - core) * 1e3
+        "| backend | HTTP POST ?wait + result: median / p99 [ms] | gRPC SubmitJob wait + GetResult: median / p99 [ms] \
+         | server CPU per job, sequential [ms] (beyond the simulation) | batch: jobs/s (3000 jobs) | server CPU per job, batch [ms] (beyond) |"
     );
-    println!(
-        "concurrent ({in_flight} in flight, 2 workers): {:.0} jobs/s ({n_conc} jobs in {wall:.2} s)",
-        n_conc as f64 / wall
-    );
-    server.shutdown().await.unwrap();
+    println!("|---|---|---|---|---|---|");
+    for r in &rows {
+        println!(
+            "| {} | {:.2} / {:.2} | {:.2} / {:.2} | {:.2} ({:.2}) | {:.0} | {:.2} ({:.2}) |",
+            r.backend,
+            r.http.0,
+            r.http.1,
+            r.grpc.0,
+            r.grpc.1,
+            r.cpu_seq_ms,
+            r.cpu_seq_ms - core_ms,
+            r.jobs_per_s,
+            r.cpu_batch_ms,
+            r.cpu_batch_ms - core_ms
+        );
+    }
+    if pg.is_none() {
+        println!("(set CAPSUBOT_TEST_POSTGRES_URL for the PostgreSQL row)");
+    }
+    if let Some(admin) = &pg {
+        use sqlx::Connection;
+        let mut conn = sqlx::PgConnection::connect(admin).await.unwrap();
+        let _ = sqlx::query(sqlx::AssertSqlSafe(format!(
+            "DROP DATABASE IF EXISTS {pg_db} WITH (FORCE)"
+        )))
+        .execute(&mut conn)
+        .await;
+    }
     let _ = std::fs::remove_dir_all(&dir);
 }

@@ -42,6 +42,10 @@ pub struct Config {
     /// Most queued jobs; further submissions get 429 / RESOURCE_EXHAUSTED.
     #[arg(long, env = "CAPSUBOT_QUEUE_LIMIT", default_value_t = 1000)]
     pub queue_limit: u64,
+    /// Most jobs in one batch submission (`POST /v1/jobs:batch`, gRPC `SubmitJobs`); the
+    /// request body limit applies too.
+    #[arg(long, env = "CAPSUBOT_MAX_BATCH_JOBS", default_value_t = 1000, value_parser = clap::value_parser!(u64).range(1..=100_000))]
+    pub max_batch_jobs: u64,
     /// Most integration steps one job may take (estimated before running, enforced while running).
     #[arg(long, env = "CAPSUBOT_MAX_STEPS", default_value_t = 50_000_000)]
     pub max_steps: u64,

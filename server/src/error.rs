@@ -95,31 +95,53 @@ impl ApiError {
     }
 
     /// What the client may see: everything but internal details.
-    fn public_message(&self) -> String {
+    pub(crate) fn public_message(&self) -> String {
         match self {
             ApiError::Internal(_) | ApiError::Deterministic(_) => "internal error".to_string(),
             other => other.to_string(),
         }
     }
 
-    fn log(&self) {
+    pub(crate) fn log(&self) {
         if let ApiError::Internal(msg) | ApiError::Deterministic(msg) = self {
             tracing::error!(error = %msg, "request failed");
         }
     }
 }
 
-impl IntoResponse for ApiError {
-    fn into_response(self) -> Response {
+impl ApiError {
+    /// The error as an HTTP body, `{"error": {code, message[, field, reason]}}`: the whole
+    /// answer of a failed request, or one entry of a batch answer.
+    pub fn body(&self) -> serde_json::Value {
         self.log();
-        let status = self.status();
-        let mut body =
-            json!({ "error": { "code": status.as_u16(), "message": self.public_message() } });
-        if let ApiError::InvalidArgument { field, reason } = &self {
+        let mut body = json!({ "error": { "code": self.status().as_u16(), "message": self.public_message() } });
+        if let ApiError::InvalidArgument { field, reason } = self {
             body["error"]["field"] = json!(field);
             body["error"]["reason"] = json!(reason);
         }
-        let mut resp = (status, Json(body)).into_response();
+        body
+    }
+
+    /// The gRPC status code of this error.
+    pub fn grpc_code(&self) -> tonic::Code {
+        match self {
+            ApiError::InvalidArgument { .. } | ApiError::UnsupportedMediaType(_) => {
+                tonic::Code::InvalidArgument
+            }
+            ApiError::NotFound(_) => tonic::Code::NotFound,
+            ApiError::QueueFull { .. } => tonic::Code::ResourceExhausted,
+            ApiError::Unauthenticated => tonic::Code::Unauthenticated,
+            ApiError::Conflict(_) => tonic::Code::FailedPrecondition,
+            ApiError::Unavailable => tonic::Code::Unavailable,
+            ApiError::Internal(_) | ApiError::Deterministic(_) => tonic::Code::Internal,
+        }
+    }
+}
+
+impl IntoResponse for ApiError {
+    fn into_response(self) -> Response {
+        let body = self.body();
+        let mut resp = (self.status(), Json(body)).into_response();
         if matches!(self, ApiError::Unauthenticated) {
             resp.headers_mut().insert(
                 "www-authenticate",
@@ -133,17 +155,7 @@ impl IntoResponse for ApiError {
 impl From<ApiError> for tonic::Status {
     fn from(e: ApiError) -> Self {
         e.log();
-        let msg = e.public_message();
-        match e {
-            ApiError::InvalidArgument { .. } => tonic::Status::invalid_argument(msg),
-            ApiError::NotFound(_) => tonic::Status::not_found(msg),
-            ApiError::QueueFull { .. } => tonic::Status::resource_exhausted(msg),
-            ApiError::Unauthenticated => tonic::Status::unauthenticated(msg),
-            ApiError::Conflict(_) => tonic::Status::failed_precondition(msg),
-            ApiError::Unavailable => tonic::Status::unavailable(msg),
-            ApiError::Internal(_) | ApiError::Deterministic(_) => tonic::Status::internal(msg),
-            ApiError::UnsupportedMediaType(_) => tonic::Status::invalid_argument(msg),
-        }
+        tonic::Status::new(e.grpc_code(), e.public_message())
     }
 }
 

@@ -8,7 +8,7 @@ use tonic::{Request, Response, Status};
 
 use crate::error::ApiError;
 use crate::hub::{self, JobEvent};
-use crate::service::{AppState, JobView, SubmitOptions};
+use crate::service::{AppState, BatchItem, JobView, ResultBody, ResultFormat, SubmitOptions};
 
 #[derive(Debug, Clone)]
 pub struct GrpcService {
@@ -45,6 +45,20 @@ fn job_pb(j: JobView) -> pb::Job {
     }
 }
 
+fn item_error_pb(e: &ApiError) -> pb::ItemError {
+    e.log();
+    let (field, reason) = match e {
+        ApiError::InvalidArgument { field, reason } => (field.clone(), reason.clone()),
+        _ => Default::default(),
+    };
+    pb::ItemError {
+        code: e.grpc_code() as i32,
+        message: e.public_message(),
+        field,
+        reason,
+    }
+}
+
 fn event_pb(ev: JobEvent) -> pb::JobEvent {
     use pb::job_event::Event;
     let event = match ev {
@@ -65,6 +79,7 @@ fn event_pb(ev: JobEvent) -> pb::JobEvent {
             state,
             summary,
             error,
+            ..
         } => Event::Finished(pb::Finished {
             state: state.to_string(),
             summary_json: summary.map(|s| s.to_string()).unwrap_or_default(),
@@ -114,24 +129,58 @@ impl pb::simulation_server::Simulation for GrpcService {
         let r = req.into_inner();
         let key = (!r.idempotency_key.is_empty()).then_some(r.idempotency_key);
         let wait = crate::service::check_wait(r.wait_seconds)?;
-        let (mut job, existing) = self
+        let (job, existing) = self
             .state
-            .submit(
+            .submit_and_wait(
                 &r.spec_json,
                 SubmitOptions {
                     priority: i64::from(r.priority),
                     idempotency_key: key,
                     dedupe: r.dedupe,
                 },
+                wait,
             )
             .await?;
-        if !wait.is_zero() && !job.state.is_terminal() {
-            job = self.state.await_terminal(&job.id, wait).await?;
-        }
         Ok(Response::new(pb::SubmitJobResponse {
             job: Some(job_pb(job)),
             existing,
         }))
+    }
+
+    async fn submit_jobs(
+        &self,
+        req: Request<pb::SubmitJobsRequest>,
+    ) -> Result<Response<pb::SubmitJobsResponse>, Status> {
+        self.authorize(&req)?;
+        let items = req
+            .into_inner()
+            .jobs
+            .into_iter()
+            .map(|j| BatchItem {
+                spec: j.spec_json,
+                options: SubmitOptions {
+                    priority: i64::from(j.priority),
+                    idempotency_key: (!j.idempotency_key.is_empty()).then_some(j.idempotency_key),
+                    dedupe: j.dedupe,
+                },
+            })
+            .collect();
+        let results = self
+            .state
+            .submit_batch(items)
+            .await?
+            .into_iter()
+            .map(|a| pb::BatchResult {
+                result: Some(match a {
+                    Ok((job, existing)) => pb::batch_result::Result::Job(pb::SubmitJobResponse {
+                        job: Some(job_pb(job)),
+                        existing,
+                    }),
+                    Err(e) => pb::batch_result::Result::Error(item_error_pb(&e)),
+                }),
+            })
+            .collect();
+        Ok(Response::new(pb::SubmitJobsResponse { results }))
     }
 
     async fn get_job(&self, req: Request<pb::GetJobRequest>) -> Result<Response<pb::Job>, Status> {
@@ -178,8 +227,9 @@ impl pb::simulation_server::Simulation for GrpcService {
     ) -> Result<Response<Self::WatchJobStream>, Status> {
         self.authorize_read(&req)?;
         let id = req.into_inner().id;
-        self.state.store.get_job(&id).await?;
-        let stream = hub::watch(self.state.clone(), id).map(|ev| Ok(event_pb(ev)));
+        let stream = hub::watch(self.state.clone(), id)
+            .await?
+            .map(|ev| Ok(event_pb(ev)));
         Ok(Response::new(Box::pin(stream)))
     }
 
@@ -189,28 +239,10 @@ impl pb::simulation_server::Simulation for GrpcService {
     ) -> Result<Response<pb::GetResultResponse>, Status> {
         self.authorize_read(&req)?;
         let r = req.into_inner();
-        let job = self.state.job_view(&r.id).await?;
-        if job.kind == crate::job::JobKind::Database && job.state == crate::job::JobState::Succeeded
-        {
-            return Ok(Response::new(pb::GetResultResponse {
-                content_type: "application/json".into(),
-                body: self.state.database_result(&job).await?.into_bytes(),
-            }));
-        }
-        let result = self.state.result(&r.id).await?;
-        let (content_type, body) = match r.format.as_str() {
-            "" | "json" => (
-                "application/json",
-                serde_json::to_vec(&result).map_err(ApiError::from)?,
-            ),
-            "csv" => ("text/csv", result.series.to_csv().into_bytes()),
-            other => {
-                return Err(ApiError::invalid(
-                    "format",
-                    format!("must be json or csv, got {other:?}"),
-                )
-                .into());
-            }
+        let format = ResultFormat::parse(Some(&r.format))?;
+        let (content_type, body) = match self.state.result_body(&r.id, format).await? {
+            ResultBody::Json(bytes) => ("application/json", bytes),
+            ResultBody::Csv(chunks) => ("text/csv", chunks.flatten().collect()),
         };
         Ok(Response::new(pb::GetResultResponse {
             content_type: content_type.into(),

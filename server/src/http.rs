@@ -19,14 +19,16 @@ use serde_json::json;
 use crate::error::ErrorBody;
 use crate::error::{ApiError, ApiResult};
 use crate::hub;
-use crate::job::{JobKind, JobState};
-use crate::service::{AppState, DatabaseAnswer, SubmitOptions};
+use crate::service::{
+    AppState, BatchItem, DatabaseAnswer, ResultBody, ResultFormat, SubmitOptions,
+};
 use crate::service::{JobPage, JobView};
 
 pub fn router(state: AppState) -> Router {
     let limit = state.config.body_limit;
     Router::new()
         .route("/v1/jobs", post(submit).get(list))
+        .route("/v1/jobs:batch", post(submit_batch))
         .route("/v1/jobs/{id}", get(get_job))
         .route("/v1/jobs/{id}/result", get(result))
         .route("/v1/jobs/{id}/events", get(events))
@@ -123,19 +125,17 @@ pub(crate) async fn submit(
         None => q.idempotency_key,
     };
     let wait = crate::service::check_wait(q.wait.unwrap_or(0.0))?;
-    let (mut job, existing) = state
-        .submit(
+    let (job, existing) = state
+        .submit_and_wait(
             body_text(&body)?,
             SubmitOptions {
                 priority: q.priority,
                 idempotency_key: key,
                 dedupe: q.dedupe,
             },
+            wait,
         )
         .await?;
-    if !wait.is_zero() && !job.state.is_terminal() {
-        job = state.await_terminal(&job.id, wait).await?;
-    }
     // A finished job (waited for, or found by key or dedupe) is 200; a queued one 202.
     let status = if existing || job.state.is_terminal() {
         StatusCode::OK
@@ -150,6 +150,87 @@ pub(crate) async fn submit(
         Json(body),
     )
         .into_response())
+}
+
+/// A batch submission: up to max-batch-jobs jobs, queued in one transaction.
+#[derive(Debug, Deserialize, utoipa::ToSchema)]
+#[serde(deny_unknown_fields)]
+pub(crate) struct BatchRequest {
+    jobs: Vec<BatchJob>,
+}
+
+#[derive(Debug, Deserialize, utoipa::ToSchema)]
+#[serde(deny_unknown_fields)]
+pub(crate) struct BatchJob {
+    /// A capsubot job spec.
+    #[schema(value_type = Object)]
+    spec: Box<serde_json::value::RawValue>,
+    /// Higher runs first, -1000..=1000.
+    #[serde(default)]
+    priority: i64,
+    /// The same key returns the same job.
+    idempotency_key: Option<String>,
+    /// Return an existing job with the same spec hash.
+    #[serde(default)]
+    dedupe: bool,
+}
+
+/// Validate and queue several job specs at once.
+///
+/// Answers 200 with one entry per job, in order: the job (with `existing`), or `{"error":
+/// {...}}` for a job that is invalid (`field` is its path in this body, e.g.
+/// `jobs[3].spec.integrator.dt`) or whose idempotency key was used with another spec. Valid
+/// jobs are queued in one transaction; when they do not fit in the queue the whole batch is
+/// refused (429) and nothing is stored.
+#[utoipa::path(post, path = "/v1/jobs:batch", tag = "jobs",
+    request_body(content = BatchRequest, content_type = "application/json"),
+    responses((status = 200, description = "One entry per job, in order: a job or an error"),
+              (status = 400, description = "Not a batch, or more jobs than max-batch-jobs", body = ErrorBody),
+              (status = 401, description = "Missing or wrong bearer token", body = ErrorBody),
+              (status = 429, description = "Queue full: nothing was stored", body = ErrorBody)),
+    security((), ("bearer" = [])))]
+pub(crate) async fn submit_batch(
+    State(state): State<AppState>,
+    body: Bytes,
+) -> ApiResult<Response> {
+    let text = body_text(&body)?;
+    let req: BatchRequest = serde_path_to_error::deserialize(
+        &mut serde_json::Deserializer::from_str(text),
+    )
+    .map_err(|e| {
+        let path = e.path().to_string();
+        let field = if path == "." {
+            "(body)".to_string()
+        } else {
+            path
+        };
+        ApiError::invalid(field, e.into_inner().to_string())
+    })?;
+    let items = req
+        .jobs
+        .into_iter()
+        .map(|j| BatchItem {
+            spec: j.spec.get().to_string(),
+            options: SubmitOptions {
+                priority: j.priority,
+                idempotency_key: j.idempotency_key,
+                dedupe: j.dedupe,
+            },
+        })
+        .collect();
+    let answers = state.submit_batch(items).await?;
+    let jobs = answers
+        .into_iter()
+        .map(|a| match a {
+            Ok((job, existing)) => {
+                let mut v = serde_json::to_value(&job)?;
+                v["existing"] = json!(existing);
+                Ok(v)
+            }
+            Err(e) => Ok(e.body()),
+        })
+        .collect::<ApiResult<Vec<_>>>()?;
+    Ok(Json(json!({ "jobs": jobs })).into_response())
 }
 
 #[derive(Debug, Deserialize)]
@@ -210,33 +291,20 @@ pub(crate) async fn result(
     q: Result<Query<ResultQuery>, QueryRejection>,
 ) -> ApiResult<Response> {
     let Query(q) = q.map_err(query_error)?;
-    let job = state.job_view(&id).await?;
-    if job.kind == JobKind::Database && job.state == JobState::Succeeded {
-        return match q.format.as_deref().unwrap_or("json") {
-            "json" => Ok(json_text(state.database_result(&job).await?)),
-            other => Err(ApiError::invalid(
-                "format",
-                format!("a database job's result is JSON only, got {other:?}"),
-            )),
-        };
-    }
-    let r = state.result(&id).await?;
-    match q.format.as_deref().unwrap_or("json") {
-        "json" => Ok((
-            [(header::CONTENT_TYPE, "application/json")],
-            serde_json::to_vec(&r)?,
-        )
-            .into_response()),
-        "csv" => Ok((
-            [(header::CONTENT_TYPE, "text/csv; charset=utf-8")],
-            r.series.to_csv(),
-        )
-            .into_response()),
-        other => Err(ApiError::invalid(
-            "format",
-            format!("must be json or csv, got {other:?}"),
-        )),
-    }
+    let format = ResultFormat::parse(q.format.as_deref())?;
+    Ok(match state.result_body(&id, format).await? {
+        ResultBody::Json(bytes) => {
+            ([(header::CONTENT_TYPE, "application/json")], bytes).into_response()
+        }
+        ResultBody::Csv(chunks) => {
+            let stream = futures::stream::iter(chunks.map(|c| Ok::<_, Infallible>(Bytes::from(c))));
+            (
+                [(header::CONTENT_TYPE, "text/csv; charset=utf-8")],
+                axum::body::Body::from_stream(stream),
+            )
+                .into_response()
+        }
+    })
 }
 
 /// Server-Sent Events: `snapshot`, then `started` / `progress`, then `finished`.
@@ -246,8 +314,7 @@ pub(crate) async fn events(
     State(state): State<AppState>,
     Path(id): Path<String>,
 ) -> ApiResult<Sse<impl Stream<Item = Result<Event, Infallible>>>> {
-    state.store.get_job(&id).await?;
-    let stream = hub::watch(state, id).map(|ev| {
+    let stream = hub::watch(state, id).await?.map(|ev| {
         Ok(Event::default()
             .event(ev.name())
             .json_data(ev.data())

@@ -12,6 +12,7 @@ use serde::{Deserialize, Serialize};
 use tokio::sync::{broadcast, mpsc};
 use tokio_stream::wrappers::ReceiverStream;
 
+use crate::error::ApiResult;
 use crate::job::JobState;
 use crate::service::{AppState, JobView};
 
@@ -29,6 +30,10 @@ pub enum JobEvent {
         state: JobState,
         summary: Option<serde_json::Value>,
         error: Option<String>,
+        /// The whole final view, for this replica's waiters (never sent on the wire: other
+        /// replicas read it from the store).
+        #[serde(skip)]
+        job: Option<Box<JobView>>,
     },
 }
 
@@ -55,6 +60,7 @@ impl JobEvent {
             state: job.state,
             summary: job.summary.clone(),
             error: job.error.clone(),
+            job: Some(Box::new(job.clone())),
         }
     }
 }
@@ -133,18 +139,41 @@ impl Hub {
     pub fn close(&self, id: &str) {
         self.channels.lock().expect("hub lock").remove(id);
     }
+
+    /// Drops the channel of a job nobody watches any more (a watch that ended early), so
+    /// that channels of jobs that never run here do not pile up.
+    pub fn forget_unwatched(&self, id: &str) {
+        let mut map = self.channels.lock().expect("hub lock");
+        if map.get(id).is_some_and(|tx| tx.receiver_count() == 0) {
+            map.remove(id);
+        }
+    }
 }
 
-/// The event sequence for a job: snapshot, live events, terminal event. The job must exist.
-pub fn watch(state: AppState, id: String) -> ReceiverStream<JobEvent> {
+/// The event sequence for a job: snapshot, live events, terminal event. Reads the job once
+/// (an unknown job is an error before any stream exists); a finished job's sequence is its
+/// snapshot and its terminal event, from that one read.
+pub async fn watch(state: AppState, id: String) -> ApiResult<ReceiverStream<JobEvent>> {
+    // Subscribe before reading, so that an end between the two is not missed.
+    let live = state.hub.subscribe(&id);
+    let snapshot = match state.job_view(&id).await {
+        Ok(s) => s,
+        Err(e) => {
+            drop(live);
+            state.hub.forget_unwatched(&id);
+            return Err(e);
+        }
+    };
     let (tx, rx) = mpsc::channel(16);
-    tokio::spawn(async move {
-        let mut live = state.hub.subscribe(&id);
-        let Ok(snapshot) = state.job_view(&id).await else {
-            return;
-        };
-        let terminal = snapshot.state.is_terminal();
+    if snapshot.state.is_terminal() {
+        drop(live);
+        state.hub.forget_unwatched(&id);
         let finished = JobEvent::finished_from(&snapshot);
+        let _ = tx.try_send(JobEvent::Snapshot(Box::new(snapshot)));
+        let _ = tx.try_send(finished);
+        return Ok(ReceiverStream::new(rx));
+    }
+    tokio::spawn(async move {
         if tx
             .send(JobEvent::Snapshot(Box::new(snapshot)))
             .await
@@ -152,51 +181,56 @@ pub fn watch(state: AppState, id: String) -> ReceiverStream<JobEvent> {
         {
             return;
         }
-        if terminal {
-            let _ = tx.send(finished).await;
-            return;
-        }
-        // A terminal event from another replica may be lost (NOTIFY is not stored): the store
-        // is asked every few seconds too, so the terminal event always comes.
-        let mut check = tokio::time::interval(STORE_CHECK);
-        check.tick().await;
-        loop {
-            let next = tokio::select! {
-                ev = live.recv() => ev,
-                _ = check.tick() => {
-                    match state.job_view(&id).await {
-                        Ok(job) if job.state.is_terminal() => {
-                            let _ = tx.send(JobEvent::finished_from(&job)).await;
-                            return;
-                        }
-                        Ok(_) => continue,
-                        Err(_) => return,
-                    }
-                }
-            };
-            match next {
-                Ok(ev) => {
-                    let done = matches!(ev, JobEvent::Finished { .. });
-                    if tx.send(ev).await.is_err() || done {
-                        return;
-                    }
-                }
-                Err(broadcast::error::RecvError::Lagged(_)) => continue,
-                Err(broadcast::error::RecvError::Closed) => {
-                    // The channel went away without our seeing the end: the store knows it.
-                    match state.job_view(&id).await {
-                        Ok(job) if job.state.is_terminal() => {
-                            let _ = tx.send(JobEvent::finished_from(&job)).await;
-                            return;
-                        }
-                        Ok(_) => live = state.hub.subscribe(&id),
-                        Err(_) => return,
-                    }
-                }
+        let mut live = live;
+        while let Some(ev) = next_event(&state, &id, &mut live).await {
+            let done = matches!(ev, JobEvent::Finished { .. });
+            if tx.send(ev).await.is_err() || done {
+                return;
             }
         }
     });
-    ReceiverStream::new(rx)
+    Ok(ReceiverStream::new(rx))
+}
+
+/// The next event of a job that had not ended when `live` was subscribed: a live event, or
+/// the terminal event (from the channel, or from the store: a terminal event from another
+/// replica may be lost, NOTIFY keeps nothing, so the store is asked every few seconds too).
+/// None when the job vanished or the store cannot be read.
+pub async fn next_event(
+    state: &AppState,
+    id: &str,
+    live: &mut broadcast::Receiver<JobEvent>,
+) -> Option<JobEvent> {
+    // Not `interval`: its first tick is a timer too, and the timer wheel's millisecond
+    // granularity would delay every event by up to a millisecond.
+    let mut check =
+        tokio::time::interval_at(tokio::time::Instant::now() + STORE_CHECK, STORE_CHECK);
+    loop {
+        let next = tokio::select! {
+            ev = live.recv() => ev,
+            _ = check.tick() => {
+                match state.job_view(id).await {
+                    Ok(job) if job.state.is_terminal() => return Some(JobEvent::finished_from(&job)),
+                    Ok(_) => continue,
+                    Err(_) => return None,
+                }
+            }
+        };
+        match next {
+            Ok(ev) => return Some(ev),
+            Err(broadcast::error::RecvError::Lagged(_)) => continue,
+            Err(broadcast::error::RecvError::Closed) => {
+                // The channel went away without our seeing the end: the store knows it.
+                match state.job_view(id).await {
+                    Ok(job) if job.state.is_terminal() => {
+                        return Some(JobEvent::finished_from(&job));
+                    }
+                    Ok(_) => *live = state.hub.subscribe(id),
+                    Err(_) => return None,
+                }
+            }
+        }
+    }
 }
 
 #[cfg(test)]
@@ -229,6 +263,7 @@ mod tests {
                 state: crate::job::JobState::Succeeded,
                 summary: None,
                 error: None,
+                job: None,
             },
         );
         hub.close("j");

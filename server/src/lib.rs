@@ -1,6 +1,7 @@
 //! capsubot-server: the job service around capsubot-sim. HTTP/JSON (axum) and gRPC (tonic)
 //! share one port, routed by content type; jobs are queued in SQLite and run by a worker pool.
 
+mod columns;
 pub mod config;
 pub mod dashboard;
 pub mod error;

@@ -6,12 +6,12 @@ use std::ops::ControlFlow;
 use std::sync::atomic::{AtomicBool, AtomicU8, AtomicU64, Ordering};
 use std::sync::{Arc, Mutex};
 
+use capsubot_sim::JobSpec;
 use capsubot_sim::database::{self, BuildObserver, DatabaseSpec};
 use capsubot_sim::footprint;
 use capsubot_sim::linearize::{self, LinearizeSpec};
 use capsubot_sim::profile::DesignSpec;
 use capsubot_sim::simulate::estimate_min_steps;
-use capsubot_sim::{JobSpec, SimResult};
 use serde::Serialize;
 use tokio::sync::Notify;
 
@@ -141,6 +141,51 @@ pub struct SubmitOptions {
     pub dedupe: bool,
 }
 
+/// How a result is served.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum ResultFormat {
+    Json,
+    Csv,
+}
+
+impl ResultFormat {
+    /// `json` (also the default: absent or empty) or `csv`.
+    pub fn parse(s: Option<&str>) -> ApiResult<ResultFormat> {
+        match s.unwrap_or("") {
+            "" | "json" => Ok(ResultFormat::Json),
+            "csv" => Ok(ResultFormat::Csv),
+            other => Err(ApiError::invalid(
+                "format",
+                format!("must be json or csv, got {other:?}"),
+            )),
+        }
+    }
+}
+
+/// A result as served.
+pub enum ResultBody {
+    /// `application/json`: the stored document.
+    Json(Vec<u8>),
+    /// `text/csv`: the series, chunk by chunk.
+    Csv(Box<dyn Iterator<Item = Vec<u8>> + Send>),
+}
+
+impl std::fmt::Debug for ResultBody {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            ResultBody::Json(b) => write!(f, "Json({} bytes)", b.len()),
+            ResultBody::Csv(_) => f.write_str("Csv(..)"),
+        }
+    }
+}
+
+/// One job of a batch submission: its spec (JSON text) and options.
+#[derive(Debug, Clone)]
+pub struct BatchItem {
+    pub spec: String,
+    pub options: SubmitOptions,
+}
+
 /// One page of jobs.
 #[derive(Debug, Clone, Serialize, utoipa::ToSchema)]
 pub struct JobPage {
@@ -156,6 +201,102 @@ impl Shared {
 
     /// Validates and queues a spec. Nothing is stored when it is invalid.
     pub async fn submit(&self, spec_text: &str, opts: SubmitOptions) -> ApiResult<(JobView, bool)> {
+        let new = self.prepare(spec_text, opts)?;
+        self.enqueue(new).await
+    }
+
+    /// [`Shared::submit`], then waits up to `wait` for the job to end: the finished job when
+    /// it ends in time, else the job as it is then. The job's channel is subscribed before it
+    /// is inserted, so its end cannot slip between the two; the finished view arrives with
+    /// the terminal event (no read of the store on this replica's jobs).
+    pub async fn submit_and_wait(
+        self: &Arc<Self>,
+        spec_text: &str,
+        opts: SubmitOptions,
+        wait: std::time::Duration,
+    ) -> ApiResult<(JobView, bool)> {
+        let new = self.prepare(spec_text, opts)?;
+        if wait.is_zero() {
+            return self.enqueue(new).await;
+        }
+        let id = new.id.clone();
+        let live = self.hub.subscribe(&id);
+        let queued = self.enqueue(new).await;
+        match queued {
+            Ok((job, false)) if !job.state.is_terminal() => {
+                Ok((self.await_live(&id, live, wait).await?, false))
+            }
+            other => {
+                drop(live);
+                self.hub.forget_unwatched(&id);
+                let (job, existing) = other?;
+                if job.state.is_terminal() {
+                    return Ok((job, existing));
+                }
+                Ok((self.await_terminal(&job.id, wait).await?, existing))
+            }
+        }
+    }
+
+    /// Validates a batch and queues its valid jobs in one transaction, answering item by
+    /// item in order: a bad item fails alone (its error's field is its full path in the
+    /// batch, `jobs[i].spec.<field>`), a full queue fails the whole batch before anything is
+    /// stored.
+    pub async fn submit_batch(
+        &self,
+        items: Vec<BatchItem>,
+    ) -> ApiResult<Vec<ApiResult<(JobView, bool)>>> {
+        if items.len() as u64 > self.config.max_batch_jobs {
+            return Err(ApiError::invalid(
+                "jobs",
+                format!(
+                    "at most {} jobs per batch (this server's max-batch-jobs), got {}",
+                    self.config.max_batch_jobs,
+                    items.len()
+                ),
+            ));
+        }
+        let mut slots: Vec<Option<ApiResult<(JobView, bool)>>> = Vec::with_capacity(items.len());
+        let mut news = Vec::with_capacity(items.len());
+        for (i, item) in items.into_iter().enumerate() {
+            match self.prepare(&item.spec, item.options) {
+                Ok(new) => {
+                    news.push(new);
+                    slots.push(None);
+                }
+                Err(ApiError::InvalidArgument { field, reason }) => {
+                    let field = match field.as_str() {
+                        "(document)" => format!("jobs[{i}].spec"),
+                        "priority" | "idempotency_key" => format!("jobs[{i}].{field}"),
+                        _ => format!("jobs[{i}].spec.{field}"),
+                    };
+                    slots.push(Some(Err(ApiError::InvalidArgument { field, reason })));
+                }
+                Err(e @ ApiError::Unavailable) => return Err(e),
+                Err(e) => slots.push(Some(Err(e))),
+            }
+        }
+        let mut stored = if news.is_empty() {
+            Vec::new()
+        } else {
+            self.insert(&news).await?
+        }
+        .into_iter();
+        Ok(slots
+            .into_iter()
+            .map(|slot| {
+                slot.unwrap_or_else(|| {
+                    stored
+                        .next()
+                        .unwrap_or_else(|| Err(ApiError::Internal("batch answer missing".into())))
+                })
+            })
+            .collect())
+    }
+
+    /// Checks a spec and its options against this server's limits and builds the row to
+    /// insert: the spec is parsed, normalized and hashed here, once.
+    fn prepare(&self, spec_text: &str, opts: SubmitOptions) -> ApiResult<NewJob> {
         if self.shutting_down.load(Ordering::Relaxed) {
             return Err(ApiError::Unavailable);
         }
@@ -173,7 +314,7 @@ impl Shared {
                 format!("must be within -1000..=1000, got {}", opts.priority),
             ));
         }
-        let new = NewJob {
+        Ok(NewJob {
             id: uuid::Uuid::now_v7().to_string(),
             kind: JobKind::Simulation,
             name: spec.name.clone(),
@@ -186,13 +327,20 @@ impl Shared {
             inner_friction: spec.friction.inner.model_name().to_string(),
             created_at: store::now_ms(),
             max_attempts: self.config.max_attempts,
-        };
-        self.enqueue(new).await
+        })
     }
 
     /// Inserts a validated job (or finds the existing one) and wakes a worker.
     async fn enqueue(&self, new: NewJob) -> ApiResult<(JobView, bool)> {
-        let (row, existing) = match self.store.insert_job(&new, self.config.queue_limit).await {
+        self.insert(std::slice::from_ref(&new))
+            .await?
+            .pop()
+            .ok_or_else(|| ApiError::Internal("insert returned nothing".into()))?
+    }
+
+    /// Inserts validated jobs in one transaction, counts them and wakes the workers.
+    async fn insert(&self, news: &[NewJob]) -> ApiResult<Vec<ApiResult<(JobView, bool)>>> {
+        let rows = match self.store.insert_jobs(news, self.config.queue_limit).await {
             Err(e @ ApiError::QueueFull { .. }) => {
                 self.metrics
                     .rejected_queue_full
@@ -201,15 +349,29 @@ impl Shared {
             }
             other => other?,
         };
-        if existing {
-            self.metrics.deduplicated.fetch_add(1, Ordering::Relaxed);
-        } else {
-            self.metrics.submitted.fetch_add(1, Ordering::Relaxed);
+        let mut queued = 0;
+        let out = rows
+            .into_iter()
+            .map(|r| {
+                let (row, existing) = r?;
+                if existing {
+                    self.metrics.deduplicated.fetch_add(1, Ordering::Relaxed);
+                } else {
+                    queued += 1;
+                }
+                tracing::debug!(job = %row.id, existing, "submitted");
+                Ok((JobView::from(row), existing))
+            })
+            .collect();
+        if queued > 0 {
+            self.metrics.submitted.fetch_add(queued, Ordering::Relaxed);
+            if queued > 1 {
+                self.wake.notify_waiters();
+            }
             self.wake.notify_one();
             self.hub.tell_replicas(crate::notify::Outgoing::Queued);
         }
-        tracing::info!(job = %row.id, existing, "submitted");
-        Ok((row.into(), existing))
+        Ok(out)
     }
 
     pub async fn list(
@@ -281,27 +443,46 @@ impl Shared {
         Ok(row.into())
     }
 
-    /// The stored database a succeeded database job built (its spec_hash is the key).
-    pub async fn database_result(&self, job: &JobView) -> ApiResult<String> {
-        self.store
-            .get_database(&job.spec_hash)
+    /// A job's stored result as served: 404 for an unknown job, 409 while it has not
+    /// succeeded. The JSON document is the stored bytes (no parsing); CSV is written from
+    /// the stored columns in chunks. A database job's result is its database (JSON only).
+    pub async fn result_body(&self, id: &str, format: ResultFormat) -> ApiResult<ResultBody> {
+        let stored = self
+            .store
+            .result_document(id, format == ResultFormat::Json)
             .await?
-            .ok_or_else(|| ApiError::Internal(format!("database of job {} is missing", job.id)))
-    }
-
-    /// The stored result of a job: 404 for an unknown job, 409 while it is not succeeded.
-    pub async fn result(&self, id: &str) -> ApiResult<SimResult> {
-        let job = self.store.get_job(id).await?;
-        if job.state != JobState::Succeeded {
+            .ok_or_else(|| ApiError::NotFound(format!("job {id}")))?;
+        if stored.state != JobState::Succeeded {
             return Err(ApiError::Conflict(format!(
                 "job {id} is {}; only succeeded jobs have a result",
-                job.state
+                stored.state
             )));
         }
-        self.store
-            .get_result(id)
-            .await?
-            .ok_or_else(|| ApiError::Internal(format!("result of succeeded job {id} is missing")))
+        if stored.kind == JobKind::Database {
+            if format != ResultFormat::Json {
+                return Err(ApiError::invalid(
+                    "format",
+                    "a database job's result is JSON only, got \"csv\"",
+                ));
+            }
+            let body = self
+                .store
+                .get_database(&stored.spec_hash)
+                .await?
+                .ok_or_else(|| ApiError::Internal(format!("database of job {id} is missing")))?;
+            return Ok(ResultBody::Json(body.into_bytes()));
+        }
+        let missing = || ApiError::Internal(format!("result of succeeded job {id} is missing"));
+        match format {
+            ResultFormat::Json => Ok(ResultBody::Json(stored.document.ok_or_else(missing)?)),
+            ResultFormat::Csv => {
+                let (columns, len, blob) =
+                    self.store.series_columns(id).await?.ok_or_else(missing)?;
+                let chunks =
+                    crate::columns::csv_chunks(columns, len, blob).map_err(ApiError::Internal)?;
+                Ok(ResultBody::Csv(Box::new(chunks)))
+            }
+        }
     }
 
     pub async fn design(&self, text: &str) -> ApiResult<String> {
@@ -383,17 +564,41 @@ impl Shared {
         id: &str,
         wait: std::time::Duration,
     ) -> ApiResult<JobView> {
-        use futures::StreamExt;
-        let mut events = crate::hub::watch(self.clone(), id.to_string());
-        let _ = tokio::time::timeout(wait, async {
-            while let Some(ev) = events.next().await {
-                if matches!(ev, crate::hub::JobEvent::Finished { .. }) {
-                    break;
+        let live = self.hub.subscribe(id);
+        let job = self.job_view(id).await;
+        match job {
+            Ok(job) if !job.state.is_terminal() => self.await_live(id, live, wait).await,
+            other => {
+                drop(live);
+                self.hub.forget_unwatched(id);
+                other
+            }
+        }
+    }
+
+    /// Waits on a job's channel (subscribed while the job had not ended) for its terminal
+    /// event, at most `wait`; then the job as it is.
+    async fn await_live(
+        self: &Arc<Self>,
+        id: &str,
+        mut live: tokio::sync::broadcast::Receiver<crate::hub::JobEvent>,
+        wait: std::time::Duration,
+    ) -> ApiResult<JobView> {
+        let end = tokio::time::timeout(wait, async {
+            while let Some(ev) = crate::hub::next_event(self, id, &mut live).await {
+                if let crate::hub::JobEvent::Finished { job, .. } = ev {
+                    return job;
                 }
             }
+            None
         })
         .await;
-        self.job_view(id).await
+        drop(live);
+        self.hub.forget_unwatched(id);
+        match end {
+            Ok(Some(job)) => Ok(*job),
+            _ => self.job_view(id).await,
+        }
     }
 
     /// Refuses, before any work, a job whose steps, result or database would exceed this

@@ -20,13 +20,13 @@ use std::time::Duration;
 
 use capsubot_sim::SimResult;
 use capsubot_sim::database::Database;
-use capsubot_sim::result::Series;
 use serde::Serialize;
 use sqlx::postgres::{PgConnectOptions, PgPool, PgPoolOptions};
 use sqlx::sqlite::{
     SqliteConnectOptions, SqliteJournalMode, SqlitePool, SqlitePoolOptions, SqliteSynchronous,
 };
 
+use crate::columns;
 use crate::error::{ApiError, ApiResult};
 use crate::job::{JobKind, JobState};
 
@@ -81,8 +81,9 @@ struct Dialect {
     greatest: &'static str,
     /// Case-insensitive substring test of `name` against `$4`.
     name_contains: &'static str,
-    /// Statement run first in an insert transaction, with the lock key as `$1` (or empty).
-    insert_lock: &'static str,
+    /// Statement run first in an insert transaction: locks every key of `$1` (space-separated),
+    /// in one order (so that two batches cannot deadlock); empty when not needed.
+    insert_locks: &'static str,
     sqlite: bool,
 }
 
@@ -91,7 +92,7 @@ const SQLITE: Dialect = Dialect {
     claim_lock: "",
     greatest: "MAX",
     name_contains: "instr(lower(name), lower($4)) > 0",
-    insert_lock: "",
+    insert_locks: "",
     sqlite: true,
 };
 
@@ -100,7 +101,8 @@ const POSTGRES: Dialect = Dialect {
     claim_lock: " FOR UPDATE SKIP LOCKED",
     greatest: "GREATEST",
     name_contains: "strpos(lower(name), lower($4)) > 0",
-    insert_lock: "SELECT pg_advisory_xact_lock(hashtextextended($1, 0))",
+    insert_locks: "SELECT pg_advisory_xact_lock(h) FROM \
+                   (SELECT DISTINCT hashtextextended(k, 0) AS h FROM unnest(string_to_array($1, ' ')) AS k ORDER BY h) AS keys",
     sqlite: false,
 };
 
@@ -184,6 +186,16 @@ pub struct NewJob {
     pub inner_friction: String,
     pub created_at: i64,
     pub max_attempts: i64,
+}
+
+/// What [`Store::result_document`] found.
+#[derive(Debug, Clone)]
+pub struct StoredResult {
+    pub state: JobState,
+    pub kind: JobKind,
+    pub spec_hash: String,
+    /// The result as served (`application/json`): a succeeded simulation job's only.
+    pub document: Option<Vec<u8>>,
 }
 
 /// What the lease sweeper did.
@@ -343,80 +355,165 @@ impl Store {
     /// Inserts a job, or returns an existing one (same idempotency key, or same spec hash with
     /// `dedupe`). The queue limit applies to new jobs only. Returns (job, existing).
     pub async fn insert_job(&self, new: &NewJob, queue_limit: u64) -> ApiResult<(JobRow, bool)> {
+        self.insert_jobs(std::slice::from_ref(new), queue_limit)
+            .await?
+            .pop()
+            .ok_or_else(|| ApiError::Internal("insert returned nothing".into()))?
+    }
+
+    /// Inserts several jobs in one transaction, each as [`Store::insert_job`] would, answering
+    /// in order. An idempotency conflict fails its own item only; new jobs beyond the queue
+    /// limit fail the whole batch and nothing is stored.
+    pub async fn insert_jobs(
+        &self,
+        news: &[NewJob],
+        queue_limit: u64,
+    ) -> ApiResult<Vec<ApiResult<(JobRow, bool)>>> {
+        if let [new] = news
+            && new.idempotency_key.is_none()
+            && !new.dedupe
+        {
+            return Ok(vec![self.insert_one(new, queue_limit).await]);
+        }
         on_pools!(self, |w, r| {
             let mut tx = w.begin_with(self.dialect.begin).await?;
-            if !self.dialect.insert_lock.is_empty() {
-                let keys = [
-                    new.idempotency_key.as_deref(),
-                    new.dedupe.then_some(new.spec_hash.as_str()),
-                ];
-                for k in keys.into_iter().flatten() {
-                    sqlx::query(self.dialect.insert_lock)
-                        .bind(k)
+            if !self.dialect.insert_locks.is_empty() {
+                let mut keys: Vec<&str> = news
+                    .iter()
+                    .flat_map(|n| {
+                        [
+                            n.idempotency_key.as_deref(),
+                            n.dedupe.then_some(n.spec_hash.as_str()),
+                        ]
+                    })
+                    .flatten()
+                    .collect();
+                keys.sort_unstable();
+                keys.dedup();
+                if !keys.is_empty() {
+                    // Keys are visible ASCII (idempotency keys) or hex (hashes): a space
+                    // separates them.
+                    sqlx::query(self.dialect.insert_locks)
+                        .bind(keys.join(" "))
                         .execute(&mut *tx)
                         .await?;
                 }
             }
-            if let Some(key) = &new.idempotency_key {
-                let q = format!("SELECT {JOB_COLUMNS} FROM jobs WHERE idempotency_key = $1");
-                if let Some(row) = sqlx::query_as::<_, JobRow>(sqlx::AssertSqlSafe(q))
-                    .bind(key)
-                    .fetch_optional(&mut *tx)
-                    .await?
-                {
-                    if row.spec_hash != new.spec_hash {
-                        return Err(ApiError::Conflict(format!(
-                            "idempotency key {key:?} was used for job {} with a different spec (hash {})",
-                            row.id, row.spec_hash
-                        )));
+            let mut queued: Option<u64> = None;
+            let mut out = Vec::with_capacity(news.len());
+            for new in news {
+                if let Some(key) = &new.idempotency_key {
+                    let q = format!("SELECT {JOB_COLUMNS} FROM jobs WHERE idempotency_key = $1");
+                    if let Some(row) = sqlx::query_as::<_, JobRow>(sqlx::AssertSqlSafe(q))
+                        .bind(key)
+                        .fetch_optional(&mut *tx)
+                        .await?
+                    {
+                        out.push(if row.spec_hash != new.spec_hash {
+                            Err(ApiError::Conflict(format!(
+                                "idempotency key {key:?} was used for job {} with a different spec (hash {})",
+                                row.id, row.spec_hash
+                            )))
+                        } else {
+                            Ok((row, true))
+                        });
+                        continue;
                     }
-                    return Ok((row, true));
                 }
-            }
-            if new.dedupe {
+                if new.dedupe {
+                    let q = format!(
+                        "SELECT {JOB_COLUMNS} FROM jobs WHERE spec_hash = $1 AND state IN ('queued', 'running', 'succeeded') \
+                         ORDER BY id DESC LIMIT 1"
+                    );
+                    if let Some(row) = sqlx::query_as::<_, JobRow>(sqlx::AssertSqlSafe(q))
+                        .bind(&new.spec_hash)
+                        .fetch_optional(&mut *tx)
+                        .await?
+                    {
+                        out.push(Ok((row, true)));
+                        continue;
+                    }
+                }
+                let n = match queued {
+                    Some(n) => n,
+                    None => {
+                        let n: i64 =
+                            sqlx::query_scalar("SELECT COUNT(*) FROM jobs WHERE state = 'queued'")
+                                .fetch_one(&mut *tx)
+                                .await?;
+                        n as u64
+                    }
+                };
+                if n >= queue_limit {
+                    return Err(ApiError::QueueFull {
+                        queued: n,
+                        limit: queue_limit,
+                    });
+                }
+                queued = Some(n + 1);
                 let q = format!(
-                    "SELECT {JOB_COLUMNS} FROM jobs WHERE spec_hash = $1 AND state IN ('queued', 'running', 'succeeded') \
-                 ORDER BY id DESC LIMIT 1"
+                    "INSERT INTO jobs (id, name, state, priority, spec, spec_hash, idempotency_key, ground_friction, \
+                     inner_friction, created_at, max_attempts, kind) \
+                     VALUES ($1, $2, 'queued', $3, $4, $5, $6, $7, $8, $9, $10, $11) RETURNING {JOB_COLUMNS}"
                 );
-                if let Some(row) = sqlx::query_as::<_, JobRow>(sqlx::AssertSqlSafe(q))
+                let row = sqlx::query_as::<_, JobRow>(sqlx::AssertSqlSafe(q))
+                    .bind(&new.id)
+                    .bind(&new.name)
+                    .bind(new.priority)
+                    .bind(&new.spec_json)
                     .bind(&new.spec_hash)
-                    .fetch_optional(&mut *tx)
-                    .await?
-                {
-                    return Ok((row, true));
-                }
-            }
-            let queued: i64 =
-                sqlx::query_scalar("SELECT COUNT(*) FROM jobs WHERE state = 'queued'")
+                    .bind(&new.idempotency_key)
+                    .bind(&new.ground_friction)
+                    .bind(&new.inner_friction)
+                    .bind(new.created_at)
+                    .bind(new.max_attempts)
+                    .bind(new.kind)
                     .fetch_one(&mut *tx)
                     .await?;
-            if queued as u64 >= queue_limit {
-                return Err(ApiError::QueueFull {
-                    queued: queued as u64,
-                    limit: queue_limit,
-                });
+                out.push(Ok((row, false)));
             }
-            sqlx::query(
-            "INSERT INTO jobs (id, name, state, priority, spec, spec_hash, idempotency_key, ground_friction, inner_friction, created_at, max_attempts, kind) \
-             VALUES ($1, $2, 'queued', $3, $4, $5, $6, $7, $8, $9, $10, $11)",
-        )
-        .bind(&new.id)
-        .bind(&new.name)
-        .bind(new.priority)
-        .bind(&new.spec_json)
-        .bind(&new.spec_hash)
-        .bind(&new.idempotency_key)
-        .bind(&new.ground_friction)
-        .bind(&new.inner_friction)
-        .bind(new.created_at)
-        .bind(new.max_attempts)
-        .bind(new.kind)
-        .execute(&mut *tx)
-        .await?;
-            let row = job_by_id!(&mut *tx, &new.id)?
-                .ok_or_else(|| ApiError::Internal("inserted job vanished".into()))?;
             tx.commit().await?;
-            Ok((row, false))
+            Ok(out)
+        })
+    }
+
+    /// A plain new job (no key to look up) in one statement: the queue limit is checked by
+    /// the INSERT itself.
+    async fn insert_one(&self, new: &NewJob, queue_limit: u64) -> ApiResult<(JobRow, bool)> {
+        on_pools!(self, |w, r| {
+            let q = format!(
+                "INSERT INTO jobs (id, name, state, priority, spec, spec_hash, idempotency_key, ground_friction, \
+                 inner_friction, created_at, max_attempts, kind) \
+                 SELECT $1, $2, 'queued', $3, $4, $5, NULL, $6, $7, $8, $9, $10 \
+                 WHERE (SELECT COUNT(*) FROM jobs WHERE state = 'queued') < $11 RETURNING {JOB_COLUMNS}"
+            );
+            let row = sqlx::query_as::<_, JobRow>(sqlx::AssertSqlSafe(q))
+                .bind(&new.id)
+                .bind(&new.name)
+                .bind(new.priority)
+                .bind(&new.spec_json)
+                .bind(&new.spec_hash)
+                .bind(&new.ground_friction)
+                .bind(&new.inner_friction)
+                .bind(new.created_at)
+                .bind(new.max_attempts)
+                .bind(new.kind)
+                .bind(i64::try_from(queue_limit).unwrap_or(i64::MAX))
+                .fetch_optional(w)
+                .await?;
+            match row {
+                Some(row) => Ok((row, false)),
+                None => {
+                    let queued: i64 =
+                        sqlx::query_scalar("SELECT COUNT(*) FROM jobs WHERE state = 'queued'")
+                            .fetch_one(r)
+                            .await?;
+                    Err(ApiError::QueueFull {
+                        queued: queued as u64,
+                        limit: queue_limit,
+                    })
+                }
+            }
         })
     }
 
@@ -512,102 +609,136 @@ impl Store {
         })
     }
 
-    /// Stores the result and marks the job succeeded, if the lease is still ours.
-    /// Takes the result by value: the series is encoded once and dropped, never copied.
+    /// Stores the result and marks the job succeeded, if the lease is still ours; returns the
+    /// finished row (None: the lease is gone and nothing was written). The result is stored
+    /// as the JSON document it is served as, and its series as columns (for CSV and plots).
+    /// Takes the result by value: it is encoded and dropped, never copied.
     pub async fn finish_success(
         &self,
         id: &str,
         owner: &str,
-        mut result: SimResult,
-    ) -> ApiResult<bool> {
+        result: SimResult,
+    ) -> ApiResult<Option<JobRow>> {
+        let summary = serde_json::to_string(&result.summary)?;
+        let document = serde_json::to_vec(&result)?;
+        let (columns, len, blob) = columns::encode(&result.series);
+        drop(result);
+        let finish = format!(
+            "UPDATE jobs SET state = 'succeeded', finished_at = $1, summary = $2, error = NULL, lease_owner = NULL, \
+             lease_expires_at = NULL WHERE id = $3 AND lease_owner = $4 AND state = 'running' RETURNING {JOB_COLUMNS}"
+        );
+        let upsert = "ON CONFLICT (job_id) DO UPDATE SET result = excluded.result, document = excluded.document, \
+             series_columns = excluded.series_columns, series_len = excluded.series_len, series = excluded.series";
+        let now = now_ms();
         on_pools!(self, |w, r| {
-            let summary = serde_json::to_string(&result.summary)?;
-            let series = std::mem::take(&mut result.series);
-            let (columns, len, blob) = encode_series(&series);
-            drop(series);
-            let rest = serde_json::to_string(&result)?;
-            drop(result);
-            let mut tx = w.begin_with(self.dialect.begin).await?;
-            let r = sqlx::query(
-            "UPDATE jobs SET state = 'succeeded', finished_at = $1, summary = $2, error = NULL, lease_owner = NULL, lease_expires_at = NULL \
-             WHERE id = $3 AND lease_owner = $4 AND state = 'running'",
-        )
-        .bind(now_ms())
-        .bind(&summary)
-        .bind(id)
-        .bind(owner)
-        .execute(&mut *tx)
-        .await?;
-            if r.rows_affected() != 1 {
-                return Ok(false);
+            // PostgreSQL: one statement (a data-modifying CTE), one commit.
+            if !self.dialect.sqlite {
+                let q = format!(
+                    "WITH done AS ({finish}), stored AS (INSERT INTO results (job_id, result, document, series_columns, \
+                     series_len, series) SELECT id, '', $5, $6, $7, $8 FROM done {upsert}) SELECT * FROM done"
+                );
+                return Ok(sqlx::query_as::<_, JobRow>(sqlx::AssertSqlSafe(q))
+                    .bind(now)
+                    .bind(&summary)
+                    .bind(id)
+                    .bind(owner)
+                    .bind(&document)
+                    .bind(&columns)
+                    .bind(len as i64)
+                    .bind(&blob)
+                    .fetch_optional(w)
+                    .await?);
             }
-            sqlx::query("INSERT INTO results (job_id, result, series_columns, series_len, series) VALUES ($1, $2, $3, $4, $5) \
-             ON CONFLICT (job_id) DO UPDATE SET result = excluded.result, series_columns = excluded.series_columns, \
-             series_len = excluded.series_len, series = excluded.series")
-            .bind(id)
-            .bind(&rest)
-            .bind(&columns)
-            .bind(len as i64)
-            .bind(&blob)
-            .execute(&mut *tx)
-            .await?;
-            tx.commit().await?;
-            Ok(true)
+            // SQLite has no such CTE: the result is stored first, fenced by the lease, then the
+            // job marked succeeded, each statement its own transaction. A crash between the
+            // two leaves a result row of a running job, which nobody serves (only succeeded
+            // jobs have results) and whose next attempt overwrites it with the same bytes.
+            let q = format!(
+                "INSERT INTO results (job_id, result, document, series_columns, series_len, series) \
+                 SELECT $1, '', $2, $3, $4, $5 \
+                 WHERE EXISTS (SELECT 1 FROM jobs WHERE id = $1 AND lease_owner = $6 AND state = 'running') {upsert}"
+            );
+            sqlx::query(sqlx::AssertSqlSafe(q))
+                .bind(id)
+                .bind(&document)
+                .bind(&columns)
+                .bind(len as i64)
+                .bind(&blob)
+                .bind(owner)
+                .execute(w)
+                .await?;
+            Ok(sqlx::query_as::<_, JobRow>(sqlx::AssertSqlSafe(finish))
+                .bind(now)
+                .bind(&summary)
+                .bind(id)
+                .bind(owner)
+                .fetch_optional(w)
+                .await?)
         })
     }
 
     /// Marks a database job succeeded (its database is stored under its spec_hash), if the
     /// lease is still ours. `summary` is the job's summary JSON (key, rows).
-    pub async fn finish_database(&self, id: &str, owner: &str, summary: &str) -> ApiResult<bool> {
+    pub async fn finish_database(
+        &self,
+        id: &str,
+        owner: &str,
+        summary: &str,
+    ) -> ApiResult<Option<JobRow>> {
         on_pools!(self, |w, r| {
-            let r = sqlx::query(
-            "UPDATE jobs SET state = 'succeeded', finished_at = $1, summary = $2, error = NULL, lease_owner = NULL, lease_expires_at = NULL \
-             WHERE id = $3 AND lease_owner = $4 AND state = 'running' AND kind = 'database'",
-        )
-        .bind(now_ms())
-        .bind(summary)
-        .bind(id)
-        .bind(owner)
-        .execute(w)
-        .await?;
-            Ok(r.rows_affected() == 1)
+            let q = format!(
+                "UPDATE jobs SET state = 'succeeded', finished_at = $1, summary = $2, error = NULL, lease_owner = NULL, \
+                 lease_expires_at = NULL WHERE id = $3 AND lease_owner = $4 AND state = 'running' AND kind = 'database' \
+                 RETURNING {JOB_COLUMNS}"
+            );
+            Ok(sqlx::query_as::<_, JobRow>(sqlx::AssertSqlSafe(q))
+                .bind(now_ms())
+                .bind(summary)
+                .bind(id)
+                .bind(owner)
+                .fetch_optional(w)
+                .await?)
         })
     }
 
     /// Ends a job as cancelled, if the lease is still ours.
-    pub async fn finish_cancelled(&self, id: &str, owner: &str) -> ApiResult<bool> {
+    pub async fn finish_cancelled(&self, id: &str, owner: &str) -> ApiResult<Option<JobRow>> {
         on_pools!(self, |w, r| {
-            let r = sqlx::query(
-            "UPDATE jobs SET state = 'cancelled', finished_at = $1, lease_owner = NULL, lease_expires_at = NULL \
-             WHERE id = $2 AND lease_owner = $3 AND state = 'running'",
-        )
-        .bind(now_ms())
-        .bind(id)
-        .bind(owner)
-        .execute(w)
-        .await?;
-            Ok(r.rows_affected() == 1)
+            let q = format!(
+                "UPDATE jobs SET state = 'cancelled', finished_at = $1, lease_owner = NULL, lease_expires_at = NULL \
+                 WHERE id = $2 AND lease_owner = $3 AND state = 'running' RETURNING {JOB_COLUMNS}"
+            );
+            Ok(sqlx::query_as::<_, JobRow>(sqlx::AssertSqlSafe(q))
+                .bind(now_ms())
+                .bind(id)
+                .bind(owner)
+                .fetch_optional(w)
+                .await?)
         })
     }
 
     /// Ends a job as failed with `error` (also kept in its error list), if the lease is
     /// still ours.
-    pub async fn finish_failed(&self, id: &str, owner: &str, error: &str) -> ApiResult<bool> {
+    pub async fn finish_failed(
+        &self,
+        id: &str,
+        owner: &str,
+        error: &str,
+    ) -> ApiResult<Option<JobRow>> {
         on_pools!(self, |w, r| {
             let q = format!(
                 "UPDATE jobs SET state = 'failed', finished_at = $1, error = $2, errors = {}, \
-             lease_owner = NULL, lease_expires_at = NULL \
-             WHERE id = $3 AND lease_owner = $4 AND state = 'running'",
+                 lease_owner = NULL, lease_expires_at = NULL \
+                 WHERE id = $3 AND lease_owner = $4 AND state = 'running' RETURNING {JOB_COLUMNS}",
                 self.dialect.append_error("$2", "$1")
             );
-            let r = sqlx::query(sqlx::AssertSqlSafe(q))
+            Ok(sqlx::query_as::<_, JobRow>(sqlx::AssertSqlSafe(q))
                 .bind(now_ms())
                 .bind(error)
                 .bind(id)
                 .bind(owner)
-                .execute(w)
-                .await?;
-            Ok(r.rows_affected() == 1)
+                .fetch_optional(w)
+                .await?)
         })
     }
 
@@ -723,23 +854,74 @@ impl Store {
         })
     }
 
-    /// The stored result of a succeeded job, rebuilt exactly (series decoded from the blob).
-    pub async fn get_result(&self, id: &str) -> ApiResult<Option<SimResult>> {
+    /// A job's state and, when it succeeded and `document` is asked for, its stored result
+    /// document, in one read.
+    pub async fn result_document(
+        &self,
+        id: &str,
+        document: bool,
+    ) -> ApiResult<Option<StoredResult>> {
         on_pools!(self, |w, r| {
-            let row: Option<(String, String, i64, Vec<u8>)> = sqlx::query_as(
-                "SELECT result, series_columns, series_len, series FROM results WHERE job_id = $1",
+            type Row = (
+                JobState,
+                JobKind,
+                String,
+                Option<Vec<u8>>,
+                Option<String>,
+                Option<String>,
+                Option<i64>,
+                Option<Vec<u8>>,
+            );
+            let row: Option<Row> = sqlx::query_as(
+                "SELECT j.state, j.kind, j.spec_hash, CASE WHEN $2 THEN r.document END, \
+                 CASE WHEN $2 AND r.document IS NULL THEN r.result END, r.series_columns, r.series_len, \
+                 CASE WHEN $2 AND r.document IS NULL THEN r.series END \
+                 FROM jobs j LEFT JOIN results r ON r.job_id = j.id WHERE j.id = $1",
+            )
+            .bind(id)
+            .bind(document)
+            .fetch_optional(r)
+            .await?;
+            let Some((state, kind, spec_hash, document, rest, columns, len, blob)) = row else {
+                return Ok(None);
+            };
+            let document = match (document, rest, columns, len, blob) {
+                (Some(d), ..) => Some(d),
+                (None, Some(rest), Some(columns), Some(len), Some(blob)) => {
+                    Some(legacy_document(&rest, &columns, len, &blob)?)
+                }
+                _ => None,
+            };
+            Ok(Some(StoredResult {
+                state,
+                kind,
+                spec_hash,
+                document,
+            }))
+        })
+    }
+
+    /// The stored series of a succeeded job as (column names, samples, column bytes).
+    pub async fn series_columns(&self, id: &str) -> ApiResult<Option<(String, usize, Vec<u8>)>> {
+        on_pools!(self, |w, r| {
+            let row: Option<(String, i64, Vec<u8>)> = sqlx::query_as(
+                "SELECT series_columns, series_len, series FROM results WHERE job_id = $1",
             )
             .bind(id)
             .fetch_optional(r)
             .await?;
-            let Some((rest, columns, len, blob)) = row else {
-                return Ok(None);
-            };
-            let mut result: SimResult = serde_json::from_str(&rest)?;
-            result.series =
-                decode_series(&columns, len as usize, &blob).map_err(ApiError::Internal)?;
-            Ok(Some(result))
+            Ok(row.map(|(c, n, b)| (c, n as usize, b)))
         })
+    }
+
+    /// The stored result of a succeeded job, rebuilt exactly.
+    pub async fn get_result(&self, id: &str) -> ApiResult<Option<SimResult>> {
+        match self.result_document(id, true).await? {
+            Some(StoredResult {
+                document: Some(d), ..
+            }) => Ok(Some(serde_json::from_slice(&d)?)),
+            _ => Ok(None),
+        }
     }
 
     pub async fn get_database(&self, key: &str) -> ApiResult<Option<String>> {
@@ -787,45 +969,10 @@ impl Store {
     }
 }
 
-/// Series as (comma-separated column names, samples, little-endian f64 columns one after
-/// another): 8 bytes a value, no per-sample rows.
-pub fn encode_series(s: &Series) -> (String, usize, Vec<u8>) {
-    let cols = s.columns();
-    let len = s.t.len();
-    let mut blob = Vec::with_capacity(cols.len() * len * 8);
-    for (_, c) in &cols {
-        for v in c.iter() {
-            blob.extend_from_slice(&v.to_le_bytes());
-        }
-    }
-    (
-        cols.iter().map(|(n, _)| *n).collect::<Vec<_>>().join(","),
-        len,
-        blob,
-    )
-}
-
-pub fn decode_series(columns: &str, len: usize, blob: &[u8]) -> Result<Series, String> {
-    let names: Vec<&str> = if columns.is_empty() {
-        Vec::new()
-    } else {
-        columns.split(',').collect()
-    };
-    if blob.len() != names.len() * len * 8 {
-        return Err(format!(
-            "series blob has {} bytes, expected {}",
-            blob.len(),
-            names.len() * len * 8
-        ));
-    }
-    let mut cols = Vec::with_capacity(names.len());
-    for (i, n) in names.iter().enumerate() {
-        let chunk = &blob[i * len * 8..(i + 1) * len * 8];
-        let col = chunk
-            .chunks_exact(8)
-            .map(|b| f64::from_le_bytes(b.try_into().expect("8 bytes")))
-            .collect();
-        cols.push((n.to_string(), col));
-    }
-    Series::from_columns(cols)
+/// A result row written before documents were stored (migration 0004): the result without its
+/// series, and the series as columns; rebuilt into the served document.
+fn legacy_document(rest: &str, columns: &str, len: i64, blob: &[u8]) -> ApiResult<Vec<u8>> {
+    let mut result: SimResult = serde_json::from_str(rest)?;
+    result.series = columns::decode(columns, len as usize, blob).map_err(ApiError::Internal)?;
+    Ok(serde_json::to_vec(&result)?)
 }

@@ -10,6 +10,7 @@ use std::time::{Duration, Instant};
 
 use capsubot_sim::database::{Database, DatabaseSpec};
 use capsubot_sim::footprint::{self, Footprint};
+use capsubot_sim::simulate::estimate_min_steps;
 use capsubot_sim::{JobSpec, Observer, Progress, SimError, simulate};
 use tokio::sync::watch;
 use tracing::Instrument;
@@ -137,6 +138,18 @@ impl Observer for JobObserver {
     }
 }
 
+/// Jobs whose lower bound of integration steps is at most this run on the worker's own task:
+/// a few hundred microseconds at most, less than the hop to a blocking thread and back
+/// costs them (measured in benches/throughput.rs). Longer jobs run on a blocking thread.
+const INLINE_STEPS: u64 = 2_000;
+
+/// Why a run produced no result of its own.
+enum Inline {
+    Panicked,
+    /// The blocking task was cancelled (the runtime is shutting down).
+    Lost(String),
+}
+
 /// How a run ended, before it is written to the store.
 enum Outcome {
     Succeeded(Box<capsubot_sim::SimResult>),
@@ -168,7 +181,7 @@ async fn run_job(state: &AppState, owner: &str, claimed: Claimed) {
             attempt: claimed.job.attempts,
         },
     );
-    tracing::info!("started");
+    tracing::debug!("started");
     let started = Instant::now();
 
     let heartbeat = {
@@ -260,17 +273,31 @@ async fn execute(
         started,
         last: None,
     };
-    let run = tokio::task::spawn_blocking(move || {
-        simulate::simulate_planned(&spec, db.as_ref(), &mut observer)
-    })
-    .await;
+    let run = if estimate_min_steps(&spec) <= INLINE_STEPS {
+        let r = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
+            simulate::simulate_planned(&spec, db.as_ref(), &mut observer)
+        }));
+        r.map_err(|_| Inline::Panicked)
+    } else {
+        tokio::task::spawn_blocking(move || {
+            simulate::simulate_planned(&spec, db.as_ref(), &mut observer)
+        })
+        .await
+        .map_err(|e| {
+            if e.is_panic() {
+                Inline::Panicked
+            } else {
+                Inline::Lost(e.to_string())
+            }
+        })
+    };
     match run {
         Ok(Ok(result)) => Outcome::Succeeded(Box::new(result)),
         Ok(Err(SimError::Cancelled { t })) => stopped_by_flag(&flag, t, max_steps)
             .unwrap_or_else(|| Outcome::Failed(format!("stopped at t = {t} s"))),
         Ok(Err(e)) => Outcome::Failed(e.to_string()),
-        Err(e) if e.is_panic() => Outcome::Failed("internal error: the simulation panicked".into()),
-        Err(e) => Outcome::Retry(format!("worker task: {e}")),
+        Err(Inline::Panicked) => Outcome::Failed("internal error: the simulation panicked".into()),
+        Err(Inline::Lost(e)) => Outcome::Retry(format!("worker task: {e}")),
     }
 }
 
@@ -323,20 +350,20 @@ fn stopped_by_flag(flag: &AtomicU8, t: f64, max_steps: u64) -> Option<Outcome> {
 async fn finish(state: &AppState, owner: &str, claimed: &Claimed, outcome: Outcome, secs: f64) {
     let id = &claimed.job.id;
     let store = &state.store;
-    let written = match outcome {
+    let failed = |msg: String| async move {
+        tracing::warn!(error = %msg, "failed");
+        store
+            .finish_failed(id, owner, &msg)
+            .await
+            .unwrap_or_else(|e| store_failed(&e))
+    };
+    let finished = match outcome {
         Outcome::Succeeded(result) => {
             state.metrics.job_finished(secs, result.summary.steps);
             match store.finish_success(id, owner, *result).await {
                 Ok(w) => w,
                 // The same result would fail the same way again: final.
-                Err(e) if e.is_deterministic() => {
-                    let msg = format!("storing the result: {e}");
-                    tracing::warn!(error = %msg, "failed");
-                    store
-                        .finish_failed(id, owner, &msg)
-                        .await
-                        .unwrap_or_else(|e| store_failed(&e))
-                }
+                Err(e) if e.is_deterministic() => failed(format!("storing the result: {e}")).await,
                 Err(e) => retry(state, owner, claimed, &format!("storing the result: {e}")).await,
             }
         }
@@ -344,13 +371,7 @@ async fn finish(state: &AppState, owner: &str, claimed: &Claimed, outcome: Outco
             .finish_database(id, owner, &summary)
             .await
             .unwrap_or_else(|e| store_failed(&e)),
-        Outcome::Failed(msg) => {
-            tracing::warn!(error = %msg, "failed");
-            store
-                .finish_failed(id, owner, &msg)
-                .await
-                .unwrap_or_else(|e| store_failed(&e))
-        }
+        Outcome::Failed(msg) => failed(msg).await,
         Outcome::Cancelled => store
             .finish_cancelled(id, owner)
             .await
@@ -361,25 +382,30 @@ async fn finish(state: &AppState, owner: &str, claimed: &Claimed, outcome: Outco
                 store_failed(&e);
             }
             tracing::info!("requeued for the next start");
-            false
+            None
         }
         Outcome::LeaseLost => {
             tracing::warn!("lease lost; another server runs the job now");
-            false
+            None
         }
     };
-    if written && let Ok(job) = state.job_view(id).await {
+    // The row the finishing statement returned is the job's final view: no second read.
+    if let Some(row) = finished {
+        let job = crate::service::JobView::from(row);
         tracing::info!(state = %job.state, seconds = secs, "finished");
-        if job.state.is_terminal() {
-            state.hub.publish(id, JobEvent::finished_from(&job));
-            state.hub.close(id);
-        }
+        state.hub.publish(id, JobEvent::finished_from(&job));
+        state.hub.close(id);
     }
 }
 
 /// Capped exponential backoff for infrastructure failures; after the job's max_attempts it
-/// fails.
-async fn retry(state: &AppState, owner: &str, claimed: &Claimed, msg: &str) -> bool {
+/// fails (and returns the failed row).
+async fn retry(
+    state: &AppState,
+    owner: &str,
+    claimed: &Claimed,
+    msg: &str,
+) -> Option<store::JobRow> {
     let id = &claimed.job.id;
     tracing::warn!(error = %msg, attempt = claimed.job.attempts, "infrastructure failure");
     if claimed.job.attempts >= claimed.job.max_attempts {
@@ -398,12 +424,12 @@ async fn retry(state: &AppState, owner: &str, claimed: &Claimed, msg: &str) -> b
     {
         store_failed(&e);
     }
-    false
+    None
 }
 
 /// A finishing write that failed: the job keeps its (expiring) lease, so the sweeper queues it
 /// again and it runs once more; nothing is lost, but say so.
-fn store_failed(e: &crate::error::ApiError) -> bool {
+fn store_failed(e: &crate::error::ApiError) -> Option<store::JobRow> {
     tracing::error!(error = %e, "could not record the job's outcome; it will run again when its lease expires");
-    false
+    None
 }

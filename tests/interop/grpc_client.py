@@ -89,6 +89,17 @@ def main():
         except grpc.RpcError as e:
             assert e.code() == grpc.StatusCode.INVALID_ARGUMENT, e
             assert e.details().startswith("plant"), e.details()
+        # A batch, and a synchronous submission of one of its specs.
+        tiny = open(os.path.join(ROOT, "examples", "utorque_forward_cycle.json")).read()
+        batch = stub.SubmitJobs(pb.SubmitJobsRequest(jobs=[
+            pb.BatchJob(spec_json=tiny),
+            pb.BatchJob(spec_json='{"plant": {"capsule_mass": -1}}'),
+        ])).results
+        assert [r.WhichOneof("result") for r in batch] == ["job", "error"], batch
+        assert batch[1].error.code == grpc.StatusCode.INVALID_ARGUMENT.value[0], batch[1]
+        assert batch[1].error.field.startswith("jobs[1].spec.plant"), batch[1]
+        waited = stub.SubmitJob(pb.SubmitJobRequest(spec_json=tiny, wait_seconds=30)).job
+        assert waited.state == "succeeded", waited
         try:
             stub.GetJob(pb.GetJobRequest(id="does-not-exist"))
             raise AssertionError("an unknown job was found")

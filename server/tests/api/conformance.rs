@@ -67,21 +67,32 @@ async fn every_worker_update_is_fenced_by_the_lease_owner() {
         let id = c.job.id.as_str();
         assert!(store.heartbeat(id, "a", 10_000).await.unwrap(), "{be}");
         assert!(!store.heartbeat(id, "b", 10_000).await.unwrap(), "{be}");
-        assert!(!store.finish_failed(id, "b", "x").await.unwrap(), "{be}");
-        assert!(!store.finish_cancelled(id, "b").await.unwrap(), "{be}");
+        assert!(
+            store.finish_failed(id, "b", "x").await.unwrap().is_none(),
+            "{be}"
+        );
+        assert!(
+            store.finish_cancelled(id, "b").await.unwrap().is_none(),
+            "{be}"
+        );
         assert!(!store.retry_later(id, "b", 0, "x").await.unwrap(), "{be}");
         assert!(!store.requeue_unspent(id, "b").await.unwrap(), "{be}");
         assert_eq!(store.get_job(id).await.unwrap().state, JobState::Running);
-        assert!(
-            store.finish_failed(id, "a", "numerical").await.unwrap(),
-            "{be}"
-        );
+        let returned = store.finish_failed(id, "a", "numerical").await.unwrap();
         let j = store.get_job(id).await.unwrap();
+        assert_eq!(
+            returned.as_ref(),
+            Some(&j),
+            "{be}: the returned row is the stored one"
+        );
         assert_eq!(j.state, JobState::Failed, "{be}");
         assert_eq!(j.error.as_deref(), Some("numerical"));
         assert!(j.errors.contains("\"numerical\""), "{be}: {}", j.errors);
         // Terminal states never change.
-        assert!(!store.finish_cancelled(id, "a").await.unwrap(), "{be}");
+        assert!(
+            store.finish_cancelled(id, "a").await.unwrap().is_none(),
+            "{be}"
+        );
     })
     .await;
 }
@@ -256,15 +267,27 @@ async fn pagination_filters_results_databases_and_cancel() {
         let spec =
             capsubot_sim::JobSpec::from_json(&example("utorque_forward_cycle.json")).unwrap();
         let result = capsubot_sim::simulate(&spec).unwrap();
-        assert!(
-            store
-                .finish_success(&c.job.id, "w", result.clone())
-                .await
-                .unwrap()
-        );
+        let done = store
+            .finish_success(&c.job.id, "w", result.clone())
+            .await
+            .unwrap()
+            .expect("our lease");
+        assert_eq!(done, store.get_job(&c.job.id).await.unwrap(), "{be}");
+        assert_eq!(done.state, JobState::Succeeded, "{be}");
         assert_eq!(
             store.get_result(&c.job.id).await.unwrap().unwrap(),
             result,
+            "{be}"
+        );
+        // The stored document is the served bytes: what the core's result serializes to.
+        let stored = store
+            .result_document(&c.job.id, true)
+            .await
+            .unwrap()
+            .unwrap();
+        assert_eq!(
+            stored.document.unwrap(),
+            serde_json::to_vec(&result).unwrap(),
             "{be}"
         );
         let queued = store
@@ -309,6 +332,90 @@ async fn pagination_filters_results_databases_and_cancel() {
             db.utorque.len() + db.contrarium.len()
         );
         assert!(store.ping().await);
+    })
+    .await;
+}
+
+/// A batch insert answers in order, fails a conflicting key alone, finds keys and hashes made
+/// earlier in the same batch, and is refused whole (nothing stored) when its new jobs do not
+/// fit in the queue.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn batch_inserts_answer_in_order_and_are_all_or_nothing_for_the_queue() {
+    on_each_backend(|store, be| async move {
+        let keyed = |n: u32, key: &str, hash: &str| NewJob {
+            idempotency_key: Some(key.into()),
+            spec_hash: hash.into(),
+            ..new_job(n, 0)
+        };
+        let deduped = |n: u32, hash: &str| NewJob {
+            dedupe: true,
+            spec_hash: hash.into(),
+            ..new_job(n, 0)
+        };
+        let batch = [
+            new_job(0, 0),
+            keyed(1, "k", "h1"),
+            keyed(2, "k", "other"),
+            keyed(3, "k", "h1"),
+            deduped(4, "h1"),
+            new_job(5, 0),
+        ];
+        let out = store.insert_jobs(&batch, 100).await.unwrap();
+        assert_eq!(out.len(), 6, "{be}");
+        let ok = |i: usize| out[i].as_ref().unwrap();
+        assert_eq!(ok(0).0.id, batch[0].id, "{be}");
+        assert!(!ok(0).1 && !ok(1).1, "{be}");
+        assert!(
+            matches!(out[2], Err(ApiError::Conflict(_))),
+            "{be}: {:?}",
+            out[2]
+        );
+        assert_eq!(
+            (ok(3).0.id.as_str(), ok(3).1),
+            (batch[1].id.as_str(), true),
+            "{be}"
+        );
+        assert_eq!(
+            (ok(4).0.id.as_str(), ok(4).1),
+            (batch[1].id.as_str(), true),
+            "{be}"
+        );
+        assert_eq!(ok(5).0.id, batch[5].id, "{be}");
+        let stored = store.list_jobs(None, None, 100, None).await.unwrap();
+        assert_eq!(stored.len(), 3, "{be}");
+        // 3 queued, limit 5: two more fit, three do not, and then none of them is stored.
+        let more: Vec<NewJob> = (10..13).map(|n| new_job(n, 0)).collect();
+        assert!(
+            matches!(
+                store.insert_jobs(&more, 5).await,
+                Err(ApiError::QueueFull {
+                    queued: 5,
+                    limit: 5
+                })
+            ),
+            "{be}"
+        );
+        assert_eq!(
+            store.list_jobs(None, None, 100, None).await.unwrap().len(),
+            3,
+            "{be}"
+        );
+        assert_eq!(
+            store.insert_jobs(&more[..2], 5).await.unwrap().len(),
+            2,
+            "{be}"
+        );
+        // A single plain insert checks the limit in its one statement.
+        assert!(
+            matches!(
+                store.insert_job(&new_job(20, 0), 5).await,
+                Err(ApiError::QueueFull {
+                    queued: 5,
+                    limit: 5
+                })
+            ),
+            "{be}"
+        );
     })
     .await;
 }

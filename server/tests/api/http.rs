@@ -75,18 +75,23 @@ async fn submit_watch_over_sse_and_fetch_the_same_result_as_the_core() {
         ["snapshot", "finished"]
     );
     // The stored result is byte for byte the core's local result.
+    let local = capsubot_sim::simulate(&capsubot_sim::JobSpec::from_json(&spec).unwrap()).unwrap();
     let body = result_bytes(&base, &id).await;
     assert!(
-        body == local_result_bytes(&spec),
+        body == serde_json::to_vec(&local).unwrap(),
         "result bytes differ from the local run"
     );
+    // CSV, streamed from the stored columns in chunks, is the local series' CSV byte for byte.
     let csv = get(format!("{base}/v1/jobs/{id}/result?format=csv"))
         .await
         .text()
         .await
         .unwrap();
-    assert!(csv.starts_with("t,capsule_position,"));
     assert_eq!(csv.lines().count(), 16002);
+    assert!(
+        csv == local.series.to_csv(),
+        "CSV differs from the local run"
+    );
     s.shutdown().await.unwrap();
 }
 

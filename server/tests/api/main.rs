@@ -1,6 +1,7 @@
 //! End-to-end tests of capsubot-server: an in-process server on port 0 with a fresh database
 //! per test (and, for the crash test, the real binary killed with SIGKILL).
 
+mod batch;
 mod common;
 mod conformance;
 mod crash;

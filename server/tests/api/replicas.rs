@@ -257,7 +257,13 @@ async fn replicas_starting_together_migrate_once() {
         .fetch_one(&mut conn)
         .await
         .unwrap();
-    assert_eq!(applied, 1, "the one PostgreSQL migration, applied once");
+    let files = std::fs::read_dir(concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/../migrations/postgres"
+    ))
+    .unwrap()
+    .count() as i64;
+    assert_eq!(applied, files, "each PostgreSQL migration applied once");
     drop(conn);
     for s in [a, b, c] {
         s.shutdown().await.unwrap();

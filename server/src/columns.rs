@@ -1,0 +1,153 @@
+//! The stored form of a result's series: named columns of little-endian f64, one column
+//! after another (8 bytes a value, no per-sample rows). The dashboard plots from it and CSV is
+//! written straight from it, without rebuilding a `Series`.
+
+use capsubot_sim::result::Series;
+
+/// A series as (comma-separated column names, samples, column bytes).
+pub fn encode(s: &Series) -> (String, usize, Vec<u8>) {
+    let cols = s.columns();
+    let len = s.t.len();
+    let mut blob = Vec::with_capacity(cols.len() * len * 8);
+    for (_, c) in &cols {
+        for v in c.iter() {
+            blob.extend_from_slice(&v.to_le_bytes());
+        }
+    }
+    (
+        cols.iter().map(|(n, _)| *n).collect::<Vec<_>>().join(","),
+        len,
+        blob,
+    )
+}
+
+fn names(columns: &str) -> Vec<&str> {
+    if columns.is_empty() {
+        Vec::new()
+    } else {
+        columns.split(',').collect()
+    }
+}
+
+fn check(names: usize, len: usize, blob: &[u8]) -> Result<(), String> {
+    if blob.len() != names * len * 8 {
+        return Err(format!(
+            "series blob has {} bytes, expected {}",
+            blob.len(),
+            names * len * 8
+        ));
+    }
+    Ok(())
+}
+
+pub fn decode(columns: &str, len: usize, blob: &[u8]) -> Result<Series, String> {
+    let names = names(columns);
+    check(names.len(), len, blob)?;
+    let mut cols = Vec::with_capacity(names.len());
+    for (i, n) in names.iter().enumerate() {
+        let chunk = &blob[i * len * 8..(i + 1) * len * 8];
+        let col = chunk
+            .chunks_exact(8)
+            .map(|b| f64::from_le_bytes(b.try_into().expect("8 bytes")))
+            .collect();
+        cols.push((n.to_string(), col));
+    }
+    Series::from_columns(cols)
+}
+
+/// Rows of CSV per chunk of [`csv_chunks`].
+const CSV_ROWS_PER_CHUNK: usize = 2048;
+
+/// The series as CSV, byte for byte what `Series::to_csv` writes, in chunks of a few
+/// thousand rows: a large result is sent while it is written, never held twice.
+pub fn csv_chunks(
+    columns: String,
+    len: usize,
+    blob: Vec<u8>,
+) -> Result<impl Iterator<Item = Vec<u8>> + Send, String> {
+    let n = names(&columns).len();
+    check(n, len, &blob)?;
+    let mut header = columns.into_bytes();
+    header.push(b'\n');
+    let value = move |row: usize, col: usize| {
+        let at = (col * len + row) * 8;
+        f64::from_le_bytes(blob[at..at + 8].try_into().expect("8 bytes"))
+    };
+    let rows = (0..len.div_ceil(CSV_ROWS_PER_CHUNK)).map(move |chunk| {
+        let from = chunk * CSV_ROWS_PER_CHUNK;
+        let to = (from + CSV_ROWS_PER_CHUNK).min(len);
+        let mut out = String::with_capacity((to - from) * n * 12);
+        for i in from..to {
+            for j in 0..n {
+                if j > 0 {
+                    out.push(',');
+                }
+                use std::fmt::Write;
+                let _ = write!(out, "{}", value(i, j));
+            }
+            out.push('\n');
+        }
+        out.into_bytes()
+    });
+    Ok(std::iter::once(header).chain(rows))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn series() -> Series {
+        let spec = capsubot_sim::JobSpec::from_json(include_str!(
+            "../../examples/utorque_forward_cycle.json"
+        ))
+        .unwrap();
+        capsubot_sim::simulate(&spec).unwrap().series
+    }
+
+    /// The columns round-trip bit for bit.
+    #[test]
+    fn decode_inverts_encode() {
+        let s = series();
+        let (cols, len, blob) = encode(&s);
+        let back = decode(&cols, len, &blob).unwrap();
+        assert_eq!(back.to_csv(), s.to_csv());
+        assert_eq!(
+            back.capsule_position
+                .iter()
+                .map(|v| v.to_bits())
+                .collect::<Vec<_>>(),
+            s.capsule_position
+                .iter()
+                .map(|v| v.to_bits())
+                .collect::<Vec<_>>()
+        );
+    }
+
+    /// Streamed CSV equals the series' own CSV: a real result's (one chunk) and a long
+    /// series' (several chunks, the last one partial).
+    #[test]
+    fn streamed_csv_is_the_series_csv() {
+        let s = series();
+        let (cols, len, blob) = encode(&s);
+        let streamed: Vec<u8> = csv_chunks(cols, len, blob).unwrap().flatten().collect();
+        assert_eq!(String::from_utf8(streamed).unwrap(), s.to_csv());
+        let names: Vec<String> = s.columns().iter().map(|(n, _)| n.to_string()).collect();
+        let long = Series::from_columns(
+            names
+                .into_iter()
+                .enumerate()
+                .map(|(j, n)| (n, (0..5000).map(|i| (i * (j + 1)) as f64 / 7.0).collect()))
+                .collect(),
+        )
+        .unwrap();
+        let (cols, len, blob) = encode(&long);
+        let streamed: Vec<u8> = csv_chunks(cols, len, blob).unwrap().flatten().collect();
+        assert_eq!(String::from_utf8(streamed).unwrap(), long.to_csv());
+    }
+
+    #[test]
+    fn a_blob_of_the_wrong_size_is_refused() {
+        assert!(decode("t,capsule_position", 3, &[0u8; 40]).is_err());
+        assert!(csv_chunks("t".into(), 2, vec![0u8; 8]).is_err());
+    }
+}
