@@ -47,16 +47,40 @@ async fn worker_loop(state: AppState, index: usize, mut stop: watch::Receiver<bo
     } else {
         Duration::from_millis(250)
     };
+    // The write that records a job's outcome runs while this worker claims and runs the next
+    // job: the store's round trips overlap the work instead of adding to it. At most one such
+    // write is in flight per worker, and the loop waits for it before idling or returning.
+    let mut recording: Option<tokio::task::JoinHandle<()>> = None;
+    let settle = |r: &mut Option<tokio::task::JoinHandle<()>>| {
+        let pending = r.take();
+        async move {
+            if let Some(p) = pending
+                && let Err(e) = p.await
+            {
+                tracing::error!(error = %e, "recording a job's outcome panicked");
+            }
+        }
+    };
     loop {
         if *stop.borrow() {
+            settle(&mut recording).await;
             return;
         }
         match state.store.claim(&owner, lease_ms).await {
             Ok(Some(claimed)) => {
                 let span = tracing::info_span!("job", id = %claimed.job.id, attempt = claimed.job.attempts, worker = %owner);
-                run_job(&state, &owner, claimed).instrument(span).await;
+                let (claimed, outcome, secs) = run_job(&state, &owner, claimed)
+                    .instrument(span.clone())
+                    .await;
+                settle(&mut recording).await;
+                let (state, owner) = (state.clone(), owner.clone());
+                recording = Some(tokio::spawn(
+                    async move { finish(&state, &owner, &claimed, outcome, secs).await }
+                        .instrument(span),
+                ));
             }
             Ok(None) => {
+                settle(&mut recording).await;
                 tokio::select! {
                     _ = state.wake.notified() => {}
                     _ = tokio::time::sleep(idle_poll) => {}
@@ -64,6 +88,7 @@ async fn worker_loop(state: AppState, index: usize, mut stop: watch::Receiver<bo
                 }
             }
             Err(e) => {
+                settle(&mut recording).await;
                 tracing::error!(error = %e, "claim failed");
                 tokio::time::sleep(Duration::from_secs(1)).await;
             }
@@ -166,7 +191,8 @@ enum Outcome {
     Requeue,
 }
 
-async fn run_job(state: &AppState, owner: &str, claimed: Claimed) {
+/// Runs a claimed job to its outcome (not yet recorded): (the job, the outcome, run seconds).
+async fn run_job(state: &AppState, owner: &str, claimed: Claimed) -> (Claimed, Outcome, f64) {
     let id = claimed.job.id.clone();
     let flag = Arc::new(AtomicU8::new(RUN));
     state
@@ -220,8 +246,7 @@ async fn run_job(state: &AppState, owner: &str, claimed: Claimed) {
     let outcome = execute(state, &id, &claimed, flag.clone(), started).await;
     heartbeat.abort();
     state.running.lock().expect("running lock").remove(&id);
-    let secs = started.elapsed().as_secs_f64();
-    finish(state, owner, &claimed, outcome, secs).await;
+    (claimed, outcome, started.elapsed().as_secs_f64())
 }
 
 async fn execute(
