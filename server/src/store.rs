@@ -21,9 +21,11 @@ use std::time::Duration;
 use capsubot_sim::SimResult;
 use capsubot_sim::database::Database;
 use serde::Serialize;
+use sqlx::Connection;
 use sqlx::postgres::{PgConnectOptions, PgPool, PgPoolOptions};
 use sqlx::sqlite::{
-    SqliteConnectOptions, SqliteJournalMode, SqlitePool, SqlitePoolOptions, SqliteSynchronous,
+    SqliteConnectOptions, SqliteConnection, SqliteJournalMode, SqlitePool, SqlitePoolOptions,
+    SqliteSynchronous,
 };
 
 use crate::columns;
@@ -137,23 +139,46 @@ impl Dialect {
 
 #[derive(Debug, Clone)]
 enum Pools {
-    Sqlite { write: SqlitePool, read: SqlitePool },
+    Sqlite {
+        write: std::sync::Arc<tokio::sync::Mutex<SqliteConnection>>,
+        read: SqlitePool,
+    },
     Postgres(PgPool),
 }
 
-/// Runs `$body` with `$w` (the writer) and `$r` (the reader) bound to the backend's pools;
-/// the body is compiled once per backend.
+/// Runs `$body` with `$w` (the writing connection: SQLite's one writer, held for the body;
+/// a pooled PostgreSQL connection) and `$r` (the reading pool); the body is compiled once
+/// per backend. SQLite's writer is a plain connection behind a mutex, not a pool of one: a
+/// pool checkout and return cost more than the statement itself (measured ~50 us each).
 macro_rules! on_pools {
     ($self:expr, |$w:ident, $r:ident| $body:expr) => {
         match &$self.pools {
             Pools::Sqlite { write, read } => {
+                let mut guard = write.lock().await;
                 #[allow(unused_variables)]
-                let ($w, $r) = (write, read);
+                let ($w, $r) = (&mut *guard, read);
                 $body
             }
             Pools::Postgres(pool) => {
+                let mut conn = pool.acquire().await?;
                 #[allow(unused_variables)]
-                let ($w, $r) = (pool, pool);
+                let ($w, $r) = (&mut *conn, pool);
+                $body
+            }
+        }
+    };
+}
+
+/// Runs `$body` with `$r`, the reading pool of the backend.
+macro_rules! on_reader {
+    ($self:expr, |$r:ident| $body:expr) => {
+        match &$self.pools {
+            Pools::Sqlite { read, .. } => {
+                let $r = read;
+                $body
+            }
+            Pools::Postgres(pool) => {
+                let $r = pool;
                 $body
             }
         }
@@ -302,21 +327,20 @@ impl Store {
             .synchronous(SqliteSynchronous::Normal)
             .busy_timeout(Duration::from_secs(10))
             .foreign_keys(true);
-        let memory = url.contains(":memory:");
-        let write = SqlitePoolOptions::new()
-            .max_connections(1)
-            .connect_with(opts.clone())
+        if url.contains(":memory:") {
+            anyhow::bail!(
+                "an in-memory SQLite database is not supported: each connection would see a database of its own; use a file"
+            );
+        }
+        let mut write = SqliteConnection::connect_with(&opts).await?;
+        sqlx::migrate!("../migrations/sqlite")
+            .run(&mut write)
             .await?;
-        sqlx::migrate!("../migrations/sqlite").run(&write).await?;
-        // An in-memory database exists once per connection: share the writer.
-        let read = if memory {
-            write.clone()
-        } else {
-            SqlitePoolOptions::new()
-                .max_connections(4)
-                .connect_with(opts.read_only(true))
-                .await?
-        };
+        let write = std::sync::Arc::new(tokio::sync::Mutex::new(write));
+        let read = SqlitePoolOptions::new()
+            .max_connections(4)
+            .connect_with(opts.read_only(true))
+            .await?;
         Ok(Store {
             pools: Pools::Sqlite { write, read },
             dialect: &SQLITE,
@@ -347,7 +371,7 @@ impl Store {
     }
 
     pub async fn ping(&self) -> bool {
-        on_pools!(self, |w, r| {
+        on_reader!(self, |r| {
             sqlx::query("SELECT 1").execute(r).await.is_ok()
         })
     }
@@ -499,7 +523,7 @@ impl Store {
                 .bind(new.max_attempts)
                 .bind(new.kind)
                 .bind(i64::try_from(queue_limit).unwrap_or(i64::MAX))
-                .fetch_optional(w)
+                .fetch_optional(&mut *w)
                 .await?;
             match row {
                 Some(row) => Ok((row, false)),
@@ -518,13 +542,13 @@ impl Store {
     }
 
     pub async fn get_job(&self, id: &str) -> ApiResult<JobRow> {
-        on_pools!(self, |w, r| {
+        on_reader!(self, |r| {
             job_by_id!(r, id)?.ok_or_else(|| ApiError::NotFound(format!("job {id}")))
         })
     }
 
     pub async fn get_spec(&self, id: &str) -> ApiResult<String> {
-        on_pools!(self, |w, r| {
+        on_reader!(self, |r| {
             sqlx::query_scalar("SELECT spec FROM jobs WHERE id = $1")
                 .bind(id)
                 .fetch_optional(r)
@@ -542,7 +566,7 @@ impl Store {
         limit: i64,
         before: Option<&str>,
     ) -> ApiResult<Vec<JobRow>> {
-        on_pools!(self, |w, r| {
+        on_reader!(self, |r| {
             let q = format!(
                 "SELECT {JOB_COLUMNS} FROM jobs WHERE ($1 IS NULL OR state = $1) AND ($2 IS NULL OR id < $2) \
              AND ($4 IS NULL OR {}) ORDER BY id DESC LIMIT $3",
@@ -574,7 +598,7 @@ impl Store {
                 .bind(owner)
                 .bind(now + lease_ms)
                 .bind(now)
-                .fetch_optional(w)
+                .fetch_optional(&mut *w)
                 .await?;
             let Some(row) = row else { return Ok(None) };
             use sqlx::{FromRow, Row};
@@ -591,14 +615,14 @@ impl Store {
             .bind(now_ms() + lease_ms)
             .bind(id)
             .bind(owner)
-            .execute(w)
+            .execute(&mut *w)
             .await?;
             Ok(r.rows_affected() == 1)
         })
     }
 
     pub async fn cancel_requested(&self, id: &str) -> ApiResult<bool> {
-        on_pools!(self, |w, r| {
+        on_reader!(self, |r| {
             Ok(
                 sqlx::query_scalar::<_, bool>("SELECT cancel_requested FROM jobs WHERE id = $1")
                     .bind(id)
@@ -646,7 +670,7 @@ impl Store {
                     .bind(&columns)
                     .bind(len as i64)
                     .bind(&blob)
-                    .fetch_optional(w)
+                    .fetch_optional(&mut *w)
                     .await?);
             }
             // SQLite has no such CTE: the result is stored first, fenced by the lease, then the
@@ -665,14 +689,14 @@ impl Store {
                 .bind(len as i64)
                 .bind(&blob)
                 .bind(owner)
-                .execute(w)
+                .execute(&mut *w)
                 .await?;
             Ok(sqlx::query_as::<_, JobRow>(sqlx::AssertSqlSafe(finish))
                 .bind(now)
                 .bind(&summary)
                 .bind(id)
                 .bind(owner)
-                .fetch_optional(w)
+                .fetch_optional(&mut *w)
                 .await?)
         })
     }
@@ -696,7 +720,7 @@ impl Store {
                 .bind(summary)
                 .bind(id)
                 .bind(owner)
-                .fetch_optional(w)
+                .fetch_optional(&mut *w)
                 .await?)
         })
     }
@@ -712,7 +736,7 @@ impl Store {
                 .bind(now_ms())
                 .bind(id)
                 .bind(owner)
-                .fetch_optional(w)
+                .fetch_optional(&mut *w)
                 .await?)
         })
     }
@@ -737,7 +761,7 @@ impl Store {
                 .bind(error)
                 .bind(id)
                 .bind(owner)
-                .fetch_optional(w)
+                .fetch_optional(&mut *w)
                 .await?)
         })
     }
@@ -764,7 +788,7 @@ impl Store {
                 .bind(id)
                 .bind(owner)
                 .bind(now_ms())
-                .execute(w)
+                .execute(&mut *w)
                 .await?;
             Ok(r.rows_affected() == 1)
         })
@@ -783,7 +807,7 @@ impl Store {
             let r = sqlx::query(sqlx::AssertSqlSafe(q))
                 .bind(id)
                 .bind(owner)
-                .execute(w)
+                .execute(&mut *w)
                 .await?;
             Ok(r.rows_affected() == 1)
         })
@@ -832,20 +856,20 @@ impl Store {
             sqlx::query("UPDATE jobs SET state = 'cancelled', finished_at = $1, cancel_requested = TRUE WHERE id = $2 AND state = 'queued'")
             .bind(now_ms())
             .bind(id)
-            .execute(w)
+            .execute(&mut *w)
             .await?;
             sqlx::query(
                 "UPDATE jobs SET cancel_requested = TRUE WHERE id = $1 AND state = 'running'",
             )
             .bind(id)
-            .execute(w)
+            .execute(&mut *w)
             .await?;
-            job_by_id!(w, id)?.ok_or_else(|| ApiError::NotFound(format!("job {id}")))
+            job_by_id!(&mut *w, id)?.ok_or_else(|| ApiError::NotFound(format!("job {id}")))
         })
     }
 
     pub async fn counts_by_state(&self) -> ApiResult<Vec<(JobState, i64)>> {
-        on_pools!(self, |w, r| {
+        on_reader!(self, |r| {
             Ok(sqlx::query_as::<_, (JobState, i64)>(
                 "SELECT state, COUNT(*) FROM jobs GROUP BY state ORDER BY state",
             )
@@ -861,7 +885,7 @@ impl Store {
         id: &str,
         document: bool,
     ) -> ApiResult<Option<StoredResult>> {
-        on_pools!(self, |w, r| {
+        on_reader!(self, |r| {
             type Row = (
                 JobState,
                 JobKind,
@@ -903,7 +927,7 @@ impl Store {
 
     /// The stored series of a succeeded job as (column names, samples, column bytes).
     pub async fn series_columns(&self, id: &str) -> ApiResult<Option<(String, usize, Vec<u8>)>> {
-        on_pools!(self, |w, r| {
+        on_reader!(self, |r| {
             let row: Option<(String, i64, Vec<u8>)> = sqlx::query_as(
                 "SELECT series_columns, series_len, series FROM results WHERE job_id = $1",
             )
@@ -925,7 +949,7 @@ impl Store {
     }
 
     pub async fn get_database(&self, key: &str) -> ApiResult<Option<String>> {
-        on_pools!(self, |w, r| {
+        on_reader!(self, |r| {
             Ok(
                 sqlx::query_scalar("SELECT body FROM databases WHERE key = $1")
                     .bind(key)
@@ -952,14 +976,14 @@ impl Store {
             .bind(source)
             .bind((db.utorque.len() + db.contrarium.len()) as i64)
             .bind(now_ms())
-            .execute(w)
+            .execute(&mut *w)
             .await?;
             Ok(r.rows_affected() == 1)
         })
     }
 
     pub async fn list_databases(&self) -> ApiResult<Vec<DatabaseInfo>> {
-        on_pools!(self, |w, r| {
+        on_reader!(self, |r| {
             Ok(sqlx::query_as::<_, DatabaseInfo>(
                 "SELECT key, source, rows, created_at FROM databases ORDER BY created_at, key",
             )

@@ -51,6 +51,14 @@ async fn the_readme_service_example_runs_as_written() {
         "{}",
         &csv[..80.min(csv.len())]
     );
+    let finished: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(work.join("finished.json")).unwrap()).unwrap();
+    assert_eq!(finished["state"], "succeeded", "{finished}");
+    let batch: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(work.join("batch.json")).unwrap()).unwrap();
+    let jobs = batch["jobs"].as_array().unwrap();
+    assert_eq!(jobs.len(), 2, "{batch}");
+    assert_eq!(jobs[1]["priority"], 5, "{batch}");
     let _ = std::fs::remove_dir_all(&work);
     s.shutdown().await.unwrap();
 }
