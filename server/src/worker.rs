@@ -107,7 +107,8 @@ struct JobObserver {
     columns: u64,
     max_result_bytes: u64,
     started: Instant,
-    last: Option<Instant>,
+    /// When progress was last published (at first: the start).
+    last: Instant,
 }
 
 impl Observer for JobObserver {
@@ -137,11 +138,8 @@ impl Observer for JobObserver {
             return ControlFlow::Break(());
         }
         let now = Instant::now();
-        if self
-            .last
-            .is_none_or(|l| now - l >= Duration::from_millis(200))
-        {
-            self.last = Some(now);
+        if now - self.last >= Duration::from_millis(200) {
+            self.last = now;
             let secs = (now - self.started).as_secs_f64();
             self.state.hub.publish(
                 &self.id,
@@ -210,43 +208,45 @@ async fn run_job(state: &AppState, owner: &str, claimed: Claimed) -> (Claimed, O
     tracing::debug!("started");
     let started = Instant::now();
 
-    let heartbeat = {
-        let (state, id, owner, flag) = (state.clone(), id.clone(), owner.to_string(), flag.clone());
-        tokio::spawn(async move {
-            let lease = state.config.lease();
-            let mut tick = tokio::time::interval(lease / 3);
-            tick.tick().await;
-            loop {
-                tick.tick().await;
-                match state
-                    .store
-                    .heartbeat(&id, &owner, lease.as_millis() as i64)
-                    .await
-                {
-                    Ok(false) => {
-                        let _ = flag.compare_exchange(
-                            RUN,
-                            STOP_LEASE_LOST,
-                            Ordering::SeqCst,
-                            Ordering::SeqCst,
-                        );
-                    }
-                    Ok(true) => {}
-                    Err(e) => tracing::warn!(error = %e, "heartbeat failed"),
-                }
-                // A cancel that reached another server's API (or arrived before we ran).
-                if let Ok(true) = state.store.cancel_requested(&id).await {
-                    let _ =
-                        flag.compare_exchange(RUN, STOP_CANCEL, Ordering::SeqCst, Ordering::SeqCst);
-                }
-            }
-        })
+    // The lease is kept by a future polled beside the run in this task: no task spawned and
+    // aborted per job.
+    let outcome = tokio::select! {
+        outcome = execute(state, &id, &claimed, flag.clone(), started) => outcome,
+        never = keep_lease(state, &id, owner, &flag) => match never {},
     };
-
-    let outcome = execute(state, &id, &claimed, flag.clone(), started).await;
-    heartbeat.abort();
     state.running.lock().expect("running lock").remove(&id);
     (claimed, outcome, started.elapsed().as_secs_f64())
+}
+
+/// Extends the job's lease every third of it, raises the flag when the lease is lost, and
+/// picks up a cancel that reached another server's API (or arrived before the run). Never
+/// ends: it is dropped with the run.
+async fn keep_lease(
+    state: &AppState,
+    id: &str,
+    owner: &str,
+    flag: &AtomicU8,
+) -> std::convert::Infallible {
+    let lease = state.config.lease();
+    let mut tick = tokio::time::interval_at(tokio::time::Instant::now() + lease / 3, lease / 3);
+    loop {
+        tick.tick().await;
+        match state
+            .store
+            .heartbeat(id, owner, lease.as_millis() as i64)
+            .await
+        {
+            Ok(false) => {
+                let _ =
+                    flag.compare_exchange(RUN, STOP_LEASE_LOST, Ordering::SeqCst, Ordering::SeqCst);
+            }
+            Ok(true) => {}
+            Err(e) => tracing::warn!(error = %e, "heartbeat failed"),
+        }
+        if let Ok(true) = state.store.cancel_requested(id).await {
+            let _ = flag.compare_exchange(RUN, STOP_CANCEL, Ordering::SeqCst, Ordering::SeqCst);
+        }
+    }
 }
 
 async fn execute(
@@ -296,7 +296,9 @@ async fn execute(
         columns: footprint::columns(&spec),
         max_result_bytes,
         started,
-        last: None,
+        // The first progress tick after 200 ms too: a shorter job reports only its start and
+        // end (on PostgreSQL every event is also a NOTIFY to the other replicas).
+        last: started,
     };
     let run = if estimate_min_steps(&spec) <= INLINE_STEPS {
         let r = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
