@@ -34,6 +34,9 @@ use tower::ServiceExt;
 pub use config::Config;
 use service::{AppState, STOP_SHUTDOWN, Shared};
 
+/// How often the SQLite write-ahead log is checkpointed (the writer itself never does).
+const CHECKPOINT_EVERY: Duration = Duration::from_millis(500);
+
 /// A started server: its address, and the handle that stops it.
 #[derive(Debug)]
 pub struct RunningServer {
@@ -164,6 +167,19 @@ pub async fn start(config: Config) -> anyhow::Result<RunningServer> {
         })
     };
 
+    let checkpoints = {
+        let state = state.clone();
+        tokio::spawn(async move {
+            let mut tick = tokio::time::interval(CHECKPOINT_EVERY);
+            loop {
+                tick.tick().await;
+                if let Err(e) = state.store.checkpoint().await {
+                    tracing::warn!(error = %e, "WAL checkpoint failed; retrying");
+                }
+            }
+        })
+    };
+
     let app = app(state.clone());
     let done = {
         let state = state.clone();
@@ -211,6 +227,7 @@ pub async fn start(config: Config) -> anyhow::Result<RunningServer> {
                 all.await;
             }
             sweeper.abort();
+            checkpoints.abort();
             // Open streams (SSE, WatchJob) would hold the listener: give them a moment.
             let _ = tokio::time::timeout(Duration::from_secs(5), serve).await;
             tracing::info!("stopped");

@@ -142,6 +142,8 @@ enum Pools {
     Sqlite {
         write: std::sync::Arc<tokio::sync::Mutex<SqliteConnection>>,
         read: SqlitePool,
+        /// Runs the WAL checkpoints, off the writer's path.
+        checkpointer: std::sync::Arc<tokio::sync::Mutex<SqliteConnection>>,
     },
     Postgres(PgPool),
 }
@@ -153,7 +155,7 @@ enum Pools {
 macro_rules! on_pools {
     ($self:expr, |$w:ident, $r:ident| $body:expr) => {
         match &$self.pools {
-            Pools::Sqlite { write, read } => {
+            Pools::Sqlite { write, read, .. } => {
                 let mut guard = write.lock().await;
                 #[allow(unused_variables)]
                 let ($w, $r) = (&mut *guard, read);
@@ -332,17 +334,28 @@ impl Store {
                 "an in-memory SQLite database is not supported: each connection would see a database of its own; use a file"
             );
         }
-        let mut write = SqliteConnection::connect_with(&opts).await?;
+        // The writer never checkpoints on commit (a commit that does waits for copying and
+        // syncing up to 1000 pages: the p99 of a tiny job); `Store::checkpoint` does, on a
+        // connection of its own.
+        let mut write =
+            SqliteConnection::connect_with(&opts.clone().pragma("wal_autocheckpoint", "0")).await?;
         sqlx::migrate!("../migrations/sqlite")
             .run(&mut write)
             .await?;
         let write = std::sync::Arc::new(tokio::sync::Mutex::new(write));
+        let checkpointer = std::sync::Arc::new(tokio::sync::Mutex::new(
+            SqliteConnection::connect_with(&opts).await?,
+        ));
         let read = SqlitePoolOptions::new()
             .max_connections(4)
             .connect_with(opts.read_only(true))
             .await?;
         Ok(Store {
-            pools: Pools::Sqlite { write, read },
+            pools: Pools::Sqlite {
+                write,
+                read,
+                checkpointer,
+            },
             dialect: &SQLITE,
         })
     }
@@ -368,6 +381,21 @@ impl Store {
             .execute(&mut *conn)
             .await?;
         Ok(KeyLock(Some(conn)))
+    }
+
+    /// Copies the SQLite write-ahead log into the database file as far as readers allow,
+    /// without blocking the writer (PASSIVE); called periodically. Returns (frames in the log,
+    /// frames copied); (0, 0) on PostgreSQL.
+    pub async fn checkpoint(&self) -> ApiResult<(i64, i64)> {
+        let Pools::Sqlite { checkpointer, .. } = &self.pools else {
+            return Ok((0, 0));
+        };
+        let mut c = checkpointer.lock().await;
+        let (_busy, log, copied): (i64, i64, i64) =
+            sqlx::query_as("PRAGMA wal_checkpoint(PASSIVE)")
+                .fetch_one(&mut *c)
+                .await?;
+        Ok((log, copied))
     }
 
     pub async fn ping(&self) -> bool {

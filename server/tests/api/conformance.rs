@@ -419,3 +419,30 @@ async fn batch_inserts_answer_in_order_and_are_all_or_nothing_for_the_queue() {
     })
     .await;
 }
+
+/// SQLite's writer never checkpoints on commit (that stalled a commit for milliseconds): the
+/// log grows past SQLite's automatic threshold of 1000 pages until `checkpoint` copies it, all
+/// of it while no reader holds an old snapshot.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_sqlite_log_is_checkpointed_off_the_writer() {
+    let (url, dir) = temp_db();
+    let store = Store::open(&url).await.unwrap();
+    store.checkpoint().await.unwrap();
+    let big = "x".repeat(20_000);
+    let jobs: Vec<NewJob> = (0..300)
+        .map(|n| NewJob {
+            spec_json: big.clone(),
+            ..new_job(n, 0)
+        })
+        .collect();
+    for chunk in jobs.chunks(10) {
+        store.insert_jobs(chunk, 1000).await.unwrap();
+    }
+    let (log, copied) = store.checkpoint().await.unwrap();
+    assert!(
+        log > 1000,
+        "the writer checkpointed by itself: {log} frames"
+    );
+    assert_eq!(copied, log);
+    let _ = std::fs::remove_dir_all(dir);
+}
