@@ -675,10 +675,7 @@ impl Store {
         let document = serde_json::to_vec(&result)?;
         let (columns, len, blob) = columns::encode(&result.series);
         drop(result);
-        let finish = format!(
-            "UPDATE jobs SET state = 'succeeded', finished_at = $1, summary = $2, error = NULL, lease_owner = NULL, \
-             lease_expires_at = NULL WHERE id = $3 AND lease_owner = $4 AND state = 'running' RETURNING {JOB_COLUMNS}"
-        );
+        let finish = end_running_sql(SUCCEEDED, "");
         let upsert = "ON CONFLICT (job_id) DO UPDATE SET result = excluded.result, document = excluded.document, \
              series_columns = excluded.series_columns, series_len = excluded.series_len, series = excluded.series";
         let now = now_ms();
@@ -719,14 +716,10 @@ impl Store {
                 .bind(owner)
                 .execute(&mut *w)
                 .await?;
-            Ok(sqlx::query_as::<_, JobRow>(sqlx::AssertSqlSafe(finish))
-                .bind(now)
-                .bind(&summary)
-                .bind(id)
-                .bind(owner)
-                .fetch_optional(&mut *w)
-                .await?)
-        })
+            Ok::<_, ApiError>(())
+        })?;
+        self.end_running(SUCCEEDED, "", id, owner, Some(&summary))
+            .await
     }
 
     /// Marks a database job succeeded (its database is stored under its spec_hash), if the
@@ -737,36 +730,26 @@ impl Store {
         owner: &str,
         summary: &str,
     ) -> ApiResult<Option<JobRow>> {
-        on_pools!(self, |w, r| {
-            let q = format!(
-                "UPDATE jobs SET state = 'succeeded', finished_at = $1, summary = $2, error = NULL, lease_owner = NULL, \
-                 lease_expires_at = NULL WHERE id = $3 AND lease_owner = $4 AND state = 'running' AND kind = 'database' \
-                 RETURNING {JOB_COLUMNS}"
-            );
-            Ok(sqlx::query_as::<_, JobRow>(sqlx::AssertSqlSafe(q))
-                .bind(now_ms())
-                .bind(summary)
-                .bind(id)
-                .bind(owner)
-                .fetch_optional(&mut *w)
-                .await?)
-        })
+        self.end_running(
+            SUCCEEDED,
+            " AND kind = 'database'",
+            id,
+            owner,
+            Some(summary),
+        )
+        .await
     }
 
     /// Ends a job as cancelled, if the lease is still ours.
     pub async fn finish_cancelled(&self, id: &str, owner: &str) -> ApiResult<Option<JobRow>> {
-        on_pools!(self, |w, r| {
-            let q = format!(
-                "UPDATE jobs SET state = 'cancelled', finished_at = $1, lease_owner = NULL, lease_expires_at = NULL \
-                 WHERE id = $2 AND lease_owner = $3 AND state = 'running' RETURNING {JOB_COLUMNS}"
-            );
-            Ok(sqlx::query_as::<_, JobRow>(sqlx::AssertSqlSafe(q))
-                .bind(now_ms())
-                .bind(id)
-                .bind(owner)
-                .fetch_optional(&mut *w)
-                .await?)
-        })
+        self.end_running(
+            "state = 'cancelled', finished_at = $1, error = COALESCE($2, error)",
+            "",
+            id,
+            owner,
+            None,
+        )
+        .await
     }
 
     /// Ends a job as failed with `error` (also kept in its error list), if the lease is
@@ -777,16 +760,29 @@ impl Store {
         owner: &str,
         error: &str,
     ) -> ApiResult<Option<JobRow>> {
+        let set = format!(
+            "state = 'failed', finished_at = $1, error = $2, errors = {}",
+            self.dialect.append_error("$2", "$1")
+        );
+        self.end_running(&set, "", id, owner, Some(error)).await
+    }
+
+    /// Ends a running job whose lease is `owner`'s in one fenced statement (see
+    /// [`end_running_sql`]) and returns its final row; None: the lease is gone and nothing
+    /// was written.
+    async fn end_running(
+        &self,
+        set: &str,
+        also: &str,
+        id: &str,
+        owner: &str,
+        text: Option<&str>,
+    ) -> ApiResult<Option<JobRow>> {
+        let q = end_running_sql(set, also);
         on_pools!(self, |w, r| {
-            let q = format!(
-                "UPDATE jobs SET state = 'failed', finished_at = $1, error = $2, errors = {}, \
-                 lease_owner = NULL, lease_expires_at = NULL \
-                 WHERE id = $3 AND lease_owner = $4 AND state = 'running' RETURNING {JOB_COLUMNS}",
-                self.dialect.append_error("$2", "$1")
-            );
             Ok(sqlx::query_as::<_, JobRow>(sqlx::AssertSqlSafe(q))
                 .bind(now_ms())
-                .bind(error)
+                .bind(text)
                 .bind(id)
                 .bind(owner)
                 .fetch_optional(&mut *w)
@@ -1019,6 +1015,19 @@ impl Store {
             .await?)
         })
     }
+}
+
+/// The columns a succeeded job ends with ($1 = now [unix ms], $2 = its summary JSON).
+const SUCCEEDED: &str = "state = 'succeeded', finished_at = $1, summary = $2, error = NULL";
+
+/// The statement that ends a running job: `set` assigns columns from `$1` (now [unix ms]) and
+/// `$2` (a text), fenced by the job's id (`$3`) and lease owner (`$4`) and narrowed by `also`;
+/// it returns the final row.
+fn end_running_sql(set: &str, also: &str) -> String {
+    format!(
+        "UPDATE jobs SET {set}, lease_owner = NULL, lease_expires_at = NULL \
+         WHERE id = $3 AND lease_owner = $4 AND state = 'running'{also} RETURNING {JOB_COLUMNS}"
+    )
 }
 
 /// A result row written before documents were stored (migration 0004): the result without its

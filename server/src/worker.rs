@@ -10,7 +10,6 @@ use std::time::{Duration, Instant};
 
 use capsubot_sim::database::{Database, DatabaseSpec};
 use capsubot_sim::footprint::{self, Footprint};
-use capsubot_sim::simulate::estimate_min_steps;
 use capsubot_sim::{JobSpec, Observer, Progress, SimError, simulate};
 use tokio::sync::watch;
 use tracing::Instrument;
@@ -161,18 +160,6 @@ impl Observer for JobObserver {
     }
 }
 
-/// Jobs whose lower bound of integration steps is at most this run on the worker's own task:
-/// a few hundred microseconds at most, less than the hop to a blocking thread and back
-/// costs them (measured in benches/throughput.rs). Longer jobs run on a blocking thread.
-const INLINE_STEPS: u64 = 2_000;
-
-/// Why a run produced no result of its own.
-enum Inline {
-    Panicked,
-    /// The blocking task was cancelled (the runtime is shutting down).
-    Lost(String),
-}
-
 /// How a run ended, before it is written to the store.
 enum Outcome {
     Succeeded(Box<capsubot_sim::SimResult>),
@@ -300,31 +287,20 @@ async fn execute(
         // end (on PostgreSQL every event is also a NOTIFY to the other replicas).
         last: started,
     };
-    let run = if estimate_min_steps(&spec) <= INLINE_STEPS {
-        let r = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
-            simulate::simulate_planned(&spec, db.as_ref(), &mut observer)
-        }));
-        r.map_err(|_| Inline::Panicked)
-    } else {
-        tokio::task::spawn_blocking(move || {
-            simulate::simulate_planned(&spec, db.as_ref(), &mut observer)
-        })
-        .await
-        .map_err(|e| {
-            if e.is_panic() {
-                Inline::Panicked
-            } else {
-                Inline::Lost(e.to_string())
-            }
-        })
-    };
+    // On a blocking thread even when tiny: run inline on the worker's task, a one-cycle job
+    // measured 1168-1179 jobs/s against 1432-1680 here (the runtime's threads are then free
+    // to drive the other worker's store writes).
+    let run = tokio::task::spawn_blocking(move || {
+        simulate::simulate_planned(&spec, db.as_ref(), &mut observer)
+    })
+    .await;
     match run {
         Ok(Ok(result)) => Outcome::Succeeded(Box::new(result)),
         Ok(Err(SimError::Cancelled { t })) => stopped_by_flag(&flag, t, max_steps)
             .unwrap_or_else(|| Outcome::Failed(format!("stopped at t = {t} s"))),
         Ok(Err(e)) => Outcome::Failed(e.to_string()),
-        Err(Inline::Panicked) => Outcome::Failed("internal error: the simulation panicked".into()),
-        Err(Inline::Lost(e)) => Outcome::Retry(format!("worker task: {e}")),
+        Err(e) if e.is_panic() => Outcome::Failed("internal error: the simulation panicked".into()),
+        Err(e) => Outcome::Retry(format!("worker task: {e}")),
     }
 }
 

@@ -1,5 +1,6 @@
 //! Criterion benchmarks: integration steps per second for each friction model (reported as
-//! elements/s = steps/s), and whole jobs. Run: `cargo bench -p capsubot-sim --bench sim`.
+//! elements/s = steps/s), whole jobs, and the per-job handling around a tiny job. Run:
+//! `cargo bench -p capsubot-sim --bench sim`.
 
 use std::hint::black_box;
 
@@ -67,5 +68,35 @@ fn whole_jobs(c: &mut Criterion) {
     group.finish();
 }
 
-criterion_group!(benches, friction_models, whole_jobs);
+/// What the service does per job besides integrating, for the tiny job: parse + normalize the
+/// spec, hash it, and serialize the result document it stores.
+fn per_job_handling(c: &mut Criterion) {
+    let text = std::fs::read_to_string(format!(
+        "{}/../examples/utorque_forward_cycle.json",
+        env!("CARGO_MANIFEST_DIR")
+    ))
+    .unwrap();
+    let spec = JobSpec::from_json(&text).unwrap().normalize().unwrap();
+    let normalized = serde_json::to_string(&spec).unwrap();
+    let result = simulate(&spec).unwrap();
+    let mut group = c.benchmark_group("per_job");
+    group.bench_function("parse_normalize", |b| {
+        b.iter(|| {
+            JobSpec::from_json(black_box(&normalized))
+                .unwrap()
+                .normalize()
+                .unwrap()
+        })
+    });
+    group.bench_function("hash", |b| b.iter(|| black_box(&spec).hash()));
+    group.bench_function("simulate", |b| {
+        b.iter(|| simulate(black_box(&spec)).unwrap())
+    });
+    group.bench_function("result_document", |b| {
+        b.iter(|| serde_json::to_vec(black_box(&result)).unwrap())
+    });
+    group.finish();
+}
+
+criterion_group!(benches, friction_models, whole_jobs, per_job_handling);
 criterion_main!(benches);

@@ -16,13 +16,6 @@ async fn batch(base: &str, body: Value) -> reqwest::Response {
     post_body(format!("{base}/v1/jobs:batch"), body.to_string()).await
 }
 
-async fn job_count(base: &str) -> usize {
-    get_json(format!("{base}/v1/jobs?limit=500")).await["jobs"]
-        .as_array()
-        .unwrap()
-        .len()
-}
-
 /// Each entry answers its own job, in order: valid jobs are queued and run, a bad spec is
 /// named by its full path in the batch, a reused key with another spec is a conflict, and a
 /// key repeated inside the batch returns the job the batch itself made.

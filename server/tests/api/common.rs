@@ -207,3 +207,11 @@ pub async fn result_bytes(base: &str, id: &str) -> Vec<u8> {
         .unwrap()
         .to_vec()
 }
+
+/// How many jobs the server lists (at most 500).
+pub async fn job_count(base: &str) -> usize {
+    get_json(format!("{base}/v1/jobs?limit=500")).await["jobs"]
+        .as_array()
+        .unwrap()
+        .len()
+}

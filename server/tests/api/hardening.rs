@@ -13,11 +13,6 @@ async fn rejected(base: &str, body: String) -> Value {
     r.json().await.unwrap()
 }
 
-async fn job_count(base: &str) -> usize {
-    let page: Value = get_json(format!("{base}/v1/jobs?limit=500")).await;
-    page["jobs"].as_array().unwrap().len()
-}
-
 async fn database_count(base: &str) -> usize {
     get_json(format!("{base}/v1/databases")).await["databases"]
         .as_array()
