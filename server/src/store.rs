@@ -198,6 +198,23 @@ macro_rules! job_by_id {
     }};
 }
 
+/// Binds `$1..$10` of an insert of `$new`: id, name, priority, spec, spec_hash,
+/// ground_friction, inner_friction, created_at, max_attempts, kind.
+macro_rules! bind_new_job {
+    ($q:expr, $new:expr) => {
+        $q.bind(&$new.id)
+            .bind(&$new.name)
+            .bind($new.priority)
+            .bind(&$new.spec_json)
+            .bind(&$new.spec_hash)
+            .bind(&$new.ground_friction)
+            .bind(&$new.inner_friction)
+            .bind($new.created_at)
+            .bind($new.max_attempts)
+            .bind($new.kind)
+    };
+}
+
 /// A validated job ready to insert.
 #[derive(Debug, Clone)]
 pub struct NewJob {
@@ -506,20 +523,10 @@ impl Store {
                 let q = format!(
                     "INSERT INTO jobs (id, name, state, priority, spec, spec_hash, idempotency_key, ground_friction, \
                      inner_friction, created_at, max_attempts, kind) \
-                     VALUES ($1, $2, 'queued', $3, $4, $5, $6, $7, $8, $9, $10, $11) RETURNING {JOB_COLUMNS}"
+                     VALUES ($1, $2, 'queued', $3, $4, $5, $11, $6, $7, $8, $9, $10) RETURNING {JOB_COLUMNS}"
                 );
-                let row = sqlx::query_as::<_, JobRow>(sqlx::AssertSqlSafe(q))
-                    .bind(&new.id)
-                    .bind(&new.name)
-                    .bind(new.priority)
-                    .bind(&new.spec_json)
-                    .bind(&new.spec_hash)
+                let row = bind_new_job!(sqlx::query_as::<_, JobRow>(sqlx::AssertSqlSafe(q)), new)
                     .bind(&new.idempotency_key)
-                    .bind(&new.ground_friction)
-                    .bind(&new.inner_friction)
-                    .bind(new.created_at)
-                    .bind(new.max_attempts)
-                    .bind(new.kind)
                     .fetch_one(&mut *tx)
                     .await?;
                 out.push(Ok((row, false)));
@@ -539,17 +546,7 @@ impl Store {
                  SELECT $1, $2, 'queued', $3, $4, $5, NULL, $6, $7, $8, $9, $10 \
                  WHERE (SELECT COUNT(*) FROM jobs WHERE state = 'queued') < $11 RETURNING {JOB_COLUMNS}"
             );
-            let row = sqlx::query_as::<_, JobRow>(sqlx::AssertSqlSafe(q))
-                .bind(&new.id)
-                .bind(&new.name)
-                .bind(new.priority)
-                .bind(&new.spec_json)
-                .bind(&new.spec_hash)
-                .bind(&new.ground_friction)
-                .bind(&new.inner_friction)
-                .bind(new.created_at)
-                .bind(new.max_attempts)
-                .bind(new.kind)
+            let row = bind_new_job!(sqlx::query_as::<_, JobRow>(sqlx::AssertSqlSafe(q)), new)
                 .bind(i64::try_from(queue_limit).unwrap_or(i64::MAX))
                 .fetch_optional(&mut *w)
                 .await?;
