@@ -13,11 +13,11 @@ use crate::service::{JobPage, JobView};
 #[openapi(
     info(title = "capsubot", description = "Capsule-robot simulation jobs. SI units. Specs: sim/src/spec.rs and README.md."),
     paths(
-        http::submit, http::list, http::get_job, http::result, http::events, http::cancel, http::design,
+        http::submit, http::submit_batch, http::list, http::get_job, http::result, http::events, http::cancel, http::design,
         http::database, http::list_databases, http::get_database, http::linearize, http::healthz, http::readyz,
         http::metrics, http::openapi
     ),
-    components(schemas(JobView, JobPage, ErrorBody, ErrorDetail)),
+    components(schemas(JobView, JobPage, ErrorBody, ErrorDetail, http::BatchRequest, http::BatchJob)),
     modifiers(&Bearer)
 )]
 pub struct ApiDoc;

@@ -360,6 +360,10 @@ async fn every_documented_operation_is_routed() {
     let paths = doc["paths"].as_object().unwrap();
     assert!(paths.len() >= 13, "{:?}", paths.keys());
     assert!(doc["paths"]["/v1/jobs"]["post"]["responses"]["429"].is_object());
+    assert!(
+        doc["paths"]["/v1/jobs:batch"]["post"]["requestBody"].is_object(),
+        "the batch is documented"
+    );
     assert!(doc["components"]["securitySchemes"]["bearer"].is_object());
     for (path, ops) in paths {
         for method in ops.as_object().unwrap().keys() {
