@@ -446,3 +446,38 @@ async fn the_sqlite_log_is_checkpointed_off_the_writer() {
     assert_eq!(copied, log);
     let _ = std::fs::remove_dir_all(dir);
 }
+
+/// A result row written before documents were stored (migration 0004: the result without its
+/// series, and the series as columns) is served as the same document a new row is.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_result_row_from_before_documents_is_served_unchanged() {
+    use sqlx::Connection;
+    let (url, dir) = temp_db();
+    let store = Store::open(&url).await.unwrap();
+    store.insert_job(&new_job(0, 0), 10).await.unwrap();
+    let c = store.claim("w", 10_000).await.unwrap().unwrap();
+    let spec = capsubot_sim::JobSpec::from_json(&example("utorque_forward_cycle.json")).unwrap();
+    let result = capsubot_sim::simulate(&spec).unwrap();
+    store
+        .finish_success(&c.job.id, "w", result.clone())
+        .await
+        .unwrap()
+        .unwrap();
+    let mut rest = result.clone();
+    rest.series = Default::default();
+    let mut conn = sqlx::SqliteConnection::connect(&url).await.unwrap();
+    sqlx::query("UPDATE results SET document = NULL, result = $1 WHERE job_id = $2")
+        .bind(serde_json::to_string(&rest).unwrap())
+        .bind(&c.job.id)
+        .execute(&mut conn)
+        .await
+        .unwrap();
+    drop(conn);
+    let stored = store
+        .result_document(&c.job.id, true)
+        .await
+        .unwrap()
+        .unwrap();
+    assert!(stored.document.unwrap() == serde_json::to_vec(&result).unwrap());
+    let _ = std::fs::remove_dir_all(dir);
+}
