@@ -321,7 +321,26 @@ async fn main() {
     let pg = std::env::var("CAPSUBOT_TEST_POSTGRES_URL").ok();
     if let Some(admin) = &pg {
         let url = fresh_pg(admin, &pg_db).await;
-        rows.push(measure("PostgreSQL, 2 replicas", &[url.clone(), url], 1, &spec).await);
+        rows.push(
+            measure(
+                "PostgreSQL, 2 replicas",
+                &[url.clone(), url.clone()],
+                1,
+                &spec,
+            )
+            .await,
+        );
+        // Four workers per replica: outcomes that finish together are written in one commit.
+        let url = fresh_pg(admin, &format!("{pg_db}_4")).await;
+        rows.push(
+            measure(
+                "PostgreSQL, 2 replicas x 4 workers",
+                &[url.clone(), url],
+                4,
+                &spec,
+            )
+            .await,
+        );
     }
     println!(
         "tiny job: one utorque cycle, core time {core_ms:.3} ms (median of 1000 in this process)"
@@ -352,11 +371,13 @@ async fn main() {
     if let Some(admin) = &pg {
         use sqlx::Connection;
         let mut conn = sqlx::PgConnection::connect(admin).await.unwrap();
-        let _ = sqlx::query(sqlx::AssertSqlSafe(format!(
-            "DROP DATABASE IF EXISTS {pg_db} WITH (FORCE)"
-        )))
-        .execute(&mut conn)
-        .await;
+        for db in [pg_db.clone(), format!("{pg_db}_4")] {
+            let _ = sqlx::query(sqlx::AssertSqlSafe(format!(
+                "DROP DATABASE IF EXISTS {db} WITH (FORCE)"
+            )))
+            .execute(&mut conn)
+            .await;
+        }
     }
     let _ = std::fs::remove_dir_all(&dir);
 }

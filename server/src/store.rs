@@ -200,6 +200,65 @@ macro_rules! job_by_id {
 
 /// Binds `$1..$10` of an insert of `$new`: id, name, priority, spec, spec_hash,
 /// ground_friction, inner_friction, created_at, max_attempts, kind.
+/// Stores one encoded result (`$stored`: an [`EncodedResult`]) and marks its job succeeded,
+/// fenced by the lease, on the connection or transaction `$e`; the job's final row or None.
+/// PostgreSQL: one statement (a data-modifying CTE). SQLite has no such CTE: the result is
+/// stored first, fenced by the lease, then the job marked succeeded. Outside a transaction a
+/// crash between the two leaves a result row of a running job, which nobody serves (only
+/// succeeded jobs have results) and whose next attempt overwrites it with the same bytes.
+macro_rules! finish_stored_on {
+    ($sqlite:expr, $e:expr, $now:expr, $id:expr, $owner:expr, $stored:expr) => {{
+        let s: &EncodedResult = $stored;
+        let finish = end_running_sql(SUCCEEDED, "");
+        let upsert = "ON CONFLICT (job_id) DO UPDATE SET result = excluded.result, document = excluded.document, \
+             series_columns = excluded.series_columns, series_len = excluded.series_len, series = excluded.series";
+        if !$sqlite {
+            let q = format!(
+                "WITH done AS ({finish}), stored AS (INSERT INTO results (job_id, result, document, series_columns, \
+                 series_len, series) SELECT id, '', $5, $6, $7, $8 FROM done {upsert}) SELECT * FROM done"
+            );
+            sqlx::query_as::<_, JobRow>(sqlx::AssertSqlSafe(q))
+                .bind($now)
+                .bind(&s.summary)
+                .bind($id)
+                .bind($owner)
+                .bind(&s.document)
+                .bind(&s.columns)
+                .bind(s.len as i64)
+                .bind(&s.blob)
+                .fetch_optional($e)
+                .await
+                .map_err(ApiError::from)
+        } else {
+            let q = format!(
+                "INSERT INTO results (job_id, result, document, series_columns, series_len, series) \
+                 SELECT $1, '', $2, $3, $4, $5 \
+                 WHERE EXISTS (SELECT 1 FROM jobs WHERE id = $1 AND lease_owner = $6 AND state = 'running') {upsert}"
+            );
+            match sqlx::query(sqlx::AssertSqlSafe(q))
+                .bind($id)
+                .bind(&s.document)
+                .bind(&s.columns)
+                .bind(s.len as i64)
+                .bind(&s.blob)
+                .bind($owner)
+                .execute(&mut *$e)
+                .await
+            {
+                Err(e) => Err(ApiError::from(e)),
+                Ok(_) => sqlx::query_as::<_, JobRow>(sqlx::AssertSqlSafe(finish))
+                    .bind($now)
+                    .bind(&s.summary)
+                    .bind($id)
+                    .bind($owner)
+                    .fetch_optional($e)
+                    .await
+                    .map_err(ApiError::from),
+            }
+        }
+    }};
+}
+
 macro_rules! bind_new_job {
     ($q:expr, $new:expr) => {
         $q.bind(&$new.id)
@@ -240,6 +299,42 @@ pub struct StoredResult {
     pub spec_hash: String,
     /// The result as served (`application/json`): a succeeded simulation job's only.
     pub document: Option<Vec<u8>>,
+}
+
+/// A result in the form it is stored: the summary JSON, the served JSON document and the
+/// series as binary columns. Encoding is deterministic, so an encoded result can be written
+/// again (one by one after a failed group) with the same bytes.
+pub struct EncodedResult {
+    summary: String,
+    document: Vec<u8>,
+    columns: String,
+    len: usize,
+    blob: Vec<u8>,
+}
+
+impl std::fmt::Debug for EncodedResult {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("EncodedResult")
+            .field("document_bytes", &self.document.len())
+            .field("rows", &self.len)
+            .finish_non_exhaustive()
+    }
+}
+
+impl EncodedResult {
+    /// Encodes and drops the result (never copied).
+    pub fn encode(result: SimResult) -> ApiResult<EncodedResult> {
+        let summary = serde_json::to_string(&result.summary)?;
+        let document = serde_json::to_vec(&result)?;
+        let (columns, len, blob) = columns::encode(&result.series);
+        Ok(EncodedResult {
+            summary,
+            document,
+            columns,
+            len,
+            blob,
+        })
+    }
 }
 
 /// What the lease sweeper did.
@@ -659,64 +754,60 @@ impl Store {
     }
 
     /// Stores the result and marks the job succeeded, if the lease is still ours; returns the
-    /// finished row (None: the lease is gone and nothing was written). The result is stored
-    /// as the JSON document it is served as, and its series as columns (for CSV and plots).
-    /// Takes the result by value: it is encoded and dropped, never copied.
+    /// finished row (None: the lease is gone and nothing was written). Takes the result by
+    /// value: it is encoded and dropped, never copied.
     pub async fn finish_success(
         &self,
         id: &str,
         owner: &str,
         result: SimResult,
     ) -> ApiResult<Option<JobRow>> {
-        let summary = serde_json::to_string(&result.summary)?;
-        let document = serde_json::to_vec(&result)?;
-        let (columns, len, blob) = columns::encode(&result.series);
-        drop(result);
-        let finish = end_running_sql(SUCCEEDED, "");
-        let upsert = "ON CONFLICT (job_id) DO UPDATE SET result = excluded.result, document = excluded.document, \
-             series_columns = excluded.series_columns, series_len = excluded.series_len, series = excluded.series";
+        let stored = EncodedResult::encode(result)?;
+        self.finish_stored(id, owner, &stored).await
+    }
+
+    /// [`Store::finish_success`] of an encoded result: one statement and one commit on
+    /// PostgreSQL, two autocommit statements on SQLite.
+    pub async fn finish_stored(
+        &self,
+        id: &str,
+        owner: &str,
+        stored: &EncodedResult,
+    ) -> ApiResult<Option<JobRow>> {
         let now = now_ms();
         on_pools!(self, |w, r| {
-            // PostgreSQL: one statement (a data-modifying CTE), one commit.
-            if !self.dialect.sqlite {
-                let q = format!(
-                    "WITH done AS ({finish}), stored AS (INSERT INTO results (job_id, result, document, series_columns, \
-                     series_len, series) SELECT id, '', $5, $6, $7, $8 FROM done {upsert}) SELECT * FROM done"
-                );
-                return Ok(sqlx::query_as::<_, JobRow>(sqlx::AssertSqlSafe(q))
-                    .bind(now)
-                    .bind(&summary)
-                    .bind(id)
-                    .bind(owner)
-                    .bind(&document)
-                    .bind(&columns)
-                    .bind(len as i64)
-                    .bind(&blob)
-                    .fetch_optional(&mut *w)
-                    .await?);
+            finish_stored_on!(self.dialect.sqlite, &mut *w, now, id, owner, stored)
+        })
+    }
+
+    /// Several successes in one transaction (group commit): each item is fenced by its own
+    /// lease exactly as in [`Store::finish_stored`], and the answer is each item's finished
+    /// row in order (None: that lease was gone). An error rolls back every item; the caller
+    /// may then record them one by one.
+    pub async fn finish_stored_group(
+        &self,
+        items: &[(&str, &str, &EncodedResult)],
+    ) -> ApiResult<Vec<Option<JobRow>>> {
+        if let [(id, owner, stored)] = items {
+            return Ok(vec![self.finish_stored(id, owner, stored).await?]);
+        }
+        let now = now_ms();
+        on_pools!(self, |w, r| {
+            let mut tx = sqlx::Connection::begin(&mut *w).await?;
+            let mut rows = Vec::with_capacity(items.len());
+            for (id, owner, stored) in items {
+                rows.push(finish_stored_on!(
+                    self.dialect.sqlite,
+                    &mut *tx,
+                    now,
+                    id,
+                    owner,
+                    stored
+                )?);
             }
-            // SQLite has no such CTE: the result is stored first, fenced by the lease, then the
-            // job marked succeeded, each statement its own transaction. A crash between the
-            // two leaves a result row of a running job, which nobody serves (only succeeded
-            // jobs have results) and whose next attempt overwrites it with the same bytes.
-            let q = format!(
-                "INSERT INTO results (job_id, result, document, series_columns, series_len, series) \
-                 SELECT $1, '', $2, $3, $4, $5 \
-                 WHERE EXISTS (SELECT 1 FROM jobs WHERE id = $1 AND lease_owner = $6 AND state = 'running') {upsert}"
-            );
-            sqlx::query(sqlx::AssertSqlSafe(q))
-                .bind(id)
-                .bind(&document)
-                .bind(&columns)
-                .bind(len as i64)
-                .bind(&blob)
-                .bind(owner)
-                .execute(&mut *w)
-                .await?;
-            Ok::<_, ApiError>(())
-        })?;
-        self.end_running(SUCCEEDED, "", id, owner, Some(&summary))
-            .await
+            tx.commit().await?;
+            Ok(rows)
+        })
     }
 
     /// Marks a database job succeeded (its database is stored under its spec_hash), if the

@@ -11,7 +11,7 @@ use std::time::{Duration, Instant};
 use capsubot_sim::database::{Database, DatabaseSpec};
 use capsubot_sim::footprint::{self, Footprint};
 use capsubot_sim::{JobSpec, Observer, Progress, SimError, simulate};
-use tokio::sync::watch;
+use tokio::sync::{mpsc, watch};
 use tracing::Instrument;
 
 use crate::error::ApiError;
@@ -20,24 +20,52 @@ use crate::job::JobKind;
 use crate::service::{
     AppState, RUN, STOP_CANCEL, STOP_LEASE_LOST, STOP_RESULT_LIMIT, STOP_SHUTDOWN, STOP_STEP_LIMIT,
 };
-use crate::store::{self, Claimed};
+use crate::store::{self, Claimed, EncodedResult};
 
-/// Starts `n` workers; they stop claiming when `stop` turns true and return once idle.
+/// Starts `n` workers and the recorder they hand their outcomes to; they stop claiming when
+/// `stop` turns true, and return once idle (the recorder once every outcome is written).
 pub fn spawn(
     state: &AppState,
     n: usize,
     stop: watch::Receiver<bool>,
 ) -> Vec<tokio::task::JoinHandle<()>> {
-    (0..n)
+    // Bounded: a worker waits when `n` outcomes are already waiting, so at most about two
+    // results per worker (one waiting, one in a group being written) are held beside the runs.
+    let (record, outcomes) = mpsc::channel(n.max(1));
+    let mut handles: Vec<_> = (0..n)
         .map(|i| {
             let state = state.clone();
             let stop = stop.clone();
-            tokio::spawn(async move { worker_loop(state, i, stop).await })
+            let record = record.clone();
+            tokio::spawn(async move { worker_loop(state, i, stop, record).await })
         })
-        .collect()
+        .collect();
+    drop(record);
+    let state = state.clone();
+    handles.push(tokio::spawn(
+        async move { record_loop(state, outcomes).await },
+    ));
+    handles
 }
 
-async fn worker_loop(state: AppState, index: usize, mut stop: watch::Receiver<bool>) {
+/// A run's outcome on its way to the store.
+struct Record {
+    claimed: Claimed,
+    owner: String,
+    outcome: Outcome,
+    secs: f64,
+    span: tracing::Span,
+}
+
+/// Most outcomes written in one transaction.
+const GROUP_MAX: usize = 64;
+
+async fn worker_loop(
+    state: AppState,
+    index: usize,
+    mut stop: watch::Receiver<bool>,
+    record: mpsc::Sender<Record>,
+) {
     let owner = format!("{}/w{index}", state.instance);
     let lease_ms = state.config.lease().as_millis() as i64;
     // With PostgreSQL, NOTIFY wakes idle workers; the poll is only the fallback.
@@ -46,23 +74,8 @@ async fn worker_loop(state: AppState, index: usize, mut stop: watch::Receiver<bo
     } else {
         Duration::from_millis(250)
     };
-    // The write that records a job's outcome runs while this worker claims and runs the next
-    // job: the store's round trips overlap the work instead of adding to it. At most one such
-    // write is in flight per worker, and the loop waits for it before idling or returning.
-    let mut recording: Option<tokio::task::JoinHandle<()>> = None;
-    let settle = |r: &mut Option<tokio::task::JoinHandle<()>>| {
-        let pending = r.take();
-        async move {
-            if let Some(p) = pending
-                && let Err(e) = p.await
-            {
-                tracing::error!(error = %e, "recording a job's outcome panicked");
-            }
-        }
-    };
     loop {
         if *stop.borrow() {
-            settle(&mut recording).await;
             return;
         }
         match state.store.claim(&owner, lease_ms).await {
@@ -71,15 +84,21 @@ async fn worker_loop(state: AppState, index: usize, mut stop: watch::Receiver<bo
                 let (claimed, outcome, secs) = run_job(&state, &owner, claimed)
                     .instrument(span.clone())
                     .await;
-                settle(&mut recording).await;
-                let (state, owner) = (state.clone(), owner.clone());
-                recording = Some(tokio::spawn(
-                    async move { finish(&state, &owner, &claimed, outcome, secs).await }
-                        .instrument(span),
-                ));
+                let r = Record {
+                    claimed,
+                    owner: owner.clone(),
+                    outcome,
+                    secs,
+                    span,
+                };
+                if record.send(r).await.is_err() {
+                    tracing::error!(
+                        "the recorder is gone; the job runs again when its lease expires"
+                    );
+                    return;
+                }
             }
             Ok(None) => {
-                settle(&mut recording).await;
                 tokio::select! {
                     _ = state.wake.notified() => {}
                     _ = tokio::time::sleep(idle_poll) => {}
@@ -87,11 +106,120 @@ async fn worker_loop(state: AppState, index: usize, mut stop: watch::Receiver<bo
                 }
             }
             Err(e) => {
-                settle(&mut recording).await;
                 tracing::error!(error = %e, "claim failed");
                 tokio::time::sleep(Duration::from_secs(1)).await;
             }
         }
+    }
+}
+
+/// Writes the workers' outcomes while they claim and run the next jobs, so the store's round
+/// trips overlap the work instead of adding to it. Outcomes that arrive while a write is in
+/// flight are written together: the successes among them in one transaction (group commit),
+/// each still fenced by its own lease. Ends when every worker has ended and all is written.
+async fn record_loop(state: AppState, mut outcomes: mpsc::Receiver<Record>) {
+    let mut batch = Vec::with_capacity(GROUP_MAX);
+    while outcomes.recv_many(&mut batch, GROUP_MAX).await > 0 {
+        let mut successes = Vec::new();
+        for r in batch.drain(..) {
+            match r.outcome {
+                Outcome::Succeeded(result) => {
+                    state.metrics.job_finished(r.secs, result.summary.steps);
+                    match EncodedResult::encode(*result) {
+                        Ok(stored) => successes.push((r.claimed, r.owner, stored, r.secs, r.span)),
+                        Err(e) => {
+                            let failed = Outcome::Failed(format!("storing the result: {e}"));
+                            finish(&state, &r.owner, &r.claimed, failed, r.secs)
+                                .instrument(r.span)
+                                .await
+                        }
+                    }
+                }
+                outcome => {
+                    finish(&state, &r.owner, &r.claimed, outcome, r.secs)
+                        .instrument(r.span)
+                        .await
+                }
+            }
+        }
+        record_successes(&state, successes).await;
+    }
+}
+
+/// Records successes in one transaction; when the group fails, one by one, so that one bad
+/// item cannot take the others with it.
+async fn record_successes(
+    state: &AppState,
+    successes: Vec<(Claimed, String, EncodedResult, f64, tracing::Span)>,
+) {
+    if successes.is_empty() {
+        return;
+    }
+    let items: Vec<_> = successes
+        .iter()
+        .map(|(c, owner, stored, ..)| (c.job.id.as_str(), owner.as_str(), stored))
+        .collect();
+    let rows = match state.store.finish_stored_group(&items).await {
+        Ok(rows) => rows,
+        Err(e) if successes.len() > 1 => {
+            tracing::warn!(error = %e, jobs = successes.len(), "writing a group of results failed; writing them one by one");
+            for (claimed, owner, stored, secs, span) in &successes {
+                let row = record_success(state, owner, claimed, stored)
+                    .instrument(span.clone())
+                    .await;
+                published(state, row, *secs, span);
+            }
+            return;
+        }
+        Err(e) => {
+            let (claimed, owner, _, secs, span) = &successes[0];
+            let row = settle_store_error(state, owner, claimed, e)
+                .instrument(span.clone())
+                .await;
+            published(state, row, *secs, span);
+            return;
+        }
+    };
+    for ((.., secs, span), row) in successes.iter().zip(rows) {
+        published(state, row, *secs, span);
+    }
+}
+
+/// One success written alone; a store error is settled as in [`finish`].
+async fn record_success(
+    state: &AppState,
+    owner: &str,
+    claimed: &Claimed,
+    stored: &EncodedResult,
+) -> Option<store::JobRow> {
+    match state
+        .store
+        .finish_stored(&claimed.job.id, owner, stored)
+        .await
+    {
+        Ok(row) => row,
+        Err(e) => settle_store_error(state, owner, claimed, e).await,
+    }
+}
+
+/// A result that could not be stored: the same result would fail the same way again (final),
+/// or the store is in trouble (retried with backoff).
+async fn settle_store_error(
+    state: &AppState,
+    owner: &str,
+    claimed: &Claimed,
+    e: ApiError,
+) -> Option<store::JobRow> {
+    let msg = format!("storing the result: {e}");
+    if e.is_deterministic() {
+        tracing::warn!(error = %msg, "failed");
+        state
+            .store
+            .finish_failed(&claimed.job.id, owner, &msg)
+            .await
+            .unwrap_or_else(|e| store_failed(&e))
+    } else {
+        retry(state, owner, claimed, &msg).await
     }
 }
 
@@ -350,6 +478,7 @@ fn stopped_by_flag(flag: &AtomicU8, t: f64, max_steps: u64) -> Option<Outcome> {
     })
 }
 
+/// Records an outcome other than a success (those go through [`record_successes`]).
 async fn finish(state: &AppState, owner: &str, claimed: &Claimed, outcome: Outcome, secs: f64) {
     let id = &claimed.job.id;
     let store = &state.store;
@@ -361,15 +490,10 @@ async fn finish(state: &AppState, owner: &str, claimed: &Claimed, outcome: Outco
             .unwrap_or_else(|e| store_failed(&e))
     };
     let finished = match outcome {
-        Outcome::Succeeded(result) => {
-            state.metrics.job_finished(secs, result.summary.steps);
-            match store.finish_success(id, owner, *result).await {
-                Ok(w) => w,
-                // The same result would fail the same way again: final.
-                Err(e) if e.is_deterministic() => failed(format!("storing the result: {e}")).await,
-                Err(e) => retry(state, owner, claimed, &format!("storing the result: {e}")).await,
-            }
-        }
+        Outcome::Succeeded(result) => match EncodedResult::encode(*result) {
+            Ok(stored) => record_success(state, owner, claimed, &stored).await,
+            Err(e) => failed(format!("storing the result: {e}")).await,
+        },
         Outcome::Database(summary) => store
             .finish_database(id, owner, &summary)
             .await
@@ -392,13 +516,18 @@ async fn finish(state: &AppState, owner: &str, claimed: &Claimed, outcome: Outco
             None
         }
     };
-    // The row the finishing statement returned is the job's final view: no second read.
-    if let Some(row) = finished {
-        let job = crate::service::JobView::from(row);
-        tracing::info!(state = %job.state, seconds = secs, "finished");
-        state.hub.publish(id, JobEvent::finished_from(&job));
-        state.hub.close(id);
-    }
+    published(state, finished, secs, &tracing::Span::current());
+}
+
+/// Publishes a job's end: the row the finishing statement returned is its final view (no
+/// second read). None: nothing was recorded (lease lost, requeued, store error).
+fn published(state: &AppState, finished: Option<store::JobRow>, secs: f64, span: &tracing::Span) {
+    let Some(row) = finished else { return };
+    let _in_job = span.enter();
+    let job = crate::service::JobView::from(row);
+    tracing::info!(state = %job.state, seconds = secs, "finished");
+    state.hub.publish(&job.id, JobEvent::finished_from(&job));
+    state.hub.close(&job.id);
 }
 
 /// Capped exponential backoff for infrastructure failures; after the job's max_attempts it

@@ -5,7 +5,7 @@ use std::time::Duration;
 
 use capsubot_server::error::ApiError;
 use capsubot_server::job::{JobKind, JobState};
-use capsubot_server::store::{NewJob, Store, now_ms};
+use capsubot_server::store::{EncodedResult, NewJob, Store, now_ms};
 
 use crate::common::*;
 
@@ -480,4 +480,56 @@ async fn a_result_row_from_before_documents_is_served_unchanged() {
         .unwrap();
     assert!(stored.document.unwrap() == serde_json::to_vec(&result).unwrap());
     let _ = std::fs::remove_dir_all(dir);
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_group_of_successes_is_fenced_item_by_item_and_stores_each_result() {
+    on_each_backend(|store, be| async move {
+        for n in 0..3 {
+            store.insert_job(&new_job(n, 0), 100).await.unwrap();
+        }
+        let owners = ["w0", "w1", "w2"];
+        let mut ids = Vec::new();
+        for owner in owners {
+            ids.push(store.claim(owner, 10_000).await.unwrap().unwrap().job.id);
+        }
+        let spec =
+            capsubot_sim::JobSpec::from_json(&example("utorque_forward_cycle.json")).unwrap();
+        let result = capsubot_sim::simulate(&spec).unwrap();
+        let encoded: Vec<_> = (0..3)
+            .map(|_| EncodedResult::encode(result.clone()).unwrap())
+            .collect();
+        // The middle item's lease is not "stranger"'s: it alone is refused.
+        let items = [
+            (ids[0].as_str(), owners[0], &encoded[0]),
+            (ids[1].as_str(), "stranger", &encoded[1]),
+            (ids[2].as_str(), owners[2], &encoded[2]),
+        ];
+        let rows = store.finish_stored_group(&items).await.unwrap();
+        assert_eq!(rows.len(), 3, "{be}");
+        for (i, row) in rows.iter().enumerate() {
+            let stored = store.get_job(&ids[i]).await.unwrap();
+            if i == 1 {
+                assert!(row.is_none(), "{be}: a foreign lease writes nothing");
+                assert_eq!(stored.state, JobState::Running, "{be}");
+                let doc = store.result_document(&ids[i], true).await.unwrap().unwrap();
+                assert!(doc.document.is_none(), "{be}: no result row was written");
+            } else {
+                assert_eq!(row.as_ref(), Some(&stored), "{be}: returned = stored");
+                assert_eq!(stored.state, JobState::Succeeded, "{be}");
+                assert_eq!(
+                    store.get_result(&ids[i]).await.unwrap().unwrap(),
+                    result,
+                    "{be}: item {i}'s result round-trips"
+                );
+            }
+        }
+        // The refused job's own worker still finishes it later.
+        let late = store
+            .finish_stored(&ids[1], owners[1], &encoded[1])
+            .await
+            .unwrap();
+        assert_eq!(late.map(|r| r.state), Some(JobState::Succeeded), "{be}");
+    })
+    .await;
 }
