@@ -14,7 +14,8 @@
 //! * jobs/s server-side for 3000 jobs submitted in batches of 500 (`POST /v1/jobs:batch`),
 //!   from the stored times (first created to last finished), and server CPU per job there.
 //!
-//! PostgreSQL runs two replicas (one worker each) on one queue; SQLite one server with two.
+//! PostgreSQL runs two replicas (one worker each, then four each) on one queue; SQLite one
+//! server with two.
 
 use std::net::SocketAddr;
 use std::process::{Child, Command, Stdio};

@@ -4,6 +4,13 @@
 //! For each job, a reference run (Dopri5, rtol 1e-13) gives the final shell position; every
 //! setting is then run several times and its best wall time and final-position error are
 //! printed as a table. docs/integrator.md records the numbers and the defaults chosen.
+//!
+//! Then the C floors of ../shared/perf (when that directory is there; `CAPSUBOT_PERF_DIR`
+//! points elsewhere): the same work (1 s of utorque cycles, ideal drive, canonical LuGre ground
+//! with sigma0 x k, sigma1 x sqrt k, k = 1, 10, 100) solved by compiled C Dormand-Prince (FSAL,
+//! no output stops) and RODAS4 over the schedule of capsubot's own run, at a ladder of
+//! tolerances; printed: capsubot at its defaults, the cheapest C run at equal or better error,
+//! and the ratio of their median wall times. `cargo bench ... -- c_floors` runs only that.
 
 use std::time::Instant;
 
@@ -33,12 +40,19 @@ fn run(spec: &JobSpec) -> (f64, f64, u64) {
 
 fn main() {
     let filter = std::env::args().nth(1).filter(|a| !a.starts_with('-'));
+    if filter.as_deref() != Some("c_floors") {
+        examples(filter.as_deref());
+    }
+    c_floors();
+}
+
+fn examples(filter: Option<&str>) {
     for name in [
         "bench_lugre_ground_1s.json",
         "canonical_lugre_triangle.json",
         "thesis_triangle_coulomb.json",
     ] {
-        if filter.as_ref().is_some_and(|f| !name.contains(f.as_str())) {
+        if filter.is_some_and(|f| !name.contains(f)) {
             continue;
         }
         let base = load(name);
@@ -83,4 +97,157 @@ fn main() {
             }
         }
     }
+}
+
+/// The job of the C floors at stiffness `k` (their constants: M = 0.396 kg, m = 0.05 kg, the
+/// ground loaded by the shell alone, F_c = 0.1 M g, F_s = 1.5 F_c, v_s = 1e-3 m/s, sigma0 =
+/// 1e5 F_c k [N/m], sigma1 = sqrt(1e5 k) F_c [N s/m], sigma2 = 0.4 F_c [N s/m]).
+fn floor_job(k: f64) -> JobSpec {
+    let fc = 0.1 * 0.396 * 9.81;
+    let text = serde_json::json!({
+        "name": format!("C floor job, k = {k}"),
+        "plant": {"capsule_mass": 0.396, "inner_mass": 0.05, "half_stroke": 0.009, "ground_load": "shell"},
+        "friction": {
+            "ground": {"model": "lugre", "mu": 0.1, "mu_static": 0.15, "stribeck_velocity": 1e-3,
+                       "sigma0": 1e5 * fc * k, "sigma1": (1e5 * k).sqrt() * fc, "sigma2": 0.4 * fc},
+            "inner": {"model": "none"}
+        },
+        "motion": [{"profile": "utorque_forward", "accelerations": [4, 22, 22, 4], "cycles": 6}],
+        "duration": 1.0,
+        "controller": {"law": "ideal"},
+    })
+    .to_string();
+    JobSpec::from_json(&text).unwrap().normalize().unwrap()
+}
+
+/// Median wall time [s] of `f` over `n` runs, and its last value.
+fn median<T>(n: usize, mut f: impl FnMut() -> T) -> (f64, T) {
+    let mut times = Vec::with_capacity(n);
+    let mut last = None;
+    for _ in 0..n {
+        let t0 = Instant::now();
+        last = Some(std::hint::black_box(f()));
+        times.push(t0.elapsed().as_secs_f64());
+    }
+    times.sort_by(f64::total_cmp);
+    (times[n / 2], last.unwrap())
+}
+
+fn c_floors() {
+    let dir = std::env::var("CAPSUBOT_PERF_DIR")
+        .map(std::path::PathBuf::from)
+        .unwrap_or_else(|_| {
+            std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../shared/perf")
+        });
+    if !dir.join("lugre_dopri5.c").exists() {
+        println!("\n(no C floors: {} has no lugre_dopri5.c)", dir.display());
+        return;
+    }
+    let out = std::env::temp_dir().join(format!("capsubot-perf-{}", std::process::id()));
+    std::fs::create_dir_all(&out).unwrap();
+    for prog in ["lugre_dopri5", "lugre_rodas4"] {
+        let ok = std::process::Command::new("cc")
+            .args(["-O2", "-o"])
+            .arg(out.join(prog))
+            .arg(dir.join(format!("{prog}.c")))
+            .arg("-lm")
+            .status()
+            .is_ok_and(|s| s.success());
+        assert!(ok, "cc could not build {prog}");
+    }
+    println!(
+        "\nC floors (median wall time per run; C: median of 11 self-timings of 20 runs; error = |x_M(1 s) - reference|; reference: capsubot dopri5 rtol 1e-13)"
+    );
+    println!(
+        "| k | capsubot defaults: error [m] / time [ms] / steps | C Dopri5 FSAL at equal or better error: rtol / error / time [ms] | ratio | C RODAS4: rtol / error / time [ms] | ratio |"
+    );
+    println!("|---|---|---|---|---|---|");
+    for k in [1.0, 10.0, 100.0] {
+        let spec = floor_job(k);
+        let mut tight = spec.clone();
+        tight.integrator.rtol = 1e-13;
+        tight.integrator.atol = 1e-16;
+        let reference = simulate(&tight).unwrap();
+        let x_ref = reference.summary.final_state.capsule_position;
+        let schedule = out.join(format!("schedule-{k}.txt"));
+        std::fs::write(&schedule, schedule_of(&reference)).unwrap();
+        let (t_ours, r) = median(21, || simulate(&spec).unwrap());
+        let err_ours = (r.summary.final_state.capsule_position - x_ref).abs();
+        let floor = |prog: &str, fsal: bool| -> Option<(f64, f64, f64)> {
+            // From loose to tight: the first run at least as accurate as ours is the cheapest.
+            for rtol in [
+                1e-6, 3e-7, 1e-7, 3e-8, 1e-8, 3e-9, 1e-9, 3e-10, 1e-10, 3e-11, 1e-11, 1e-12,
+            ] {
+                // The program times its own repetitions (no process start-up in the time).
+                let run = |reps: u32| {
+                    let mut cmd = std::process::Command::new(out.join(prog));
+                    cmd.arg(&schedule).args([
+                        format!("{rtol:e}"),
+                        format!("{:e}", rtol * 1e-2),
+                        "1e-2".into(),
+                        reps.to_string(),
+                    ]);
+                    if fsal {
+                        cmd.args(["1", &k.to_string(), "3", "0"]);
+                    } else {
+                        cmd.arg(k.to_string());
+                    }
+                    let v: serde_json::Value =
+                        serde_json::from_slice(&cmd.output().unwrap().stdout).unwrap();
+                    (
+                        v["xM"].as_f64().unwrap(),
+                        v["wall_per_run_s"].as_f64().unwrap(),
+                    )
+                };
+                let (x, _) = run(1);
+                let err = (x - x_ref).abs();
+                if err <= err_ours {
+                    let mut times: Vec<f64> = (0..11).map(|_| run(20).1).collect();
+                    times.sort_by(f64::total_cmp);
+                    return Some((rtol, err, times[5]));
+                }
+            }
+            None
+        };
+        let cell = |f: Option<(f64, f64, f64)>| match f {
+            Some((rtol, err, t)) => (
+                format!("{rtol:e} / {err:.1e} / {:.3}", 1e3 * t),
+                format!("{:.2}x", t_ours / t),
+            ),
+            None => ("not reached".into(), "-".into()),
+        };
+        let (dp, dp_ratio) = cell(floor("lugre_dopri5", true));
+        let (ro, ro_ratio) = cell(floor("lugre_rodas4", false));
+        println!(
+            "| {k} | {err_ours:.1e} / {:.3} / {} | {dp} | {dp_ratio} | {ro} | {ro_ratio} |",
+            1e3 * t_ours,
+            r.summary.steps
+        );
+    }
+    let _ = std::fs::remove_dir_all(&out);
+}
+
+/// The run's inner-mass acceleration as `t0 t1 a` lines [s, s, m/s^2]: each utorque_forward
+/// cycle's four steps (signs +, -, -, +), cut at the run's end, then a = 0 to the end.
+fn schedule_of(r: &capsubot_sim::SimResult) -> String {
+    let end = r.summary.duration;
+    let mut lines = String::new();
+    let mut t = 0.0;
+    for c in &r.cycles {
+        assert!((c.start - t).abs() < 1e-12, "contiguous cycles");
+        t = c.start;
+        for (i, (d, a)) in c.step_durations.iter().zip(&c.accelerations).enumerate() {
+            if t >= end {
+                return lines;
+            }
+            let sign = if i == 1 || i == 2 { -1.0 } else { 1.0 };
+            let t1 = (t + d).min(end);
+            lines.push_str(&format!("{t:.17e} {t1:.17e} {:.17e}\n", sign * a));
+            t = t1;
+        }
+    }
+    if t < end {
+        lines.push_str(&format!("{t:.17e} {end:.17e} 0\n"));
+    }
+    lines
 }

@@ -6,6 +6,11 @@
 //! shortened step from the step's start), so the state at an event has the method's full
 //! order, not that of an interpolant. Sign changes of a watched quantity (the relative
 //! velocity) are located the same way and recorded as extrema without stopping.
+//!
+//! Dormand-Prince is first-same-as-last (the last stage of an accepted step is the first of
+//! the next, and its plant evaluation also gives the guards at the step's end) and fills an
+//! output grid from its continuous extension (Hairer's 4th-order dense output), so it does not
+//! stop at output times. RK4 stops at them (the runner asks it to).
 
 use crate::error::{Result, SimError};
 use crate::model::{Guards, N, N_CONTROLLED, NG, State};
@@ -14,6 +19,10 @@ use crate::model::{Guards, N, N_CONTROLLED, NG, State};
 pub trait Ode {
     fn rhs(&self, t: f64, y: &State) -> State;
     fn guards(&self, t: f64, y: &State) -> Guards;
+    /// Both at one point; implementations evaluate the plant once for the two.
+    fn rhs_guards(&self, t: f64, y: &State) -> (State, Guards) {
+        (self.rhs(t, y), self.guards(t, y))
+    }
     /// A quantity whose zero crossings are recorded (not events).
     fn watch(&self, y: &State) -> f64;
 }
@@ -43,6 +52,38 @@ pub enum Advance {
     Reached,
     /// Guard `j` crossed; the state is just past the crossing.
     Guard(usize),
+    /// The output grid's buffer is full (at an accepted point before `t_end`): drain it and
+    /// call again.
+    Samples,
+}
+
+/// An output grid filled from the continuous extension: the times `k * dt` [s] for
+/// k = `next`, `next + 1`, ... that lie strictly inside an accepted step and not after
+/// `until` [s]. A time that is a step's end is left to the caller (who samples the full-order
+/// state there).
+#[derive(Debug, Clone, Default)]
+pub struct Grid {
+    /// Output interval [s].
+    pub dt: f64,
+    /// Index of the next output time.
+    pub next: u64,
+    /// Last time to fill [s].
+    pub until: f64,
+    /// (t [s], state) of each filled time, in order.
+    pub taken: Vec<(f64, State)>,
+}
+
+/// Filled times after which `advance` returns `Advance::Samples`.
+const GRID_CAP: usize = 64;
+
+/// An accepted step from (t, y): its length [s], end time [s] and state, the guards there,
+/// and (Dormand-Prince) its stages, for the dense output and FSAL.
+struct Accepted {
+    h: f64,
+    t1: f64,
+    y1: State,
+    g1: Guards,
+    stages: Option<[State; 7]>,
 }
 
 /// An integrator owns its step-size state, statistics and the extrema it located.
@@ -55,6 +96,9 @@ pub struct Integrator {
     pub stats: Stats,
     /// (t, y) at each located zero of the watched quantity, in time order.
     pub extrema: Vec<(f64, State)>,
+    /// The derivative at the current point of this `advance` call (FSAL): reset by every
+    /// call, since the right-hand side may differ between calls.
+    k1: Option<State>,
 }
 
 const EPS: f64 = f64::EPSILON;
@@ -71,10 +115,17 @@ impl Integrator {
             max_steps,
             stats: Stats::default(),
             extrema: Vec::new(),
+            k1: None,
         }
     }
 
-    /// Integrates from (t, y) to `t_end`, or to the first armed guard crossing.
+    /// Whether `advance` fills an output grid (Dormand-Prince) rather than stopping on it.
+    pub fn dense(&self) -> bool {
+        matches!(self.method, Method::Dopri5 { .. })
+    }
+
+    /// Integrates from (t, y) to `t_end`, or to the first armed guard crossing, filling
+    /// `grid` (when given, Dormand-Prince only) on the way.
     ///
     /// A guard is armed once it has been > 0 at an accepted point of this call: a mode that
     /// starts on its own boundary (sliding from zero velocity) cannot fire at once, which
@@ -85,19 +136,28 @@ impl Integrator {
         t: &mut f64,
         y: &mut State,
         t_end: f64,
+        mut grid: Option<&mut Grid>,
     ) -> Result<Advance> {
-        let g0 = ode.guards(*t, y);
+        let g0 = match self.method {
+            Method::Dopri5 { .. } => {
+                let (k1, g0) = ode.rhs_guards(*t, y);
+                self.stats.evaluations += 1;
+                self.k1 = Some(k1);
+                g0
+            }
+            Method::Rk4 { .. } => {
+                self.k1 = None;
+                ode.guards(*t, y)
+            }
+        };
         let mut armed = [false; NG];
         for j in 0..NG {
             armed[j] = g0[j] > 0.0;
         }
         let mut w0 = ode.watch(y);
         while *t < t_end {
-            let remaining = t_end - *t;
-            let (h, y1) = self.step_accepted(ode, *t, y, remaining)?;
-            let last = h == remaining;
-            let t1 = if last { t_end } else { *t + h };
-            let g1 = ode.guards(t1, &y1);
+            let step = self.step_accepted(ode, *t, y, t_end)?;
+            let (h, t1, y1, g1) = (step.h, step.t1, step.y1, step.g1);
             let mut hit: Option<(f64, State, usize)> = None;
             for j in 0..NG {
                 if armed[j] && g1[j] <= 0.0 {
@@ -120,6 +180,9 @@ impl Integrator {
                 Some((s, ys, _)) => (*t + *s, *ys, *s),
                 None => (t1, y1, h),
             };
+            if let (Some(g), Some(k)) = (grid.as_deref_mut(), &step.stages) {
+                fill(g, *t, y, h, &y1, k, t_stop);
+            }
             let w1 = ode.watch(&y_stop);
             if (w0 > 0.0 && w1 < 0.0) || (w0 < 0.0 && w1 > 0.0) {
                 let (s, ys) = self.locate(
@@ -149,31 +212,29 @@ impl Integrator {
                 self.stats.events += 1;
                 return Ok(Advance::Guard(j));
             }
+            // First same as last: the step's last stage is the derivative at its end.
+            self.k1 = step.stages.map(|k| k[6]);
             for j in 0..NG {
                 if g1[j] > 0.0 {
                     armed[j] = true;
                 }
             }
+            if *t < t_end && grid.as_ref().is_some_and(|g| g.taken.len() >= GRID_CAP) {
+                return Ok(Advance::Samples);
+            }
         }
         Ok(Advance::Reached)
     }
 
-    /// One accepted step of at most `remaining` [s]; returns its length and end state.
-    fn step_accepted(
-        &mut self,
-        ode: &impl Ode,
-        t: f64,
-        y: &State,
-        remaining: f64,
-    ) -> Result<(f64, State)> {
+    /// One accepted step from (t, y) towards `t_end` (landing on it exactly when within a
+    /// hair of the proposed step).
+    fn step_accepted(&mut self, ode: &impl Ode, t: f64, y: &State, t_end: f64) -> Result<Accepted> {
+        let remaining = t_end - t;
         match self.method {
             Method::Rk4 { dt } => {
                 // Take the remainder whole when it is within a hair of one step.
-                let h = if remaining <= dt * (1.0 + 1e-9) {
-                    remaining
-                } else {
-                    dt
-                };
+                let last = remaining <= dt * (1.0 + 1e-9);
+                let h = if last { remaining } else { dt };
                 let y1 = self.rk4(ode, t, y, h);
                 check_finite(t, y, &y1).map_err(|e| match e {
                     SimError::NonFinite { t, state, what } => SimError::NonFinite {
@@ -186,48 +247,68 @@ impl Integrator {
                     },
                     other => other,
                 })?;
-                Ok((h, y1))
+                let t1 = if last { t_end } else { t + h };
+                Ok(Accepted {
+                    h,
+                    t1,
+                    y1,
+                    g1: ode.guards(t1, &y1),
+                    stages: None,
+                })
             }
             Method::Dopri5 {
                 rtol,
                 atol,
                 max_step,
-            } => loop {
-                let hp = self.h.min(max_step);
-                let truncated = remaining <= hp * (1.0 + 1e-9);
-                let h = if truncated { remaining } else { hp };
-                let (y1, err) = self.dopri5(ode, t, y, h, rtol, atol);
-                if !err.is_finite() || err > 1.0 {
-                    self.stats.rejected += 1;
-                    let factor = if err.is_finite() {
-                        (0.9 * err.powf(-0.2)).clamp(0.1, 0.9)
+            } => {
+                let k1 = self.k1.expect("advance sets the first stage");
+                loop {
+                    let hp = self.h.min(max_step);
+                    let truncated = remaining <= hp * (1.0 + 1e-9);
+                    let (h, t1) = if truncated {
+                        (remaining, t_end)
                     } else {
-                        0.1
+                        (hp, t + hp)
                     };
-                    self.h = h * factor;
-                    let h_min = 16.0 * EPS * t.abs().max(1e-3);
-                    if self.h < h_min {
-                        return Err(SimError::StepSizeUnderflow {
-                            t,
-                            h: self.h,
-                            state: y.to_vec(),
-                        });
+                    let (y1, err, g1, stages) = self.dopri5(ode, t, y, &k1, h, t1, rtol, atol);
+                    if !err.is_finite() || err > 1.0 {
+                        self.stats.rejected += 1;
+                        let factor = if err.is_finite() {
+                            (0.9 * err.powf(-0.2)).clamp(0.1, 0.9)
+                        } else {
+                            0.1
+                        };
+                        self.h = h * factor;
+                        let h_min = 16.0 * EPS * t.abs().max(1e-3);
+                        if self.h < h_min {
+                            return Err(SimError::StepSizeUnderflow {
+                                t,
+                                h: self.h,
+                                state: y.to_vec(),
+                            });
+                        }
+                        continue;
                     }
-                    continue;
+                    check_finite(t, y, &y1)?;
+                    let factor = if err == 0.0 {
+                        5.0
+                    } else {
+                        (0.9 * err.powf(-0.2)).clamp(0.2, 5.0)
+                    };
+                    self.h = if truncated {
+                        self.h.max(h * factor)
+                    } else {
+                        h * factor
+                    };
+                    return Ok(Accepted {
+                        h,
+                        t1,
+                        y1,
+                        g1,
+                        stages: Some(stages),
+                    });
                 }
-                check_finite(t, y, &y1)?;
-                let factor = if err == 0.0 {
-                    5.0
-                } else {
-                    (0.9 * err.powf(-0.2)).clamp(0.2, 5.0)
-                };
-                self.h = if truncated {
-                    self.h.max(h * factor)
-                } else {
-                    h * factor
-                };
-                return Ok((h, y1));
-            },
+            }
         }
     }
 
@@ -283,11 +364,15 @@ impl Integrator {
         (b, yb)
     }
 
-    /// One step of the method without error control (used inside root finding).
+    /// One step of the method without error control (used inside root finding): for
+    /// Dormand-Prince the 5th-order solution from the step's first stage (five evaluations).
     fn single_step(&mut self, ode: &impl Ode, t: f64, y: &State, h: f64) -> State {
-        match self.method {
-            Method::Rk4 { .. } => self.rk4(ode, t, y, h),
-            Method::Dopri5 { rtol, atol, .. } => self.dopri5(ode, t, y, h, rtol, atol).0,
+        match (self.method, self.k1) {
+            (Method::Dopri5 { .. }, Some(k1)) => {
+                let (y1, _) = self.dopri5_stages(ode, t, y, &k1, h);
+                y1
+            }
+            _ => self.rk4(ode, t, y, h),
         }
     }
 
@@ -304,84 +389,156 @@ impl Integrator {
         out
     }
 
-    /// Dormand-Prince 5(4) step: (5th-order solution, scaled RMS error of the 4th-order
-    /// embedded estimate over the controlled states).
+    /// The stages k2..k6 of a Dormand-Prince step of length `h` from (t, y) whose first stage
+    /// is `k1`, and its 5th-order solution: (y1, [k1, ..., k6, unset]).
+    fn dopri5_stages(
+        &mut self,
+        ode: &impl Ode,
+        t: f64,
+        y: &State,
+        k1: &State,
+        h: f64,
+    ) -> (State, [State; 7]) {
+        let mut k = [[0.0; N]; 7];
+        k[0] = *k1;
+        let mut s = *y;
+        for i in 0..N {
+            s[i] = y[i] + h * A21 * k[0][i];
+        }
+        k[1] = ode.rhs(t + C2 * h, &s);
+        for i in 0..N {
+            s[i] = y[i] + h * (A31 * k[0][i] + A32 * k[1][i]);
+        }
+        k[2] = ode.rhs(t + C3 * h, &s);
+        for i in 0..N {
+            s[i] = y[i] + h * (A41 * k[0][i] + A42 * k[1][i] + A43 * k[2][i]);
+        }
+        k[3] = ode.rhs(t + C4 * h, &s);
+        for i in 0..N {
+            s[i] = y[i] + h * (A51 * k[0][i] + A52 * k[1][i] + A53 * k[2][i] + A54 * k[3][i]);
+        }
+        k[4] = ode.rhs(t + C5 * h, &s);
+        for i in 0..N {
+            s[i] = y[i]
+                + h * (A61 * k[0][i]
+                    + A62 * k[1][i]
+                    + A63 * k[2][i]
+                    + A64 * k[3][i]
+                    + A65 * k[4][i]);
+        }
+        k[5] = ode.rhs(t + h, &s);
+        self.stats.evaluations += 5;
+        let mut y1 = *y;
+        for i in 0..N {
+            y1[i] = y[i]
+                + h * (B1 * k[0][i] + B3 * k[2][i] + B4 * k[3][i] + B5 * k[4][i] + B6 * k[5][i]);
+        }
+        (y1, k)
+    }
+
+    /// Dormand-Prince 5(4) step ending at `t1` (= t + h, or the exact stop): (5th-order
+    /// solution, scaled RMS error of the 4th-order embedded estimate over the controlled
+    /// states, the guards at the end, all seven stages). The last stage is evaluated at the
+    /// solution (FSAL), together with the guards.
+    #[allow(clippy::too_many_arguments)]
     fn dopri5(
         &mut self,
         ode: &impl Ode,
         t: f64,
         y: &State,
+        k1: &State,
         h: f64,
+        t1: f64,
         rtol: f64,
         atol: f64,
-    ) -> (State, f64) {
-        const C2: f64 = 1.0 / 5.0;
-        const C3: f64 = 3.0 / 10.0;
-        const C4: f64 = 4.0 / 5.0;
-        const C5: f64 = 8.0 / 9.0;
-        const A21: f64 = 1.0 / 5.0;
-        const A31: f64 = 3.0 / 40.0;
-        const A32: f64 = 9.0 / 40.0;
-        const A41: f64 = 44.0 / 45.0;
-        const A42: f64 = -56.0 / 15.0;
-        const A43: f64 = 32.0 / 9.0;
-        const A51: f64 = 19372.0 / 6561.0;
-        const A52: f64 = -25360.0 / 2187.0;
-        const A53: f64 = 64448.0 / 6561.0;
-        const A54: f64 = -212.0 / 729.0;
-        const A61: f64 = 9017.0 / 3168.0;
-        const A62: f64 = -355.0 / 33.0;
-        const A63: f64 = 46732.0 / 5247.0;
-        const A64: f64 = 49.0 / 176.0;
-        const A65: f64 = -5103.0 / 18656.0;
-        const B1: f64 = 35.0 / 384.0;
-        const B3: f64 = 500.0 / 1113.0;
-        const B4: f64 = 125.0 / 192.0;
-        const B5: f64 = -2187.0 / 6784.0;
-        const B6: f64 = 11.0 / 84.0;
-        const E1: f64 = 71.0 / 57600.0;
-        const E3: f64 = -71.0 / 16695.0;
-        const E4: f64 = 71.0 / 1920.0;
-        const E5: f64 = -17253.0 / 339200.0;
-        const E6: f64 = 22.0 / 525.0;
-        const E7: f64 = -1.0 / 40.0;
-
-        let k1 = ode.rhs(t, y);
-        let mut s = *y;
-        for i in 0..N {
-            s[i] = y[i] + h * A21 * k1[i];
-        }
-        let k2 = ode.rhs(t + C2 * h, &s);
-        for i in 0..N {
-            s[i] = y[i] + h * (A31 * k1[i] + A32 * k2[i]);
-        }
-        let k3 = ode.rhs(t + C3 * h, &s);
-        for i in 0..N {
-            s[i] = y[i] + h * (A41 * k1[i] + A42 * k2[i] + A43 * k3[i]);
-        }
-        let k4 = ode.rhs(t + C4 * h, &s);
-        for i in 0..N {
-            s[i] = y[i] + h * (A51 * k1[i] + A52 * k2[i] + A53 * k3[i] + A54 * k4[i]);
-        }
-        let k5 = ode.rhs(t + C5 * h, &s);
-        for i in 0..N {
-            s[i] = y[i] + h * (A61 * k1[i] + A62 * k2[i] + A63 * k3[i] + A64 * k4[i] + A65 * k5[i]);
-        }
-        let k6 = ode.rhs(t + h, &s);
-        let mut y1 = *y;
-        for i in 0..N {
-            y1[i] = y[i] + h * (B1 * k1[i] + B3 * k3[i] + B4 * k4[i] + B5 * k5[i] + B6 * k6[i]);
-        }
-        let k7 = ode.rhs(t + h, &y1);
-        self.stats.evaluations += 7;
+    ) -> (State, f64, Guards, [State; 7]) {
+        let (y1, mut k) = self.dopri5_stages(ode, t, y, k1, h);
+        let (k7, g1) = ode.rhs_guards(t1, &y1);
+        k[6] = k7;
+        self.stats.evaluations += 1;
         let mut sum = 0.0;
         for i in 0..N_CONTROLLED {
-            let e =
-                h * (E1 * k1[i] + E3 * k3[i] + E4 * k4[i] + E5 * k5[i] + E6 * k6[i] + E7 * k7[i]);
+            let e = h
+                * (E1 * k[0][i]
+                    + E3 * k[2][i]
+                    + E4 * k[3][i]
+                    + E5 * k[4][i]
+                    + E6 * k[5][i]
+                    + E7 * k[6][i]);
             let sc = atol + rtol * y[i].abs().max(y1[i].abs());
             sum += (e / sc) * (e / sc);
         }
-        (y1, (sum / N_CONTROLLED as f64).sqrt())
+        (y1, (sum / N_CONTROLLED as f64).sqrt(), g1, k)
+    }
+}
+
+const C2: f64 = 1.0 / 5.0;
+const C3: f64 = 3.0 / 10.0;
+const C4: f64 = 4.0 / 5.0;
+const C5: f64 = 8.0 / 9.0;
+const A21: f64 = 1.0 / 5.0;
+const A31: f64 = 3.0 / 40.0;
+const A32: f64 = 9.0 / 40.0;
+const A41: f64 = 44.0 / 45.0;
+const A42: f64 = -56.0 / 15.0;
+const A43: f64 = 32.0 / 9.0;
+const A51: f64 = 19372.0 / 6561.0;
+const A52: f64 = -25360.0 / 2187.0;
+const A53: f64 = 64448.0 / 6561.0;
+const A54: f64 = -212.0 / 729.0;
+const A61: f64 = 9017.0 / 3168.0;
+const A62: f64 = -355.0 / 33.0;
+const A63: f64 = 46732.0 / 5247.0;
+const A64: f64 = 49.0 / 176.0;
+const A65: f64 = -5103.0 / 18656.0;
+const B1: f64 = 35.0 / 384.0;
+const B3: f64 = 500.0 / 1113.0;
+const B4: f64 = 125.0 / 192.0;
+const B5: f64 = -2187.0 / 6784.0;
+const B6: f64 = 11.0 / 84.0;
+const E1: f64 = 71.0 / 57600.0;
+const E3: f64 = -71.0 / 16695.0;
+const E4: f64 = 71.0 / 1920.0;
+const E5: f64 = -17253.0 / 339200.0;
+const E6: f64 = 22.0 / 525.0;
+const E7: f64 = -1.0 / 40.0;
+/// Hairer's dense-output coefficients of Dormand-Prince 5(4) (dopri5.f, CONTD5).
+const D1: f64 = -12715105075.0 / 11282082432.0;
+const D3: f64 = 87487479700.0 / 32700410799.0;
+const D4: f64 = -10690763975.0 / 1880347072.0;
+const D5: f64 = 701980252875.0 / 199316789632.0;
+const D6: f64 = -1453857185.0 / 822651844.0;
+const D7: f64 = 69997945.0 / 29380423.0;
+
+/// Fills the grid times strictly inside (t, t_stop) from the continuous extension of the
+/// Dormand-Prince step (t, y) -> (t + h, y1) with stages `k`.
+fn fill(g: &mut Grid, t: f64, y: &State, h: f64, y1: &State, k: &[State; 7], t_stop: f64) {
+    loop {
+        let ts = g.next as f64 * g.dt;
+        if ts >= t_stop || ts > g.until {
+            return;
+        }
+        debug_assert!(ts > t, "the caller samples the grid up to the step's start");
+        {
+            let th = (ts - t) / h;
+            let th1 = 1.0 - th;
+            let mut out = [0.0; N];
+            for i in 0..N {
+                let r2 = y1[i] - y[i];
+                let r3 = h * k[0][i] - r2;
+                let r4 = r2 - h * k[6][i] - r3;
+                let r5 = h
+                    * (D1 * k[0][i]
+                        + D3 * k[2][i]
+                        + D4 * k[3][i]
+                        + D5 * k[4][i]
+                        + D6 * k[5][i]
+                        + D7 * k[6][i]);
+                out[i] = y[i] + th * (r2 + th1 * (r3 + th * (r4 + th1 * r5)));
+            }
+            g.taken.push((ts, out));
+        }
+        g.next += 1;
     }
 }
 

@@ -327,6 +327,11 @@ impl Plant {
     /// Guard functions: each stays > 0 while `modes` is valid; a crossing to <= 0 is an event.
     pub fn guards(&self, t: f64, y: &State, modes: &Modes, input: &Input) -> Guards {
         let ev = self.evaluate(t, y, modes, input);
+        self.guards_of(&ev, y, modes)
+    }
+
+    /// The guards at a point whose evaluation `ev` is at hand (from the derivative there).
+    pub fn guards_of(&self, ev: &Eval, y: &State, modes: &Modes) -> Guards {
         let mut g = [f64::INFINITY; NG];
         let vr = y[VI] - y[VM];
         let xr = y[XI] - y[XM];

@@ -7,7 +7,7 @@ use std::ops::ControlFlow;
 use crate::database::{self, Database, DatabaseSpec};
 use crate::error::{Result, SimError};
 use crate::friction::Law;
-use crate::integrate::{Advance, Integrator, Method as IntegratorMethod, Ode};
+use crate::integrate::{Advance, Grid, Integrator, Method as IntegratorMethod, Ode};
 use crate::model::{self, Contact, Drive, Guards, Input, Modes, Plant, State};
 use crate::planner;
 use crate::profile::{self, DesignPlant};
@@ -120,14 +120,15 @@ pub fn nominal_duration(spec: &JobSpec) -> f64 {
     }
 }
 
-/// A lower bound of the integration steps a normalized job takes: the integrator stops at
-/// every output sample, and RK4 takes at least one step per dt. (Events and step-size
-/// control only add steps.) The server rejects jobs whose bound exceeds its limit.
+/// A lower bound of the integration steps a normalized job takes: RK4 stops at every output
+/// sample and takes at least one step per dt; Dormand-Prince at least one per max_step (it
+/// fills the samples from its dense output). (Events and step-size control only add steps.)
+/// The server rejects jobs whose bound exceeds its limit.
 pub fn estimate_min_steps(spec: &JobSpec) -> u64 {
     let i = &spec.integrator;
     let per_step = match i.method {
         Method::Rk4 => i.dt.min(i.output_dt),
-        Method::Dopri5 => i.max_step.min(i.output_dt),
+        Method::Dopri5 => i.max_step,
     };
     let n = (nominal_duration(spec) / per_step).ceil();
     if n.is_finite() {
@@ -180,6 +181,10 @@ impl Ode for Phase<'_> {
     fn guards(&self, t: f64, y: &State) -> Guards {
         self.plant.guards(t, y, &self.modes, &self.input)
     }
+    fn rhs_guards(&self, t: f64, y: &State) -> (State, Guards) {
+        let (dy, ev) = self.plant.rhs(t, y, &self.modes, &self.input);
+        (dy, self.plant.guards_of(&ev, y, &self.modes))
+    }
     fn watch(&self, y: &State) -> f64 {
         y[model::VI] - y[model::VM]
     }
@@ -193,6 +198,8 @@ struct Runner<'a> {
     plant: Plant,
     dplant: DesignPlant,
     integ: Integrator,
+    /// The output grid the integrator fills between stops (its buffer reused).
+    grid: Grid,
     t: f64,
     y: State,
     modes: Modes,
@@ -283,6 +290,7 @@ impl<'a> Runner<'a> {
             spec,
             dplant,
             integ,
+            grid: Grid::default(),
             t: 0.0,
             xd: y[model::XI],
             vd: 0.0,
@@ -465,15 +473,29 @@ impl<'a> Runner<'a> {
             if self.t >= t_stop {
                 break;
             }
-            let target = t_stop.min(t_out);
             let phase = Phase {
                 plant: &self.plant,
                 modes: self.modes,
                 input: *input,
             };
-            let adv = self
-                .integ
-                .advance(&phase, &mut self.t, &mut self.y, target)?;
+            // Dormand-Prince fills the output grid from its dense output; RK4 stops on it.
+            let dense = self.integ.dense();
+            let target = if dense { t_stop } else { t_stop.min(t_out) };
+            self.grid.dt = dt_out;
+            self.grid.next = self.next_sample;
+            self.grid.until = self.t_end;
+            let adv = self.integ.advance(
+                &phase,
+                &mut self.t,
+                &mut self.y,
+                target,
+                dense.then_some(&mut self.grid),
+            )?;
+            let mut taken = std::mem::take(&mut self.grid.taken);
+            for (ts, ys) in taken.drain(..) {
+                self.sample_at(ts, &ys, input)?;
+            }
+            self.grid.taken = taken;
             for (_, ye) in self.integ.extrema.drain(..) {
                 let xr = ye[model::XI] - ye[model::XM];
                 self.xr_min = self.xr_min.min(xr);
@@ -590,8 +612,13 @@ impl<'a> Runner<'a> {
     }
 
     fn sample_with(&mut self, input: &Input) -> Result<()> {
-        let t = self.t;
-        let (dy, ev) = self.plant.rhs(t, &self.y, &self.modes, input);
+        let (t, y) = (self.t, self.y);
+        self.sample_at(t, &y, input)
+    }
+
+    /// Records the output sample at grid time `t` [s] with state `y`, in the current modes.
+    fn sample_at(&mut self, t: f64, y: &State, input: &Input) -> Result<()> {
+        let (dy, ev) = self.plant.rhs(t, y, &self.modes, input);
         let (xd, _, _) = input.inner(t);
         let desired = match &self.spec.path {
             Some(p) => p.position(t),
@@ -599,20 +626,20 @@ impl<'a> Runner<'a> {
         };
         let s = &mut self.series;
         s.t.push(t);
-        s.capsule_position.push(self.y[model::XM]);
-        s.capsule_velocity.push(self.y[model::VM]);
+        s.capsule_position.push(y[model::XM]);
+        s.capsule_velocity.push(y[model::VM]);
         s.capsule_acceleration.push(dy[model::VM]);
-        s.inner_position.push(self.y[model::XI]);
-        s.inner_velocity.push(self.y[model::VI]);
+        s.inner_position.push(y[model::XI]);
+        s.inner_velocity.push(y[model::VI]);
         s.inner_acceleration.push(dy[model::VI]);
         s.capsule_position_desired.push(desired);
         s.inner_position_desired.push(xd);
         s.force.push(ev.force);
         if let Some(z) = &mut s.ground_bristle {
-            z.push(self.y[model::ZG]);
+            z.push(y[model::ZG]);
         }
         if let Some(z) = &mut s.inner_bristle {
-            z.push(self.y[model::ZI]);
+            z.push(y[model::ZI]);
         }
         self.peak_force = self.peak_force.max(ev.force.abs());
         self.next_sample += 1;
@@ -625,7 +652,7 @@ impl<'a> Runner<'a> {
                 1.0
             },
             segment: self.segment,
-            tracking_error: self.spec.path.as_ref().map(|_| self.y[model::XM] - desired),
+            tracking_error: self.spec.path.as_ref().map(|_| y[model::XM] - desired),
             steps: self.integ.stats.steps,
             samples: self.next_sample,
             records: (self.cycles.len() + self.segments.len() + self.events.len()) as u64,
@@ -867,8 +894,10 @@ pub fn run_rig(
             modes,
             input: *input,
         };
-        match integ.advance(&phase, &mut t, &mut y, target)? {
+        match integ.advance(&phase, &mut t, &mut y, target, None)? {
             Advance::Reached => k += 1,
+            // Only a filled grid returns early, and this loop gives none.
+            Advance::Samples => continue,
             Advance::Guard(j) => {
                 modes = plant.resolve(t, &mut y, modes, input, Some(j)).modes;
             }

@@ -421,7 +421,7 @@ async fn higher_priority_runs_first() {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn numerical_failures_are_final_and_the_step_limit_is_enforced_while_running() {
-    // The Coulomb triangle needs at least 16 000 steps (one per 1 ms sample) but takes ~35 000.
+    // The Coulomb triangle needs at least 1 600 steps (one per max_step) but takes ~28 000.
     let s = start_with(|c| c.max_steps = 20_000).await;
     let base = format!("http://{}", s.addr);
     let id = submit_id(&base, &example("thesis_triangle_coulomb.json")).await;
@@ -441,12 +441,13 @@ async fn numerical_failures_are_final_and_the_step_limit_is_enforced_while_runni
     assert_eq!(e["error"]["field"], "integrator.max_steps", "{e}");
     assert!(
         e["error"]["reason"].as_str().unwrap().contains(
-            "at least 186 integration steps, more than the spec's own integrator.max_steps 10"
+            "at least 19 integration steps, more than the spec's own integrator.max_steps 10"
         ),
         "{e}"
     );
-    // ...and, above the estimate, is a numerical failure while running.
-    v["integrator"] = serde_json::json!({"max_steps": 187});
+    // ...and, above the estimate (the cycle takes 27 steps), is a numerical failure while
+    // running.
+    v["integrator"] = serde_json::json!({"max_steps": 20});
     let id = submit_id(&base, &v.to_string()).await;
     let j = wait_for(&base, &id, 30.0, terminal).await;
     assert_eq!(j["state"], "failed");

@@ -48,7 +48,10 @@ fn golden_result_hash() {
     assert_eq!(hex, GOLDEN);
 }
 
-const GOLDEN: &str = "63f52e2cf930b4c7a84599672eed25343b47f14abcab8485cb99fe71193404d5";
+/// Changed on 2026-12-16 (from 63f52e2c...): Dormand-Prince became first-same-as-last and
+/// fills the output grid from its dense output instead of stopping on it, so the steps, the
+/// evaluation count and the sampled values changed (by < 1e-10 m, within the tolerance).
+const GOLDEN: &str = "9148088116e27aa89eba22111115d28a03aa269a6e8547db95b15f6321ee4742";
 
 /// Numerical breakdown is an error that says where: y' = y^2 from y(0) = 1 blows up at t = 1.
 #[test]
@@ -73,7 +76,7 @@ fn blow_up_and_step_underflow_report_time_and_state() {
     let mut y = [1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0];
     let mut t = 0.0;
     let e = Integrator::new(Method::Rk4 { dt: 0.01 }, 1_000_000)
-        .advance(&BlowUp, &mut t, &mut y, 2.0)
+        .advance(&BlowUp, &mut t, &mut y, 2.0, None)
         .unwrap_err();
     match e {
         SimError::NonFinite { t, ref state, .. } => {
@@ -92,7 +95,7 @@ fn blow_up_and_step_underflow_report_time_and_state() {
         },
         1_000_000,
     )
-    .advance(&BlowUp, &mut t, &mut y, 2.0)
+    .advance(&BlowUp, &mut t, &mut y, 2.0, None)
     .unwrap_err();
     assert!(
         matches!(e, SimError::StepSizeUnderflow { t, .. } | SimError::NonFinite { t, .. } if t > 0.99 && t < 1.0 + 1e-9),

@@ -150,7 +150,7 @@ fn lugre_steady_state_force_is_g_plus_viscous() {
         let (mut t, mut y) = (0.0, [0.0; 8]);
         let t_end = 60.0 * law.lugre_g(v) / (1e5 * v.abs());
         assert_eq!(
-            integ.advance(&ode, &mut t, &mut y, t_end).unwrap(),
+            integ.advance(&ode, &mut t, &mut y, t_end, None).unwrap(),
             Advance::Reached
         );
         let f = law.lugre(v, y[ZI]).0;

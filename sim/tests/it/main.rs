@@ -7,6 +7,7 @@ mod admission;
 mod common;
 mod determinism;
 mod friction;
+mod integrator;
 mod linearization;
 mod planning;
 mod profiles;
