@@ -77,13 +77,14 @@ pub struct Grid {
 const GRID_CAP: usize = 64;
 
 /// An accepted step from (t, y): its length [s], end time [s] and state, the guards there,
-/// and (Dormand-Prince) its stages, for the dense output and FSAL.
+/// and whether its Dormand-Prince stages (in `Integrator::stages`) are there for the dense
+/// output and FSAL.
 struct Accepted {
     h: f64,
     t1: f64,
     y1: State,
     g1: Guards,
-    stages: Option<[State; 7]>,
+    staged: bool,
 }
 
 /// An integrator owns its step-size state, statistics and the extrema it located.
@@ -99,6 +100,8 @@ pub struct Integrator {
     /// The derivative at the current point of this `advance` call (FSAL): reset by every
     /// call, since the right-hand side may differ between calls.
     k1: Option<State>,
+    /// The seven stages of the last Dormand-Prince step tried (in place: no copies per step).
+    stages: [State; 7],
 }
 
 const EPS: f64 = f64::EPSILON;
@@ -116,6 +119,7 @@ impl Integrator {
             stats: Stats::default(),
             extrema: Vec::new(),
             k1: None,
+            stages: [[0.0; N]; 7],
         }
     }
 
@@ -180,8 +184,10 @@ impl Integrator {
                 Some((s, ys, _)) => (*t + *s, *ys, *s),
                 None => (t1, y1, h),
             };
-            if let (Some(g), Some(k)) = (grid.as_deref_mut(), &step.stages) {
-                fill(g, *t, y, h, &y1, k, t_stop);
+            if let Some(g) = grid.as_deref_mut()
+                && step.staged
+            {
+                fill(g, *t, y, h, &y1, &self.stages, t_stop);
             }
             let w1 = ode.watch(&y_stop);
             if (w0 > 0.0 && w1 < 0.0) || (w0 < 0.0 && w1 > 0.0) {
@@ -213,7 +219,7 @@ impl Integrator {
                 return Ok(Advance::Guard(j));
             }
             // First same as last: the step's last stage is the derivative at its end.
-            self.k1 = step.stages.map(|k| k[6]);
+            self.k1 = step.staged.then_some(self.stages[6]);
             for j in 0..NG {
                 if g1[j] > 0.0 {
                     armed[j] = true;
@@ -253,7 +259,7 @@ impl Integrator {
                     t1,
                     y1,
                     g1: ode.guards(t1, &y1),
-                    stages: None,
+                    staged: false,
                 })
             }
             Method::Dopri5 {
@@ -270,7 +276,7 @@ impl Integrator {
                     } else {
                         (hp, t + hp)
                     };
-                    let (y1, err, g1, stages) = self.dopri5(ode, t, y, &k1, h, t1, rtol, atol);
+                    let (y1, err, g1) = self.dopri5(ode, t, y, &k1, h, t1, rtol, atol);
                     if !err.is_finite() || err > 1.0 {
                         self.stats.rejected += 1;
                         let factor = if err.is_finite() {
@@ -305,7 +311,7 @@ impl Integrator {
                         t1,
                         y1,
                         g1,
-                        stages: Some(stages),
+                        staged: true,
                     });
                 }
             }
@@ -369,8 +375,10 @@ impl Integrator {
     fn single_step(&mut self, ode: &impl Ode, t: f64, y: &State, h: f64) -> State {
         match (self.method, self.k1) {
             (Method::Dopri5 { .. }, Some(k1)) => {
-                let (y1, _) = self.dopri5_stages(ode, t, y, &k1, h);
-                y1
+                // Its own stages: the accepted step's are still needed for the dense output.
+                let mut scratch = [[0.0; N]; 7];
+                self.stats.evaluations += 5;
+                dopri5_stages(ode, t, y, &k1, h, &mut scratch)
             }
             _ => self.rk4(ode, t, y, h),
         }
@@ -389,57 +397,10 @@ impl Integrator {
         out
     }
 
-    /// The stages k2..k6 of a Dormand-Prince step of length `h` from (t, y) whose first stage
-    /// is `k1`, and its 5th-order solution: (y1, [k1, ..., k6, unset]).
-    fn dopri5_stages(
-        &mut self,
-        ode: &impl Ode,
-        t: f64,
-        y: &State,
-        k1: &State,
-        h: f64,
-    ) -> (State, [State; 7]) {
-        let mut k = [[0.0; N]; 7];
-        k[0] = *k1;
-        let mut s = *y;
-        for i in 0..N {
-            s[i] = y[i] + h * A21 * k[0][i];
-        }
-        k[1] = ode.rhs(t + C2 * h, &s);
-        for i in 0..N {
-            s[i] = y[i] + h * (A31 * k[0][i] + A32 * k[1][i]);
-        }
-        k[2] = ode.rhs(t + C3 * h, &s);
-        for i in 0..N {
-            s[i] = y[i] + h * (A41 * k[0][i] + A42 * k[1][i] + A43 * k[2][i]);
-        }
-        k[3] = ode.rhs(t + C4 * h, &s);
-        for i in 0..N {
-            s[i] = y[i] + h * (A51 * k[0][i] + A52 * k[1][i] + A53 * k[2][i] + A54 * k[3][i]);
-        }
-        k[4] = ode.rhs(t + C5 * h, &s);
-        for i in 0..N {
-            s[i] = y[i]
-                + h * (A61 * k[0][i]
-                    + A62 * k[1][i]
-                    + A63 * k[2][i]
-                    + A64 * k[3][i]
-                    + A65 * k[4][i]);
-        }
-        k[5] = ode.rhs(t + h, &s);
-        self.stats.evaluations += 5;
-        let mut y1 = *y;
-        for i in 0..N {
-            y1[i] = y[i]
-                + h * (B1 * k[0][i] + B3 * k[2][i] + B4 * k[3][i] + B5 * k[4][i] + B6 * k[5][i]);
-        }
-        (y1, k)
-    }
-
     /// Dormand-Prince 5(4) step ending at `t1` (= t + h, or the exact stop): (5th-order
     /// solution, scaled RMS error of the 4th-order embedded estimate over the controlled
-    /// states, the guards at the end, all seven stages). The last stage is evaluated at the
-    /// solution (FSAL), together with the guards.
+    /// states, the guards at the end); its seven stages are left in `self.stages`. The last
+    /// stage is evaluated at the solution (FSAL), together with the guards.
     #[allow(clippy::too_many_arguments)]
     fn dopri5(
         &mut self,
@@ -451,11 +412,12 @@ impl Integrator {
         t1: f64,
         rtol: f64,
         atol: f64,
-    ) -> (State, f64, Guards, [State; 7]) {
-        let (y1, mut k) = self.dopri5_stages(ode, t, y, k1, h);
+    ) -> (State, f64, Guards) {
+        let k = &mut self.stages;
+        let y1 = dopri5_stages(ode, t, y, k1, h, k);
         let (k7, g1) = ode.rhs_guards(t1, &y1);
         k[6] = k7;
-        self.stats.evaluations += 1;
+        self.stats.evaluations += 6;
         let mut sum = 0.0;
         for i in 0..N_CONTROLLED {
             let e = h
@@ -468,7 +430,7 @@ impl Integrator {
             let sc = atol + rtol * y[i].abs().max(y1[i].abs());
             sum += (e / sc) * (e / sc);
         }
-        (y1, (sum / N_CONTROLLED as f64).sqrt(), g1, k)
+        (y1, (sum / N_CONTROLLED as f64).sqrt(), g1)
     }
 }
 
@@ -502,6 +464,47 @@ const E4: f64 = 71.0 / 1920.0;
 const E5: f64 = -17253.0 / 339200.0;
 const E6: f64 = 22.0 / 525.0;
 const E7: f64 = -1.0 / 40.0;
+/// The stages k2..k6 of a Dormand-Prince step of length `h` from (t, y) whose first stage is
+/// `k1`, written into `k` (k[0] = k1; k[6] is left alone), and the 5th-order solution.
+fn dopri5_stages(
+    ode: &impl Ode,
+    t: f64,
+    y: &State,
+    k1: &State,
+    h: f64,
+    k: &mut [State; 7],
+) -> State {
+    k[0] = *k1;
+    let mut s = *y;
+    for i in 0..N {
+        s[i] = y[i] + h * A21 * k[0][i];
+    }
+    k[1] = ode.rhs(t + C2 * h, &s);
+    for i in 0..N {
+        s[i] = y[i] + h * (A31 * k[0][i] + A32 * k[1][i]);
+    }
+    k[2] = ode.rhs(t + C3 * h, &s);
+    for i in 0..N {
+        s[i] = y[i] + h * (A41 * k[0][i] + A42 * k[1][i] + A43 * k[2][i]);
+    }
+    k[3] = ode.rhs(t + C4 * h, &s);
+    for i in 0..N {
+        s[i] = y[i] + h * (A51 * k[0][i] + A52 * k[1][i] + A53 * k[2][i] + A54 * k[3][i]);
+    }
+    k[4] = ode.rhs(t + C5 * h, &s);
+    for i in 0..N {
+        s[i] = y[i]
+            + h * (A61 * k[0][i] + A62 * k[1][i] + A63 * k[2][i] + A64 * k[3][i] + A65 * k[4][i]);
+    }
+    k[5] = ode.rhs(t + h, &s);
+    let mut y1 = *y;
+    for i in 0..N {
+        y1[i] =
+            y[i] + h * (B1 * k[0][i] + B3 * k[2][i] + B4 * k[3][i] + B5 * k[4][i] + B6 * k[5][i]);
+    }
+    y1
+}
+
 /// Hairer's dense-output coefficients of Dormand-Prince 5(4) (dopri5.f, CONTD5).
 const D1: f64 = -12715105075.0 / 11282082432.0;
 const D3: f64 = 87487479700.0 / 32700410799.0;
