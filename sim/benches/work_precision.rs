@@ -159,9 +159,9 @@ fn c_floors() {
         "\nC floors (median wall time per run; C: median of 11 self-timings of 20 runs; error = |x_M(1 s) - reference|; reference: capsubot dopri5 rtol 1e-13)"
     );
     println!(
-        "| k | capsubot defaults: error [m] / time [ms] / steps | C Dopri5 FSAL at equal or better error: rtol / error / time [ms] | ratio | C RODAS4: rtol / error / time [ms] | ratio |"
+        "| k | capsubot defaults: error [m] / time [ms] / steps | C Dopri5 FSAL at equal or better error: rtol / error / time [ms] | ratio | C RODAS4: rtol / error / time [ms] | ratio | capsubot rodas4 (default tolerances): error / time [ms] / steps |"
     );
-    println!("|---|---|---|---|---|---|");
+    println!("|---|---|---|---|---|---|---|");
     for k in [1.0, 10.0, 100.0] {
         let spec = floor_job(k);
         let mut tight = spec.clone();
@@ -173,6 +173,10 @@ fn c_floors() {
         std::fs::write(&schedule, schedule_of(&reference)).unwrap();
         let (t_ours, r) = median(21, || simulate(&spec).unwrap());
         let err_ours = (r.summary.final_state.capsule_position - x_ref).abs();
+        let mut stiff = spec.clone();
+        stiff.integrator.method = Method::Rodas4;
+        let (t_ro, r_ro) = median(21, || simulate(&stiff).unwrap());
+        let err_ro = (r_ro.summary.final_state.capsule_position - x_ref).abs();
         let floor = |prog: &str, fsal: bool| -> Option<(f64, f64, f64)> {
             // From loose to tight: the first run at least as accurate as ours is the cheapest.
             for rtol in [
@@ -219,9 +223,11 @@ fn c_floors() {
         let (dp, dp_ratio) = cell(floor("lugre_dopri5", true));
         let (ro, ro_ratio) = cell(floor("lugre_rodas4", false));
         println!(
-            "| {k} | {err_ours:.1e} / {:.3} / {} | {dp} | {dp_ratio} | {ro} | {ro_ratio} |",
+            "| {k} | {err_ours:.1e} / {:.3} / {} | {dp} | {dp_ratio} | {ro} | {ro_ratio} | {err_ro:.1e} / {:.3} / {} |",
             1e3 * t_ours,
-            r.summary.steps
+            r.summary.steps,
+            1e3 * t_ro,
+            r_ro.summary.steps
         );
     }
     let _ = std::fs::remove_dir_all(&out);

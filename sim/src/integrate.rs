@@ -34,6 +34,9 @@ pub enum Method {
     Rk4 { dt: f64 },
     /// Dormand-Prince 5(4), local extrapolation, elementary step-size controller.
     Dopri5 { rtol: f64, atol: f64, max_step: f64 },
+    /// RODAS4 (Hairer & Wanner): L-stable, stiffly accurate Rosenbrock 4(3), six stages, one
+    /// LU of W = I / (gamma h) - J a step, no Newton iteration. For stiff contacts.
+    Rodas4 { rtol: f64, atol: f64, max_step: f64 },
 }
 
 /// Work counters of one run.
@@ -102,6 +105,20 @@ pub struct Integrator {
     k1: Option<State>,
     /// The seven stages of the last Dormand-Prince step tried (in place: no copies per step).
     stages: [State; 7],
+    /// RODAS4: the Jacobian and time derivative of the right-hand side at the current step's
+    /// start, reused by every trial and root-finding step from that point.
+    jacobian: Option<Box<Linearization>>,
+}
+
+/// df/dy and df/dt at one point, by forward differences.
+#[derive(Debug, Clone)]
+struct Linearization {
+    /// The derivative f(t, y) there.
+    f0: State,
+    /// df/dy [1/s per unit], row-major.
+    jy: nalgebra::SMatrix<f64, N, N>,
+    /// df/dt.
+    ft: State,
 }
 
 const EPS: f64 = f64::EPSILON;
@@ -111,6 +128,7 @@ impl Integrator {
         let h = match method {
             Method::Rk4 { dt } => dt,
             Method::Dopri5 { max_step, .. } => max_step.min(1e-4),
+            Method::Rodas4 { max_step, .. } => max_step.min(1e-5),
         };
         Integrator {
             method,
@@ -120,6 +138,7 @@ impl Integrator {
             extrema: Vec::new(),
             k1: None,
             stages: [[0.0; N]; 7],
+            jacobian: None,
         }
     }
 
@@ -149,7 +168,7 @@ impl Integrator {
                 self.k1 = Some(k1);
                 g0
             }
-            Method::Rk4 { .. } => {
+            Method::Rk4 { .. } | Method::Rodas4 { .. } => {
                 self.k1 = None;
                 ode.guards(*t, y)
             }
@@ -315,6 +334,81 @@ impl Integrator {
                     });
                 }
             }
+            Method::Rodas4 {
+                rtol,
+                atol,
+                max_step,
+            } => {
+                self.jacobian = Some(Box::new(linearize(ode, t, y)));
+                self.stats.evaluations += N as u64 + 2;
+                let mut rejected_last = false;
+                loop {
+                    let hp = self.h.min(max_step);
+                    let truncated = remaining <= hp * (1.0 + 1e-9);
+                    let (h, t1) = if truncated {
+                        (remaining, t_end)
+                    } else {
+                        (hp, t + hp)
+                    };
+                    let lin = self.jacobian.as_deref().expect("set above");
+                    let step = rodas4_step(ode, t, y, lin, h);
+                    self.stats.evaluations += 5;
+                    let err = match &step {
+                        Some((y1, k6)) => {
+                            let mut sum = 0.0;
+                            for i in 0..N_CONTROLLED {
+                                let sc = atol + rtol * y[i].abs().max(y1[i].abs());
+                                sum += (k6[i] / sc) * (k6[i] / sc);
+                            }
+                            (sum / N_CONTROLLED as f64).sqrt()
+                        }
+                        None => f64::INFINITY,
+                    };
+                    let factor = if err == 0.0 {
+                        6.0
+                    } else {
+                        (0.9 * err.powf(-0.25)).clamp(0.2, 6.0)
+                    };
+                    if !err.is_finite() || err > 1.0 {
+                        self.stats.rejected += 1;
+                        rejected_last = true;
+                        self.h = h * if err.is_finite() {
+                            factor.min(0.9)
+                        } else {
+                            0.1
+                        };
+                        let h_min = 16.0 * EPS * t.abs().max(1e-3);
+                        if self.h < h_min {
+                            return Err(SimError::StepSizeUnderflow {
+                                t,
+                                h: self.h,
+                                state: y.to_vec(),
+                            });
+                        }
+                        continue;
+                    }
+                    let (y1, _) = step.expect("a finite error has a step");
+                    check_finite(t, y, &y1)?;
+                    // No growth right after a rejection (Hairer's rodas.f).
+                    let factor = if rejected_last {
+                        factor.min(1.0)
+                    } else {
+                        factor
+                    };
+                    self.h = if truncated {
+                        self.h.max(h * factor)
+                    } else {
+                        h * factor
+                    };
+                    return Ok(Accepted {
+                        h,
+                        t1,
+                        y1,
+                        g1: ode.guards(t1, &y1),
+                        staged: false,
+                    });
+                }
+            }
         }
     }
 
@@ -373,6 +467,13 @@ impl Integrator {
     /// One step of the method without error control (used inside root finding): for
     /// Dormand-Prince the 5th-order solution from the step's first stage (five evaluations).
     fn single_step(&mut self, ode: &impl Ode, t: f64, y: &State, h: f64) -> State {
+        if let (Method::Rodas4 { .. }, Some(lin)) = (self.method, self.jacobian.as_deref()) {
+            self.stats.evaluations += 5;
+            return match rodas4_step(ode, t, y, lin, h) {
+                Some((y1, _)) => y1,
+                None => [f64::NAN; N],
+            };
+        }
         match (self.method, self.k1) {
             (Method::Dopri5 { .. }, Some(k1)) => {
                 // Its own stages: the accepted step's are still needed for the dense output.
@@ -543,6 +644,153 @@ fn fill(g: &mut Grid, t: f64, y: &State, h: f64, y1: &State, k: &[State; 7], t_s
         }
         g.next += 1;
     }
+}
+
+/// df/dy and df/dt at (t, y) by forward differences (increments as in Hairer's codes:
+/// sqrt(eps max(1e-5, |x|))): N + 2 evaluations.
+fn linearize(ode: &impl Ode, t: f64, y: &State) -> Linearization {
+    let f0 = ode.rhs(t, y);
+    let mut jy = nalgebra::SMatrix::<f64, N, N>::zeros();
+    for j in 0..N {
+        let d = (EPS * y[j].abs().max(1e-5)).sqrt();
+        let mut yp = *y;
+        yp[j] += d;
+        let d = yp[j] - y[j];
+        let fp = ode.rhs(t, &yp);
+        for i in 0..N {
+            jy[(i, j)] = (fp[i] - f0[i]) / d;
+        }
+    }
+    let dt = (EPS * t.abs().max(1e-5)).sqrt();
+    let tp = t + dt;
+    let fp = ode.rhs(tp, y);
+    let mut ft = [0.0; N];
+    for i in 0..N {
+        ft[i] = (fp[i] - f0[i]) / (tp - t);
+    }
+    Linearization { f0, jy, ft }
+}
+
+/// RODAS4's coefficients (Hairer & Wanner, Solving ODEs II, and rodas.f) in the transformed
+/// form: stage s solves W K_s = f(t + alpha_s h, y + sum_j A[s][j] K_j)
+/// + sum_j C[s][j] / h K_j + h d_s f_t, with W = I / (gamma h) - J.
+const R_GAMMA: f64 = 0.25;
+const R_ALPHA: [f64; 6] = [0.0, 0.386, 0.21, 0.63, 1.0, 1.0];
+const R_D: [f64; 6] = [0.25, -0.1043, 0.1035, -0.036_200_000_000_000_23, 0.0, 0.0];
+const R_A: [[f64; 5]; 6] = [
+    [0.0; 5],
+    [1.544, 0.0, 0.0, 0.0, 0.0],
+    [
+        0.946_678_528_081_582_6,
+        0.255_701_169_898_328_4,
+        0.0,
+        0.0,
+        0.0,
+    ],
+    [
+        3.314_825_187_068_521,
+        2.896_124_015_972_201,
+        0.998_641_913_997_781_7,
+        0.0,
+        0.0,
+    ],
+    [
+        1.221_224_509_226_641,
+        6.019_134_481_288_629,
+        12.537_083_329_320_87,
+        -0.687_886_036_105_895,
+        0.0,
+    ],
+    [
+        1.221_224_509_226_641,
+        6.019_134_481_288_629,
+        12.537_083_329_320_87,
+        -0.687_886_036_105_895,
+        1.0,
+    ],
+];
+const R_C: [[f64; 5]; 6] = [
+    [0.0; 5],
+    [-5.6688, 0.0, 0.0, 0.0, 0.0],
+    [
+        -2.430_093_356_833_875,
+        -0.206_359_915_709_191_5,
+        0.0,
+        0.0,
+        0.0,
+    ],
+    [
+        -0.107_352_905_815_137_5,
+        -9.594_562_251_023_355,
+        -20.470_286_148_096_16,
+        0.0,
+        0.0,
+    ],
+    [
+        7.496_443_313_967_647,
+        -10.246_804_314_643_52,
+        -33.999_903_528_199_05,
+        11.708_908_932_061_6,
+        0.0,
+    ],
+    [
+        8.083_246_795_921_522,
+        -7.981_132_988_064_893,
+        -31.521_594_328_743_71,
+        16.319_305_431_231_36,
+        -6.058_818_238_834_054,
+    ],
+];
+
+/// One RODAS4 step of length `h` from (t, y) linearized by `lin`: (the solution, its last
+/// stage K6, the embedded error estimate of a stiffly accurate method); None when W is
+/// singular. Five evaluations (the first stage's is `lin.f0`).
+fn rodas4_step(
+    ode: &impl Ode,
+    t: f64,
+    y: &State,
+    lin: &Linearization,
+    h: f64,
+) -> Option<(State, State)> {
+    let w = nalgebra::SMatrix::<f64, N, N>::identity() / (R_GAMMA * h) - lin.jy;
+    let lu = w.lu();
+    let mut k = [[0.0; N]; 6];
+    for s in 0..6 {
+        let mut ys = *y;
+        for (j, kj) in k.iter().enumerate().take(s) {
+            for i in 0..N {
+                ys[i] += R_A[s][j] * kj[i];
+            }
+        }
+        let f = if s == 0 {
+            lin.f0
+        } else {
+            ode.rhs(t + R_ALPHA[s] * h, &ys)
+        };
+        let mut b = nalgebra::SVector::<f64, N>::zeros();
+        for i in 0..N {
+            let mut acc = f[i] + h * R_D[s] * lin.ft[i];
+            for (j, kj) in k.iter().enumerate().take(s) {
+                acc += R_C[s][j] / h * kj[i];
+            }
+            b[i] = acc;
+        }
+        let x = lu.solve(&b)?;
+        for i in 0..N {
+            k[s][i] = x[i];
+        }
+    }
+    // Stiffly accurate: y1 is the last stage's argument plus K6.
+    let mut y1 = *y;
+    for (j, kj) in k.iter().enumerate().take(5) {
+        for i in 0..N {
+            y1[i] += R_A[5][j] * kj[i];
+        }
+    }
+    for i in 0..N {
+        y1[i] += k[5][i];
+    }
+    Some((y1, k[5]))
 }
 
 fn axpy(y: &State, h: f64, k: &State) -> State {

@@ -120,15 +120,16 @@ pub fn nominal_duration(spec: &JobSpec) -> f64 {
     }
 }
 
-/// A lower bound of the integration steps a normalized job takes: RK4 stops at every output
-/// sample and takes at least one step per dt; Dormand-Prince at least one per max_step (it
-/// fills the samples from its dense output). (Events and step-size control only add steps.)
+/// A lower bound of the integration steps a normalized job takes: RK4 and RODAS4 stop at every
+/// output sample, RK4 takes at least one step per dt and RODAS4 one per max_step;
+/// Dormand-Prince at least one per max_step (it fills the samples from its dense output). (Events and step-size control only add steps.)
 /// The server rejects jobs whose bound exceeds its limit.
 pub fn estimate_min_steps(spec: &JobSpec) -> u64 {
     let i = &spec.integrator;
     let per_step = match i.method {
         Method::Rk4 => i.dt.min(i.output_dt),
         Method::Dopri5 => i.max_step,
+        Method::Rodas4 => i.max_step.min(i.output_dt),
     };
     let n = (nominal_duration(spec) / per_step).ceil();
     if n.is_finite() {
@@ -273,6 +274,11 @@ impl<'a> Runner<'a> {
                     dt: spec.integrator.dt,
                 },
                 Method::Dopri5 => IntegratorMethod::Dopri5 {
+                    rtol: spec.integrator.rtol,
+                    atol: spec.integrator.atol,
+                    max_step: spec.integrator.max_step,
+                },
+                Method::Rodas4 => IntegratorMethod::Rodas4 {
                     rtol: spec.integrator.rtol,
                     atol: spec.integrator.atol,
                     max_step: spec.integrator.max_step,

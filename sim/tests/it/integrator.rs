@@ -127,3 +127,121 @@ fn dense_samples_of_a_job_agree_with_a_tight_rk4_run() {
         assert!(worst < 1e-9, "{name}: {worst:e} m");
     }
 }
+
+/// y' = f(t, y) in state 0 only.
+struct Scalar<F: Fn(f64, f64) -> f64>(F);
+
+impl<F: Fn(f64, f64) -> f64> Ode for Scalar<F> {
+    fn rhs(&self, t: f64, y: &State) -> State {
+        let mut d = [0.0; 8];
+        d[0] = (self.0)(t, y[0]);
+        d
+    }
+    fn guards(&self, _t: f64, _y: &State) -> Guards {
+        [f64::INFINITY; NG]
+    }
+    fn watch(&self, _y: &State) -> f64 {
+        1.0
+    }
+}
+
+fn rodas4(rtol: f64, max_step: f64) -> Integrator {
+    Integrator::new(
+        Method::Rodas4 {
+            rtol,
+            atol: rtol,
+            max_step,
+        },
+        10_000_000,
+    )
+}
+
+/// RODAS4 is of order 4, time-dependent terms included: on y' = cos(t) y (y = exp(sin t)),
+/// with fixed steps (a tolerance it always meets, steps capped by max_step), halving the step
+/// from 0.05 s divides the error at t = 2 by about 2^4 = 16 (measured 14.0 and 15.4; accepted:
+/// 11..22; a wrong time-derivative coefficient would show as order 2 or less).
+#[test]
+fn rodas4_has_order_four_on_a_time_dependent_problem() {
+    let ode = Scalar(|t: f64, y: f64| t.cos() * y);
+    let err = |h: f64| {
+        let mut integ = rodas4(1e3, h);
+        let (mut t, mut y) = (0.0, [1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0]);
+        integ.advance(&ode, &mut t, &mut y, 2.0, None).unwrap();
+        assert_eq!(integ.stats.rejected, 0);
+        (y[0] - 2f64.sin().exp()).abs()
+    };
+    let e: Vec<f64> = [0.1, 0.05, 0.025, 0.0125].map(err).to_vec();
+    for (a, b) in [(e[1], e[2]), (e[2], e[3])] {
+        let ratio = a / b;
+        assert!(
+            (11.0..22.0).contains(&ratio),
+            "error ratio {ratio} ({a:e} -> {b:e})"
+        );
+    }
+}
+
+/// Stiffness: y' = -1e5 (y - sin t) + cos t (y = sin t from 0). Dormand-Prince is held at its
+/// stability limit (~3.3e-5 s: tens of thousands of steps over 2 s); L-stable RODAS4 takes
+/// steps set by accuracy alone, at the same tolerance and an error as small.
+#[test]
+fn rodas4_takes_accuracy_sized_steps_on_a_stiff_problem() {
+    let ode = Scalar(|t: f64, y: f64| -1e5 * (y - t.sin()) + t.cos());
+    let run = |mut integ: Integrator| {
+        let (mut t, mut y) = (0.0, [0.0; 8]);
+        integ.advance(&ode, &mut t, &mut y, 2.0, None).unwrap();
+        ((y[0] - 2f64.sin()).abs(), integ.stats.steps)
+    };
+    let (e_ro, n_ro) = run(rodas4(1e-8, 0.1));
+    let (e_dp, n_dp) = run(Integrator::new(
+        Method::Dopri5 {
+            rtol: 1e-8,
+            atol: 1e-8,
+            max_step: 0.1,
+        },
+        10_000_000,
+    ));
+    assert!(e_ro < 1e-8, "rodas4 error {e_ro:e}");
+    assert!(e_dp < 1e-7, "dopri5 error {e_dp:e}");
+    assert!(n_ro < 500, "rodas4 steps {n_ro}");
+    assert!(n_dp > 20_000, "dopri5 steps {n_dp}");
+}
+
+/// A whole stiff job (canonical LuGre ground with sigma0 x 100) by RODAS4 agrees with a tight
+/// Dormand-Prince run (an independent method) at every output sample to 1e-9 m, in far fewer
+/// steps than Dormand-Prince at the same tolerance.
+#[test]
+fn rodas4_runs_a_stiff_job_like_a_tight_dopri5() {
+    let fc = 0.1 * 0.446 * 9.81;
+    let mut v: serde_json::Value =
+        serde_json::from_str(&example("bench_lugre_ground_1s.json")).unwrap();
+    v["friction"]["ground"]["sigma0"] = (1e7 * fc).into();
+    v["friction"]["ground"]["sigma1"] = (1e7f64.sqrt() * fc).into();
+    v["duration"] = 0.3.into();
+    let spec = JobSpec::from_json(&v.to_string())
+        .unwrap()
+        .normalize()
+        .unwrap();
+    let mut tight = spec.clone();
+    tight.integrator.rtol = 1e-12;
+    tight.integrator.atol = 1e-14;
+    let reference = simulate(&tight).unwrap();
+    let dopri5 = simulate(&spec).unwrap();
+    let mut stiff = spec.clone();
+    stiff.integrator.method = capsubot_sim::spec::Method::Rodas4;
+    let r = simulate(&stiff).unwrap();
+    assert_eq!(r.series.t, reference.series.t);
+    let worst = r
+        .series
+        .capsule_position
+        .iter()
+        .zip(&reference.series.capsule_position)
+        .map(|(a, b)| (a - b).abs())
+        .fold(0.0, f64::max);
+    assert!(worst < 1e-9, "rodas4 vs tight dopri5: {worst:e} m");
+    assert!(
+        r.summary.steps * 3 < dopri5.summary.steps,
+        "rodas4 {} steps, dopri5 {}",
+        r.summary.steps,
+        dopri5.summary.steps
+    );
+}
