@@ -52,9 +52,31 @@ pub fn spawn(
 struct Record {
     claimed: Claimed,
     owner: String,
-    outcome: Outcome,
+    outcome: Ready,
     secs: f64,
     span: tracing::Span,
+}
+
+/// An outcome ready to write: a success is encoded by its worker (in parallel with the other
+/// workers), so the recorder only writes.
+enum Ready {
+    Success(EncodedResult),
+    Other(Outcome),
+}
+
+impl Ready {
+    fn of(state: &AppState, outcome: Outcome, secs: f64) -> Ready {
+        match outcome {
+            Outcome::Succeeded(result) => {
+                state.metrics.job_finished(secs, result.summary.steps);
+                match EncodedResult::encode(*result) {
+                    Ok(stored) => Ready::Success(stored),
+                    Err(e) => Ready::Other(Outcome::Failed(format!("storing the result: {e}"))),
+                }
+            }
+            other => Ready::Other(other),
+        }
+    }
 }
 
 /// Most outcomes written in one transaction.
@@ -84,6 +106,7 @@ async fn worker_loop(
                 let (claimed, outcome, secs) = run_job(&state, &owner, claimed)
                     .instrument(span.clone())
                     .await;
+                let outcome = span.in_scope(|| Ready::of(&state, outcome, secs));
                 let r = Record {
                     claimed,
                     owner: owner.clone(),
@@ -123,19 +146,10 @@ async fn record_loop(state: AppState, mut outcomes: mpsc::Receiver<Record>) {
         let mut successes = Vec::new();
         for r in batch.drain(..) {
             match r.outcome {
-                Outcome::Succeeded(result) => {
-                    state.metrics.job_finished(r.secs, result.summary.steps);
-                    match EncodedResult::encode(*result) {
-                        Ok(stored) => successes.push((r.claimed, r.owner, stored, r.secs, r.span)),
-                        Err(e) => {
-                            let failed = Outcome::Failed(format!("storing the result: {e}"));
-                            finish(&state, &r.owner, &r.claimed, failed, r.secs)
-                                .instrument(r.span)
-                                .await
-                        }
-                    }
+                Ready::Success(stored) => {
+                    successes.push((r.claimed, r.owner, stored, r.secs, r.span))
                 }
-                outcome => {
+                Ready::Other(outcome) => {
                     finish(&state, &r.owner, &r.claimed, outcome, r.secs)
                         .instrument(r.span)
                         .await
@@ -478,7 +492,7 @@ fn stopped_by_flag(flag: &AtomicU8, t: f64, max_steps: u64) -> Option<Outcome> {
     })
 }
 
-/// Records an outcome other than a success (those go through [`record_successes`]).
+/// Records an outcome (successes usually go, encoded, through [`record_successes`]).
 async fn finish(state: &AppState, owner: &str, claimed: &Claimed, outcome: Outcome, secs: f64) {
     let id = &claimed.job.id;
     let store = &state.store;
