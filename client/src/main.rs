@@ -518,7 +518,12 @@ async fn run_sweep(
             next += free;
         }
         if tasks.is_empty() {
-            break;
+            // A batch whose jobs had all ended already (a resumed sweep) leaves nothing to
+            // wait for: go on submitting until every point has been sent.
+            if next == total {
+                break;
+            }
+            continue;
         }
         tokio::select! {
             done = tasks.join_next() => {

@@ -251,6 +251,24 @@ async fn an_interrupted_sweep_resumes_without_running_anything_twice() {
         submitted < 20,
         "the sweep was interrupted before submitting everything ({submitted})"
     );
+    // Let the server finish what the first run submitted, so that the resumed sweep's first
+    // batch holds only finished jobs: the resume must go on submitting the rest.
+    let mut finished = 0;
+    for _ in 0..600 {
+        let o = cli(&addr, &["--output", "json", "list", "--limit", "500"]).await;
+        let listed: Value = serde_json::from_slice(&o.stdout).unwrap();
+        finished = listed
+            .as_array()
+            .unwrap()
+            .iter()
+            .filter(|j| j["state"] == "succeeded")
+            .count();
+        if finished == submitted {
+            break;
+        }
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+    assert_eq!(finished, submitted, "the first run's jobs finish on the server");
 
     let o = cli(
         &addr,
