@@ -268,7 +268,10 @@ async fn an_interrupted_sweep_resumes_without_running_anything_twice() {
         }
         tokio::time::sleep(Duration::from_millis(50)).await;
     }
-    assert_eq!(finished, submitted, "the first run's jobs finish on the server");
+    assert_eq!(
+        finished, submitted,
+        "the first run's jobs finish on the server"
+    );
 
     let o = cli(
         &addr,

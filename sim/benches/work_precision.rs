@@ -66,15 +66,21 @@ fn examples(filter: Option<&str>) {
             "{:<34} {:>12} {:>10} {:>10}",
             "setting", "error [m]", "time [ms]", "steps"
         );
-        for rtol in [1e-5, 1e-6, 1e-7, 1e-8, 1e-9, 1e-10, 1e-11] {
+        let settings = [1e-5, 1e-6, 1e-7, 1e-8, 1e-9, 1e-10, 1e-11]
+            .map(|rtol| (Method::Dopri5, rtol))
+            .into_iter()
+            .chain([1e-6, 1e-8, 1e-10].map(|rtol| (Method::Rodas4, rtol)))
+            .chain([1e-6, 1e-8, 1e-10].map(|rtol| (Method::Auto, rtol)));
+        for (method, rtol) in settings {
             let mut s = base.clone();
-            s.integrator.method = Method::Dopri5;
+            s.integrator.method = method;
             s.integrator.rtol = rtol;
             s.integrator.atol = rtol * 1e-2;
             let (x, t, n) = run(&s);
+            let name = format!("{method:?}").to_lowercase();
             println!(
                 "{:<34} {:>12.3e} {:>10.3} {:>10}",
-                format!("dopri5 rtol {rtol:e} atol {:e}", rtol * 1e-2),
+                format!("{name} rtol {rtol:e} atol {:e}", rtol * 1e-2),
                 (x - x_ref).abs(),
                 1e3 * t,
                 n
@@ -159,24 +165,30 @@ fn c_floors() {
         "\nC floors (median wall time per run; C: median of 11 self-timings of 20 runs; error = |x_M(1 s) - reference|; reference: capsubot dopri5 rtol 1e-13)"
     );
     println!(
-        "| k | capsubot defaults: error [m] / time [ms] / steps | C Dopri5 FSAL at equal or better error: rtol / error / time [ms] | ratio | C RODAS4: rtol / error / time [ms] | ratio | capsubot rodas4 (default tolerances): error / time [ms] / steps |"
+        "| k | capsubot auto (the default): error [m] / time [ms] / steps (implicit, switches) | capsubot dopri5 | capsubot rodas4 | auto / the better of the two | C Dopri5 FSAL at equal or better error: rtol / error / time [ms] | auto / C Dopri5 | C RODAS4 at equal or better error | auto / C RODAS4 |"
     );
-    println!("|---|---|---|---|---|---|---|");
+    println!("|---|---|---|---|---|---|---|---|---|");
     for k in [1.0, 10.0, 100.0] {
         let spec = floor_job(k);
         let mut tight = spec.clone();
+        tight.integrator.method = Method::Dopri5;
         tight.integrator.rtol = 1e-13;
         tight.integrator.atol = 1e-16;
         let reference = simulate(&tight).unwrap();
         let x_ref = reference.summary.final_state.capsule_position;
         let schedule = out.join(format!("schedule-{k}.txt"));
         std::fs::write(&schedule, schedule_of(&reference)).unwrap();
-        let (t_ours, r) = median(21, || simulate(&spec).unwrap());
-        let err_ours = (r.summary.final_state.capsule_position - x_ref).abs();
-        let mut stiff = spec.clone();
-        stiff.integrator.method = Method::Rodas4;
-        let (t_ro, r_ro) = median(21, || simulate(&stiff).unwrap());
-        let err_ro = (r_ro.summary.final_state.capsule_position - x_ref).abs();
+        let measure = |method: Method| {
+            let mut s = spec.clone();
+            s.integrator.method = method;
+            let (t, r) = median(21, || simulate(&s).unwrap());
+            let err = (r.summary.final_state.capsule_position - x_ref).abs();
+            (t, err, r.summary)
+        };
+        assert_eq!(spec.integrator.method, Method::Auto, "auto is the default");
+        let (t_ours, err_ours, auto) = measure(Method::Auto);
+        let (t_dp, err_dp, dp) = measure(Method::Dopri5);
+        let (t_ro, err_ro, ro) = measure(Method::Rodas4);
         let floor = |prog: &str, fsal: bool| -> Option<(f64, f64, f64)> {
             // From loose to tight: the first run at least as accurate as ours is the cheapest.
             for rtol in [
@@ -220,14 +232,19 @@ fn c_floors() {
             ),
             None => ("not reached".into(), "-".into()),
         };
-        let (dp, dp_ratio) = cell(floor("lugre_dopri5", true));
-        let (ro, ro_ratio) = cell(floor("lugre_rodas4", false));
+        let (c_dp, c_dp_ratio) = cell(floor("lugre_dopri5", true));
+        let (c_ro, c_ro_ratio) = cell(floor("lugre_rodas4", false));
         println!(
-            "| {k} | {err_ours:.1e} / {:.3} / {} | {dp} | {dp_ratio} | {ro} | {ro_ratio} | {err_ro:.1e} / {:.3} / {} |",
+            "| {k} | {err_ours:.1e} / {:.3} / {} ({}, {}) | {err_dp:.1e} / {:.3} / {} | {err_ro:.1e} / {:.3} / {} | {:.2}x | {c_dp} | {c_dp_ratio} | {c_ro} | {c_ro_ratio} |",
             1e3 * t_ours,
-            r.summary.steps,
+            auto.steps,
+            auto.implicit_steps,
+            auto.method_switches,
+            1e3 * t_dp,
+            dp.steps,
             1e3 * t_ro,
-            r_ro.summary.steps
+            ro.steps,
+            t_ours / t_dp.min(t_ro),
         );
     }
     let _ = std::fs::remove_dir_all(&out);

@@ -13,7 +13,7 @@
 //! stop at output times. RK4 stops at them (the runner asks it to).
 
 use crate::error::{Result, SimError};
-use crate::model::{Guards, N, N_CONTROLLED, NG, State};
+use crate::model::{Guards, N, N_CONTROLLED, NG, Reads, State};
 
 /// A smooth right-hand side with guards, valid between two events.
 pub trait Ode {
@@ -25,6 +25,10 @@ pub trait Ode {
     }
     /// A quantity whose zero crossings are recorded (not events).
     fn watch(&self, y: &State) -> f64;
+    /// The arguments `rhs` reads: the Jacobian of RODAS4 differences only those.
+    fn reads(&self) -> Reads {
+        Reads::ALL
+    }
 }
 
 /// Integration method and its parameters.
@@ -37,6 +41,45 @@ pub enum Method {
     /// RODAS4 (Hairer & Wanner): L-stable, stiffly accurate Rosenbrock 4(3), six stages, one
     /// LU of W = I / (gamma h) - J a step, no Newton iteration. For stiff contacts.
     Rodas4 { rtol: f64, atol: f64, max_step: f64 },
+    /// Dormand-Prince while the problem is not stiff, RODAS4 while it is, switched by
+    /// step-size-based stiffness detection (see `Switch`); both with these tolerances.
+    Auto { rtol: f64, atol: f64, max_step: f64 },
+}
+
+/// The method that takes the steps, `Auto` resolved.
+#[derive(Debug, Clone, Copy, PartialEq)]
+enum Active {
+    Rk4 { dt: f64 },
+    Dopri5 { rtol: f64, atol: f64, max_step: f64 },
+    Rodas4 { rtol: f64, atol: f64, max_step: f64 },
+}
+
+/// Hairer's stiffness test (dopri5.f): h |lambda| above this on a step means Dormand-Prince
+/// is at its stability boundary there (the real stability interval ends near -3.3).
+const STIFF_H_LAMBDA: f64 = 3.25;
+/// Stability-bound steps (without six calm ones in between) after which `Auto` switches to
+/// RODAS4. dopri5.f uses 15; 30 keeps the short stiff stretches of a sticking LuGre contact
+/// at the canonical stiffness explicit, where a RODAS4 step costs ~3.5 explicit ones and
+/// would not pay for itself (measured in docs/integrator.md).
+const STIFF_STEPS: u32 = 30;
+/// Accepted steps after which a stiffness count is forgotten (dopri5.f: 6).
+const NONSTIFF_RESET: u32 = 6;
+/// `Auto` returns to Dormand-Prince when the step RODAS4 proposes, times the spectral radius,
+/// stays below this: the implicit step is then less than ~2x the explicit stable step
+/// (|h lambda| ~ 3.3) and no longer pays for its Jacobian and LU.
+const NONSTIFF_H_LAMBDA: f64 = 6.0;
+/// Consecutive such RODAS4 steps.
+const NONSTIFF_STEPS: u32 = 5;
+
+/// `Auto`'s choice and the counts it is decided from (a pure function of the steps taken).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+struct Switch {
+    stiff: bool,
+    /// Stability-bound steps counted towards switching to RODAS4.
+    stiff_steps: u32,
+    /// Steps since the last stability-bound one (Dormand-Prince) or consecutive steps well
+    /// inside the explicit stability region (RODAS4).
+    calm_steps: u32,
 }
 
 /// Work counters of one run.
@@ -46,6 +89,10 @@ pub struct Stats {
     pub rejected: u64,
     pub evaluations: u64,
     pub events: u64,
+    /// Accepted steps taken by RODAS4 (all of them for `rodas4`, the stiff part for `auto`).
+    pub implicit_steps: u64,
+    /// Method switches of `auto`.
+    pub switches: u64,
 }
 
 /// Why `advance` returned.
@@ -80,14 +127,25 @@ pub struct Grid {
 const GRID_CAP: usize = 64;
 
 /// An accepted step from (t, y): its length [s], end time [s] and state, the guards there,
-/// and whether its Dormand-Prince stages (in `Integrator::stages`) are there for the dense
-/// output and FSAL.
+/// and which continuous extension its stages (in `Integrator`) give.
 struct Accepted {
     h: f64,
     t1: f64,
     y1: State,
     g1: Guards,
-    staged: bool,
+    dense: Dense,
+}
+
+/// The continuous extension of an accepted step.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Dense {
+    /// None (RK4): the caller stops on the output grid.
+    None,
+    /// Dormand-Prince's 4th-order one from `Integrator::stages` (whose last stage is also the
+    /// derivative at the step's end: FSAL).
+    Dopri5,
+    /// RODAS4's 3rd-order one from `Integrator::rodas`.
+    Rodas4,
 }
 
 /// An integrator owns its step-size state, statistics and the extrema it located.
@@ -105,9 +163,12 @@ pub struct Integrator {
     k1: Option<State>,
     /// The seven stages of the last Dormand-Prince step tried (in place: no copies per step).
     stages: [State; 7],
+    /// The six stages K of the last RODAS4 step tried.
+    rodas: [State; 6],
     /// RODAS4: the Jacobian and time derivative of the right-hand side at the current step's
     /// start, reused by every trial and root-finding step from that point.
     jacobian: Option<Box<Linearization>>,
+    switch: Switch,
 }
 
 /// df/dy and df/dt at one point, by forward differences.
@@ -127,7 +188,7 @@ impl Integrator {
     pub fn new(method: Method, max_steps: u64) -> Integrator {
         let h = match method {
             Method::Rk4 { dt } => dt,
-            Method::Dopri5 { max_step, .. } => max_step.min(1e-4),
+            Method::Dopri5 { max_step, .. } | Method::Auto { max_step, .. } => max_step.min(1e-4),
             Method::Rodas4 { max_step, .. } => max_step.min(1e-5),
         };
         Integrator {
@@ -138,13 +199,107 @@ impl Integrator {
             extrema: Vec::new(),
             k1: None,
             stages: [[0.0; N]; 7],
+            rodas: [[0.0; N]; 6],
             jacobian: None,
+            switch: Switch::default(),
         }
     }
 
-    /// Whether `advance` fills an output grid (Dormand-Prince) rather than stopping on it.
+    /// Whether `advance` fills an output grid (the adaptive methods, from their continuous
+    /// extensions) rather than stopping on it (RK4).
     pub fn dense(&self) -> bool {
-        matches!(self.method, Method::Dopri5 { .. })
+        !matches!(self.method, Method::Rk4 { .. })
+    }
+
+    fn active(&self) -> Active {
+        match self.method {
+            Method::Rk4 { dt } => Active::Rk4 { dt },
+            Method::Dopri5 {
+                rtol,
+                atol,
+                max_step,
+            } => Active::Dopri5 {
+                rtol,
+                atol,
+                max_step,
+            },
+            Method::Rodas4 {
+                rtol,
+                atol,
+                max_step,
+            } => Active::Rodas4 {
+                rtol,
+                atol,
+                max_step,
+            },
+            Method::Auto {
+                rtol,
+                atol,
+                max_step,
+            } if self.switch.stiff => Active::Rodas4 {
+                rtol,
+                atol,
+                max_step,
+            },
+            Method::Auto {
+                rtol,
+                atol,
+                max_step,
+            } => Active::Dopri5 {
+                rtol,
+                atol,
+                max_step,
+            },
+        }
+    }
+
+    /// `Auto`: counts an accepted step from `y` towards a switch of method, and makes the
+    /// switch when the count is reached; true when it did. Depends only on the steps taken,
+    /// so the choice is as deterministic as they are.
+    fn observe(&mut self, y: &State, step: &Accepted) -> bool {
+        if !matches!(self.method, Method::Auto { .. }) {
+            return false;
+        }
+        let sw = &mut self.switch;
+        match step.dense {
+            Dense::Dopri5 => {
+                if dopri5_h_lambda(y, step.h, &step.y1, &self.stages) > STIFF_H_LAMBDA {
+                    sw.calm_steps = 0;
+                    sw.stiff_steps += 1;
+                    if sw.stiff_steps < STIFF_STEPS {
+                        return false;
+                    }
+                } else {
+                    sw.calm_steps += 1;
+                    if sw.calm_steps >= NONSTIFF_RESET {
+                        sw.stiff_steps = 0;
+                    }
+                    return false;
+                }
+            }
+            Dense::Rodas4 => {
+                let rho = self
+                    .jacobian
+                    .as_deref()
+                    .map_or(f64::INFINITY, |lin| spectral_radius(&lin.jy));
+                // The step RODAS4 proposes next, against the explicit stability bound.
+                if self.h * rho < NONSTIFF_H_LAMBDA {
+                    sw.calm_steps += 1;
+                    if sw.calm_steps < NONSTIFF_STEPS {
+                        return false;
+                    }
+                } else {
+                    sw.calm_steps = 0;
+                    return false;
+                }
+            }
+            Dense::None => return false,
+        }
+        sw.stiff = !sw.stiff;
+        sw.stiff_steps = 0;
+        sw.calm_steps = 0;
+        self.stats.switches += 1;
+        true
     }
 
     /// Integrates from (t, y) to `t_end`, or to the first armed guard crossing, filling
@@ -161,14 +316,14 @@ impl Integrator {
         t_end: f64,
         mut grid: Option<&mut Grid>,
     ) -> Result<Advance> {
-        let g0 = match self.method {
-            Method::Dopri5 { .. } => {
+        let g0 = match self.active() {
+            Active::Dopri5 { .. } => {
                 let (k1, g0) = ode.rhs_guards(*t, y);
                 self.stats.evaluations += 1;
                 self.k1 = Some(k1);
                 g0
             }
-            Method::Rk4 { .. } | Method::Rodas4 { .. } => {
+            Active::Rk4 { .. } | Active::Rodas4 { .. } => {
                 self.k1 = None;
                 ode.guards(*t, y)
             }
@@ -181,6 +336,7 @@ impl Integrator {
         while *t < t_end {
             let step = self.step_accepted(ode, *t, y, t_end)?;
             let (h, t1, y1, g1) = (step.h, step.t1, step.y1, step.g1);
+            let switched = self.observe(y, &step);
             let mut hit: Option<(f64, State, usize)> = None;
             for j in 0..NG {
                 if armed[j] && g1[j] <= 0.0 {
@@ -203,10 +359,16 @@ impl Integrator {
                 Some((s, ys, _)) => (*t + *s, *ys, *s),
                 None => (t1, y1, h),
             };
-            if let Some(g) = grid.as_deref_mut()
-                && step.staged
-            {
-                fill(g, *t, y, h, &y1, &self.stages, t_stop);
+            if let Some(g) = grid.as_deref_mut() {
+                match step.dense {
+                    Dense::Dopri5 => fill(g, t_stop, |ts| {
+                        dopri5_dense(*t, y, h, &y1, &self.stages, ts)
+                    }),
+                    Dense::Rodas4 => {
+                        fill(g, t_stop, |ts| rodas4_dense(*t, y, h, &y1, &self.rodas, ts))
+                    }
+                    Dense::None => {}
+                }
             }
             let w1 = ode.watch(&y_stop);
             if (w0 > 0.0 && w1 < 0.0) || (w0 < 0.0 && w1 > 0.0) {
@@ -238,7 +400,15 @@ impl Integrator {
                 return Ok(Advance::Guard(j));
             }
             // First same as last: the step's last stage is the derivative at its end.
-            self.k1 = step.staged.then_some(self.stages[6]);
+            self.k1 = (step.dense == Dense::Dopri5).then_some(self.stages[6]);
+            if switched {
+                // The other method goes on from here; Dormand-Prince needs its first stage.
+                self.k1 = None;
+                if let Active::Dopri5 { .. } = self.active() {
+                    self.k1 = Some(ode.rhs(*t, y));
+                    self.stats.evaluations += 1;
+                }
+            }
             for j in 0..NG {
                 if g1[j] > 0.0 {
                     armed[j] = true;
@@ -255,8 +425,8 @@ impl Integrator {
     /// hair of the proposed step).
     fn step_accepted(&mut self, ode: &impl Ode, t: f64, y: &State, t_end: f64) -> Result<Accepted> {
         let remaining = t_end - t;
-        match self.method {
-            Method::Rk4 { dt } => {
+        match self.active() {
+            Active::Rk4 { dt } => {
                 // Take the remainder whole when it is within a hair of one step.
                 let last = remaining <= dt * (1.0 + 1e-9);
                 let h = if last { remaining } else { dt };
@@ -278,10 +448,10 @@ impl Integrator {
                     t1,
                     y1,
                     g1: ode.guards(t1, &y1),
-                    staged: false,
+                    dense: Dense::None,
                 })
             }
-            Method::Dopri5 {
+            Active::Dopri5 {
                 rtol,
                 atol,
                 max_step,
@@ -330,17 +500,18 @@ impl Integrator {
                         t1,
                         y1,
                         g1,
-                        staged: true,
+                        dense: Dense::Dopri5,
                     });
                 }
             }
-            Method::Rodas4 {
+            Active::Rodas4 {
                 rtol,
                 atol,
                 max_step,
             } => {
-                self.jacobian = Some(Box::new(linearize(ode, t, y)));
-                self.stats.evaluations += N as u64 + 2;
+                let (lin, evaluations) = linearize(ode, t, y);
+                self.jacobian = Some(Box::new(lin));
+                self.stats.evaluations += evaluations;
                 let mut rejected_last = false;
                 loop {
                     let hp = self.h.min(max_step);
@@ -351,10 +522,11 @@ impl Integrator {
                         (hp, t + hp)
                     };
                     let lin = self.jacobian.as_deref().expect("set above");
-                    let step = rodas4_step(ode, t, y, lin, h);
+                    let step = rodas4_step(ode, t, y, lin, h, &mut self.rodas);
                     self.stats.evaluations += 5;
+                    let k6 = self.rodas[5];
                     let err = match &step {
-                        Some((y1, k6)) => {
+                        Some(y1) => {
                             let mut sum = 0.0;
                             for i in 0..N_CONTROLLED {
                                 let sc = atol + rtol * y[i].abs().max(y1[i].abs());
@@ -387,7 +559,7 @@ impl Integrator {
                         }
                         continue;
                     }
-                    let (y1, _) = step.expect("a finite error has a step");
+                    let y1 = step.expect("a finite error has a step");
                     check_finite(t, y, &y1)?;
                     // No growth right after a rejection (Hairer's rodas.f).
                     let factor = if rejected_last {
@@ -400,12 +572,13 @@ impl Integrator {
                     } else {
                         h * factor
                     };
+                    self.stats.implicit_steps += 1;
                     return Ok(Accepted {
                         h,
                         t1,
                         y1,
                         g1: ode.guards(t1, &y1),
-                        staged: false,
+                        dense: Dense::Rodas4,
                     });
                 }
             }
@@ -467,15 +640,14 @@ impl Integrator {
     /// One step of the method without error control (used inside root finding): for
     /// Dormand-Prince the 5th-order solution from the step's first stage (five evaluations).
     fn single_step(&mut self, ode: &impl Ode, t: f64, y: &State, h: f64) -> State {
-        if let (Method::Rodas4 { .. }, Some(lin)) = (self.method, self.jacobian.as_deref()) {
+        if let (Active::Rodas4 { .. }, Some(lin)) = (self.active(), self.jacobian.as_deref()) {
+            // Its own stages: the accepted step's are still needed for the dense output.
+            let mut scratch = [[0.0; N]; 6];
             self.stats.evaluations += 5;
-            return match rodas4_step(ode, t, y, lin, h) {
-                Some((y1, _)) => y1,
-                None => [f64::NAN; N],
-            };
+            return rodas4_step(ode, t, y, lin, h, &mut scratch).unwrap_or([f64::NAN; N]);
         }
-        match (self.method, self.k1) {
-            (Method::Dopri5 { .. }, Some(k1)) => {
+        match (self.active(), self.k1) {
+            (Active::Dopri5 { .. }, Some(k1)) => {
                 // Its own stages: the accepted step's are still needed for the dense output.
                 let mut scratch = [[0.0; N]; 7];
                 self.stats.evaluations += 5;
@@ -614,44 +786,133 @@ const D5: f64 = 701980252875.0 / 199316789632.0;
 const D6: f64 = -1453857185.0 / 822651844.0;
 const D7: f64 = 69997945.0 / 29380423.0;
 
-/// Fills the grid times strictly inside (t, t_stop) from the continuous extension of the
-/// Dormand-Prince step (t, y) -> (t + h, y1) with stages `k`.
-fn fill(g: &mut Grid, t: f64, y: &State, h: f64, y1: &State, k: &[State; 7], t_stop: f64) {
+/// Fills the grid times before `t_stop` (and inside the step whose continuous extension is
+/// `at`: the caller samples the grid up to the step's start) from that extension.
+fn fill(g: &mut Grid, t_stop: f64, at: impl Fn(f64) -> State) {
     loop {
         let ts = g.next as f64 * g.dt;
         if ts >= t_stop || ts > g.until {
             return;
         }
-        debug_assert!(ts > t, "the caller samples the grid up to the step's start");
-        {
-            let th = (ts - t) / h;
-            let th1 = 1.0 - th;
-            let mut out = [0.0; N];
-            for i in 0..N {
-                let r2 = y1[i] - y[i];
-                let r3 = h * k[0][i] - r2;
-                let r4 = r2 - h * k[6][i] - r3;
-                let r5 = h
-                    * (D1 * k[0][i]
-                        + D3 * k[2][i]
-                        + D4 * k[3][i]
-                        + D5 * k[4][i]
-                        + D6 * k[5][i]
-                        + D7 * k[6][i]);
-                out[i] = y[i] + th * (r2 + th1 * (r3 + th * (r4 + th1 * r5)));
-            }
-            g.taken.push((ts, out));
-        }
+        g.taken.push((ts, at(ts)));
         g.next += 1;
     }
 }
 
+/// The state at `ts` [s] in the Dormand-Prince step (t, y) -> (t + h, y1) with stages `k`.
+fn dopri5_dense(t: f64, y: &State, h: f64, y1: &State, k: &[State; 7], ts: f64) -> State {
+    debug_assert!(ts > t, "inside the step");
+    let th = (ts - t) / h;
+    let th1 = 1.0 - th;
+    let mut out = [0.0; N];
+    for i in 0..N {
+        let r2 = y1[i] - y[i];
+        let r3 = h * k[0][i] - r2;
+        let r4 = r2 - h * k[6][i] - r3;
+        let r5 = h
+            * (D1 * k[0][i]
+                + D3 * k[2][i]
+                + D4 * k[3][i]
+                + D5 * k[4][i]
+                + D6 * k[5][i]
+                + D7 * k[6][i]);
+        out[i] = y[i] + th * (r2 + th1 * (r3 + th * (r4 + th1 * r5)));
+    }
+    out
+}
+
+/// RODAS4's dense-output coefficients (rodas.f, D21..D35): the two correction terms of its
+/// 3rd-order continuous extension, as combinations of the stages K1..K5.
+const R_H: [[f64; 5]; 2] = [
+    [
+        10.126_235_083_445_86,
+        -7.487_995_877_610_167,
+        -34.800_918_615_557_47,
+        -7.992_771_707_568_823,
+        1.025_137_723_295_662,
+    ],
+    [
+        -0.676_280_339_280_125_3,
+        6.087_714_651_680_015,
+        16.430_843_208_924_78,
+        24.767_225_114_183_86,
+        -6.594_389_125_716_872,
+    ],
+];
+
+/// The state at `ts` [s] in the RODAS4 step (t, y) -> (t + h, y1) with stages `k`:
+/// (1 - s) y + s (y1 + (1 - s) (c1 + s c2)), s = (ts - t) / h (rodas.f, CONTRO).
+fn rodas4_dense(t: f64, y: &State, h: f64, y1: &State, k: &[State; 6], ts: f64) -> State {
+    debug_assert!(ts > t, "inside the step");
+    let s = (ts - t) / h;
+    let mut out = [0.0; N];
+    for i in 0..N {
+        let mut c1 = 0.0;
+        let mut c2 = 0.0;
+        for j in 0..5 {
+            c1 += R_H[0][j] * k[j][i];
+            c2 += R_H[1][j] * k[j][i];
+        }
+        out[i] = (1.0 - s) * y[i] + s * (y1[i] + (1.0 - s) * (c1 + s * c2));
+    }
+    out
+}
+
+/// Hairer's estimate of h |lambda| for a Dormand-Prince step (t, y) -> (t + h, y1) with
+/// stages `k` (dopri5.f): the last two stages are the derivative at one time at two nearby
+/// points, the solution and the sixth stage's argument, so their difference quotient
+/// estimates the dominant eigenvalue's magnitude.
+fn dopri5_h_lambda(y: &State, h: f64, y1: &State, k: &[State; 7]) -> f64 {
+    let (mut num, mut den) = (0.0, 0.0);
+    for i in 0..N_CONTROLLED {
+        let y6 = y[i]
+            + h * (A61 * k[0][i] + A62 * k[1][i] + A63 * k[2][i] + A64 * k[3][i] + A65 * k[4][i]);
+        num += (k[6][i] - k[5][i]) * (k[6][i] - k[5][i]);
+        den += (y1[i] - y6) * (y1[i] - y6);
+    }
+    if den > 0.0 {
+        h * (num / den).sqrt()
+    } else {
+        0.0
+    }
+}
+
+/// An estimate of the spectral radius [1/s] of `j`: the geometric mean growth of eight
+/// power iterations from the all-ones vector (deterministic; a dominant complex pair makes
+/// single ratios oscillate, their mean does not).
+fn spectral_radius(j: &nalgebra::SMatrix<f64, N, N>) -> f64 {
+    const ITERATIONS: usize = 8;
+    let mut x = nalgebra::SVector::<f64, N>::repeat(1.0);
+    x /= x.norm();
+    let mut log_growth = 0.0;
+    for _ in 0..ITERATIONS {
+        let next = j * x;
+        let growth = next.norm();
+        if growth == 0.0 {
+            return 0.0;
+        }
+        if !growth.is_finite() {
+            return f64::INFINITY;
+        }
+        log_growth += growth.ln();
+        x = next / growth;
+    }
+    (log_growth / ITERATIONS as f64).exp()
+}
+
 /// df/dy and df/dt at (t, y) by forward differences (increments as in Hairer's codes:
-/// sqrt(eps max(1e-5, |x|))): N + 2 evaluations.
-fn linearize(ode: &impl Ode, t: f64, y: &State) -> Linearization {
+/// sqrt(eps max(1e-5, |x|))), and the evaluations spent: one, plus one per argument the
+/// right-hand side reads (the other columns are exactly zero).
+fn linearize(ode: &impl Ode, t: f64, y: &State) -> (Linearization, u64) {
+    let reads = ode.reads();
     let f0 = ode.rhs(t, y);
+    let mut evaluations = 1;
     let mut jy = nalgebra::SMatrix::<f64, N, N>::zeros();
     for j in 0..N {
+        if !reads.states[j] {
+            continue;
+        }
+        evaluations += 1;
         let d = (EPS * y[j].abs().max(1e-5)).sqrt();
         let mut yp = *y;
         yp[j] += d;
@@ -661,14 +922,17 @@ fn linearize(ode: &impl Ode, t: f64, y: &State) -> Linearization {
             jy[(i, j)] = (fp[i] - f0[i]) / d;
         }
     }
-    let dt = (EPS * t.abs().max(1e-5)).sqrt();
-    let tp = t + dt;
-    let fp = ode.rhs(tp, y);
     let mut ft = [0.0; N];
-    for i in 0..N {
-        ft[i] = (fp[i] - f0[i]) / (tp - t);
+    if reads.time {
+        evaluations += 1;
+        let dt = (EPS * t.abs().max(1e-5)).sqrt();
+        let tp = t + dt;
+        let fp = ode.rhs(tp, y);
+        for i in 0..N {
+            ft[i] = (fp[i] - f0[i]) / (tp - t);
+        }
     }
-    Linearization { f0, jy, ft }
+    (Linearization { f0, jy, ft }, evaluations)
 }
 
 /// RODAS4's coefficients (Hairer & Wanner, Solving ODEs II, and rodas.f) in the transformed
@@ -742,19 +1006,19 @@ const R_C: [[f64; 5]; 6] = [
     ],
 ];
 
-/// One RODAS4 step of length `h` from (t, y) linearized by `lin`: (the solution, its last
-/// stage K6, the embedded error estimate of a stiffly accurate method); None when W is
-/// singular. Five evaluations (the first stage's is `lin.f0`).
+/// One RODAS4 step of length `h` from (t, y) linearized by `lin`: the solution, with the
+/// stages K1..K6 left in `k` (K6 is the embedded error estimate of a stiffly accurate
+/// method); None when W is singular. Five evaluations (the first stage's is `lin.f0`).
 fn rodas4_step(
     ode: &impl Ode,
     t: f64,
     y: &State,
     lin: &Linearization,
     h: f64,
-) -> Option<(State, State)> {
+    k: &mut [State; 6],
+) -> Option<State> {
     let w = nalgebra::SMatrix::<f64, N, N>::identity() / (R_GAMMA * h) - lin.jy;
     let lu = w.lu();
-    let mut k = [[0.0; N]; 6];
     for s in 0..6 {
         let mut ys = *y;
         for (j, kj) in k.iter().enumerate().take(s) {
@@ -790,7 +1054,7 @@ fn rodas4_step(
     for i in 0..N {
         y1[i] += k[5][i];
     }
-    Some((y1, k[5]))
+    Some(y1)
 }
 
 fn axpy(y: &State, h: f64, k: &State) -> State {

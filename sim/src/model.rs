@@ -167,6 +167,23 @@ pub struct Eval {
     pub zi_dot: f64,
 }
 
+/// The arguments a right-hand side depends on (see [`Plant::reads`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Reads {
+    /// `states[i]`: the derivative may change with state i.
+    pub states: [bool; N],
+    /// The derivative may change with the time.
+    pub time: bool,
+}
+
+impl Reads {
+    /// Every argument (when nothing better is known).
+    pub const ALL: Reads = Reads {
+        states: [true; N],
+        time: true,
+    };
+}
+
 /// The plant with its friction laws and drive, ready to integrate.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Plant {
@@ -322,6 +339,24 @@ impl Plant {
             power.abs(),
         ];
         (dy, ev)
+    }
+
+    /// Which states [`Plant::rhs`] reads in these modes, and whether it reads the time: a
+    /// Jacobian needs only these columns, the others are exactly zero. Nothing reads x_M or
+    /// the work quadratures; a bristle only while its contact is LuGre; x_m and t only a
+    /// force drive's control law.
+    pub fn reads(&self, modes: &Modes) -> Reads {
+        let mut states = [false; N];
+        states[VM] = true;
+        states[VI] = true;
+        states[ZG] = modes.ground == Contact::Smooth && self.ground.is_lugre();
+        states[ZI] = modes.inner == Contact::Smooth && self.inner.is_lugre();
+        let force = matches!(self.drive, Drive::Force { .. });
+        states[XI] = matches!(self.drive, Drive::Force { feedback: true, .. });
+        Reads {
+            states,
+            time: force,
+        }
     }
 
     /// Guard functions: each stays > 0 while `modes` is valid; a crossing to <= 0 is an event.

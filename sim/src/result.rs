@@ -42,6 +42,13 @@ pub struct Summary {
     pub rejected_steps: u64,
     pub evaluations: u64,
     pub event_count: u64,
+    /// Accepted steps taken by RODAS4 (method `rodas4`: all; `auto`: its stiff stretches).
+    /// (Absent, so 0, in results stored before it existed.)
+    #[serde(default)]
+    pub implicit_steps: u64,
+    /// Switches between Dormand-Prince and RODAS4 (method `auto`).
+    #[serde(default)]
+    pub method_switches: u64,
     /// Capsule against the desired path (path jobs), over the output samples.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub tracking: Option<Tracking>,

@@ -120,16 +120,15 @@ pub fn nominal_duration(spec: &JobSpec) -> f64 {
     }
 }
 
-/// A lower bound of the integration steps a normalized job takes: RK4 and RODAS4 stop at every
-/// output sample, RK4 takes at least one step per dt and RODAS4 one per max_step;
-/// Dormand-Prince at least one per max_step (it fills the samples from its dense output). (Events and step-size control only add steps.)
-/// The server rejects jobs whose bound exceeds its limit.
+/// A lower bound of the integration steps a normalized job takes: RK4 stops at every output
+/// sample and takes at least one step per dt; the adaptive methods at least one per max_step
+/// (they fill the samples from their continuous extensions). Events and step-size control
+/// only add steps. The server rejects jobs whose bound exceeds its limit.
 pub fn estimate_min_steps(spec: &JobSpec) -> u64 {
     let i = &spec.integrator;
     let per_step = match i.method {
         Method::Rk4 => i.dt.min(i.output_dt),
-        Method::Dopri5 => i.max_step,
-        Method::Rodas4 => i.max_step.min(i.output_dt),
+        Method::Dopri5 | Method::Rodas4 | Method::Auto => i.max_step,
     };
     let n = (nominal_duration(spec) / per_step).ceil();
     if n.is_finite() {
@@ -188,6 +187,9 @@ impl Ode for Phase<'_> {
     }
     fn watch(&self, y: &State) -> f64 {
         y[model::VI] - y[model::VM]
+    }
+    fn reads(&self) -> model::Reads {
+        self.plant.reads(&self.modes)
     }
 }
 
@@ -279,6 +281,11 @@ impl<'a> Runner<'a> {
                     max_step: spec.integrator.max_step,
                 },
                 Method::Rodas4 => IntegratorMethod::Rodas4 {
+                    rtol: spec.integrator.rtol,
+                    atol: spec.integrator.atol,
+                    max_step: spec.integrator.max_step,
+                },
+                Method::Auto => IntegratorMethod::Auto {
                     rtol: spec.integrator.rtol,
                     atol: spec.integrator.atol,
                     max_step: spec.integrator.max_step,
@@ -484,7 +491,7 @@ impl<'a> Runner<'a> {
                 modes: self.modes,
                 input: *input,
             };
-            // Dormand-Prince fills the output grid from its dense output; RK4 stops on it.
+            // The adaptive methods fill the output grid from their dense output; RK4 stops on it.
             let dense = self.integ.dense();
             let target = if dense { t_stop } else { t_stop.min(t_out) };
             self.grid.dt = dt_out;
@@ -844,6 +851,8 @@ impl<'a> Runner<'a> {
             rejected_steps: st.rejected,
             evaluations: st.evaluations,
             event_count: st.events,
+            implicit_steps: st.implicit_steps,
+            method_switches: st.switches,
             tracking,
             inner_tracking,
         };

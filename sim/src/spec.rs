@@ -605,17 +605,20 @@ pub enum Method {
     /// Classical Runge-Kutta 4 with fixed step `dt`.
     Rk4,
     /// Dormand-Prince 5(4) with error control (`rtol`, `atol`, `max_step`).
-    #[default]
     Dopri5,
     /// RODAS4, L-stable Rosenbrock 4(3) with error control (`rtol`, `atol`, `max_step`): for
     /// stiff contacts (LuGre with large sigma0), where Dormand-Prince is stability-bound.
     Rodas4,
+    /// Dormand-Prince, switching to RODAS4 while the steps are stability-bound and back when
+    /// they are not (the rule is in docs/integrator.md); same tolerances.
+    #[default]
+    Auto,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct IntegratorSpec {
-    /// Default `dopri5` (chosen by the work-precision measurement in docs/integrator.md).
+    /// Default `auto` (the choice rule and its measurement are in docs/integrator.md).
     #[serde(default)]
     pub method: Method,
     /// RK4 step [s]. Default 2e-5 (docs/integrator.md).

@@ -48,10 +48,34 @@ fn golden_result_hash() {
     assert_eq!(hex, GOLDEN);
 }
 
+/// `auto` on a problem that never becomes stiff is Dormand-Prince step for step: the same
+/// samples, bit for bit, and the same work.
+#[test]
+fn auto_is_dopri5_on_a_non_stiff_job() {
+    let spec = JobSpec::from_json(&example("utorque_forward_cycle.json"))
+        .unwrap()
+        .normalize()
+        .unwrap();
+    assert_eq!(spec.integrator.method, capsubot_sim::spec::Method::Auto);
+    let mut explicit = spec.clone();
+    explicit.integrator.method = capsubot_sim::spec::Method::Dopri5;
+    let (a, d) = (simulate(&spec).unwrap(), simulate(&explicit).unwrap());
+    assert_eq!(a.series, d.series);
+    assert_eq!(
+        (a.summary.steps, a.summary.evaluations),
+        (d.summary.steps, d.summary.evaluations)
+    );
+    assert_eq!(a.summary.implicit_steps, 0);
+}
+
 /// Changed on 2026-12-16 (from 63f52e2c...): Dormand-Prince became first-same-as-last and
 /// fills the output grid from its dense output instead of stopping on it, so the steps, the
 /// evaluation count and the sampled values changed (by < 1e-10 m, within the tolerance).
-const GOLDEN: &str = "9148088116e27aa89eba22111115d28a03aa269a6e8547db95b15f6321ee4742";
+/// Changed again on 2026-12-16 (from 91480881...) when `auto` became the default method: the
+/// summary gained `implicit_steps` and `method_switches` and the spec echoes `"auto"`; this
+/// Coulomb cycle is not stiff, so auto takes the same Dormand-Prince steps and every number
+/// is unchanged.
+const GOLDEN: &str = "98d19efad1d4f9b1a6d256213bba45759c079d3901650118a2f7a58892254c6c";
 
 /// Numerical breakdown is an error that says where: y' = y^2 from y(0) = 1 blows up at t = 1.
 #[test]

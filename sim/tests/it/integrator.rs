@@ -1,8 +1,9 @@
-//! The Dormand-Prince integrator's dense output and first-same-as-last stage, against closed
-//! forms and against the same method stopped on every output time.
+//! The integrators against closed forms and against each other: Dormand-Prince's dense
+//! output and first-same-as-last stage, RODAS4's order, stiffness, dense output and Jacobian
+//! columns, and `auto`'s switching between the two.
 
 use capsubot_sim::integrate::{Advance, Grid, Integrator, Method, Ode};
-use capsubot_sim::model::{Guards, NG, State};
+use capsubot_sim::model::{Guards, NG, Reads, State};
 use capsubot_sim::{JobSpec, simulate};
 
 use crate::common::example;
@@ -38,15 +39,14 @@ fn dopri5(rtol: f64) -> Integrator {
     )
 }
 
-/// The continuous extension is 4th order: at rtol 1e-10 the filled samples of two periods
-/// agree with cos/sin to 2e-9 (amplitude 1; measured 2.6e-10, where a linear
-/// interpolation between the ~360 steps would be off by ~1e-4), and the step ends (full order) to 1e-9.
-#[test]
-fn dense_samples_of_an_oscillator_match_the_closed_form() {
+/// Two periods of the oscillator with the output grid filled by `integ`'s continuous
+/// extension: (worst sample error against cos, steps). Checks on the way that every grid time
+/// strictly before the end is filled once, in order, and that step ends (full order) are
+/// within `end_tol` of the closed form.
+fn oscillator_samples(mut integ: Integrator, end_tol: f64) -> (f64, u64) {
     let ode = Oscillator {
         w: 2.0 * std::f64::consts::PI,
     };
-    let mut integ = dopri5(1e-10);
     let (mut t, mut y) = (0.0, [1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0]);
     let mut grid = Grid {
         dt: 1e-3,
@@ -61,8 +61,12 @@ fn dense_samples_of_an_oscillator_match_the_closed_form() {
             .unwrap();
         samples.append(&mut grid.taken);
         let (c, s) = ((ode.w * t).cos(), (ode.w * t).sin());
-        assert!((y[0] - c).abs() < 1e-9, "step end t = {t}: {} vs {c}", y[0]);
-        assert!((y[1] + ode.w * s).abs() < 1e-8 * ode.w);
+        assert!(
+            (y[0] - c).abs() < end_tol,
+            "step end t = {t}: {} vs {c}",
+            y[0]
+        );
+        assert!((y[1] + ode.w * s).abs() < 10.0 * end_tol * ode.w);
         match adv {
             Advance::Reached => break,
             Advance::Samples => continue,
@@ -77,10 +81,28 @@ fn dense_samples_of_an_oscillator_match_the_closed_form() {
         assert_eq!(*ts, (k + 1) as f64 * 1e-3, "grid times are k * dt exactly");
         worst = worst.max((ys[0] - (ode.w * ts).cos()).abs());
     }
-    assert!(worst < 2e-9, "dense output error {worst:e}");
     assert!(worst > 0.0, "the samples are interpolated, not copied");
+    (worst, integ.stats.steps)
+}
+
+/// Dormand-Prince's continuous extension is 4th order: at rtol 1e-10 the filled samples of
+/// two periods agree with cos to 2e-9 (amplitude 1; measured 2.6e-10, where a linear
+/// interpolation between the ~360 steps would be off by ~1e-4), the step ends to 1e-9.
+#[test]
+fn dense_samples_of_an_oscillator_match_the_closed_form() {
+    let (worst, steps) = oscillator_samples(dopri5(1e-10), 1e-9);
+    assert!(worst < 2e-9, "dense output error {worst:e}");
     // Far fewer steps than samples: the integrator did not stop on the grid.
-    assert!(integ.stats.steps < 500, "{} steps", integ.stats.steps);
+    assert!(steps < 500, "{steps} steps");
+}
+
+/// RODAS4's continuous extension (3rd order, rodas.f's) at rtol 1e-10: samples within 2e-8
+/// of cos (measured 2.9e-9), step ends within 2e-8, in far fewer steps than the 2000 samples.
+#[test]
+fn rodas4_dense_samples_of_an_oscillator_match_the_closed_form() {
+    let (worst, steps) = oscillator_samples(rodas4(1e-10, 1.0), 2e-8);
+    assert!(worst < 2e-8, "dense output error {worst:e}");
+    assert!(steps < 1500, "{steps} steps");
 }
 
 /// First same as last: a step costs six evaluations (plus one at the start of each call), and
@@ -143,6 +165,11 @@ impl<F: Fn(f64, f64) -> f64> Ode for Scalar<F> {
     fn watch(&self, _y: &State) -> f64 {
         1.0
     }
+    fn reads(&self) -> Reads {
+        let mut states = [false; 8];
+        states[0] = true;
+        Reads { states, time: true }
+    }
 }
 
 fn rodas4(rtol: f64, max_step: f64) -> Integrator {
@@ -191,6 +218,13 @@ fn rodas4_takes_accuracy_sized_steps_on_a_stiff_problem() {
         integ.advance(&ode, &mut t, &mut y, 2.0, None).unwrap();
         ((y[0] - 2f64.sin()).abs(), integ.stats.steps)
     };
+    let mut integ = rodas4(1e-8, 0.1);
+    let (mut t, mut y) = (0.0, [0.0; 8]);
+    integ.advance(&ode, &mut t, &mut y, 2.0, None).unwrap();
+    // The Jacobian differences only what the right-hand side reads (y0 and t): three
+    // evaluations an accepted step, and five a step attempt.
+    let st = integ.stats;
+    assert_eq!(st.evaluations, 3 * st.steps + 5 * (st.steps + st.rejected));
     let (e_ro, n_ro) = run(rodas4(1e-8, 0.1));
     let (e_dp, n_dp) = run(Integrator::new(
         Method::Dopri5 {
@@ -221,27 +255,101 @@ fn rodas4_runs_a_stiff_job_like_a_tight_dopri5() {
         .unwrap()
         .normalize()
         .unwrap();
-    let mut tight = spec.clone();
+    let with = |method| {
+        let mut s = spec.clone();
+        s.integrator.method = method;
+        s
+    };
+    use capsubot_sim::spec::Method as M;
+    let mut tight = with(M::Dopri5);
     tight.integrator.rtol = 1e-12;
     tight.integrator.atol = 1e-14;
     let reference = simulate(&tight).unwrap();
-    let dopri5 = simulate(&spec).unwrap();
-    let mut stiff = spec.clone();
-    stiff.integrator.method = capsubot_sim::spec::Method::Rodas4;
-    let r = simulate(&stiff).unwrap();
-    assert_eq!(r.series.t, reference.series.t);
-    let worst = r
-        .series
-        .capsule_position
-        .iter()
-        .zip(&reference.series.capsule_position)
-        .map(|(a, b)| (a - b).abs())
-        .fold(0.0, f64::max);
-    assert!(worst < 1e-9, "rodas4 vs tight dopri5: {worst:e} m");
+    let dopri5 = simulate(&with(M::Dopri5)).unwrap();
+    assert_eq!(dopri5.summary.implicit_steps, 0);
+    for method in [M::Rodas4, M::Auto] {
+        let r = simulate(&with(method)).unwrap();
+        assert_eq!(r.series.t, reference.series.t);
+        let worst = r
+            .series
+            .capsule_position
+            .iter()
+            .zip(&reference.series.capsule_position)
+            .map(|(a, b)| (a - b).abs())
+            .fold(0.0, f64::max);
+        assert!(worst < 1e-9, "{method:?} vs tight dopri5: {worst:e} m");
+        assert!(
+            r.summary.steps * 3 < dopri5.summary.steps,
+            "{method:?} {} steps, dopri5 {}",
+            r.summary.steps,
+            dopri5.summary.steps
+        );
+        // RODAS4 takes every step; auto found the contact stiff (in its stick phases) and
+        // took RODAS4 steps there.
+        let (implicit, switched) = match method {
+            M::Rodas4 => (r.summary.implicit_steps == r.summary.steps, true),
+            _ => (r.summary.implicit_steps > 0, r.summary.method_switches > 0),
+        };
+        assert!(
+            implicit && switched,
+            "{method:?}: {} of {} steps implicit, {} switches",
+            r.summary.implicit_steps,
+            r.summary.steps,
+            r.summary.method_switches
+        );
+    }
+}
+
+fn auto(rtol: f64) -> Integrator {
+    Integrator::new(
+        Method::Auto {
+            rtol,
+            atol: rtol,
+            max_step: 0.1,
+        },
+        10_000_000,
+    )
+}
+
+/// `auto` on a problem that is stiff, then not: y' = -L(t) (y - sin t) + cos t with
+/// L = 1e5 exp(-10 t) (y = sin t for every L). It starts explicit, finds the steps
+/// stability-bound and switches to RODAS4, and switches back once L has decayed (h L < 6 for
+/// five steps): two switches, an error like either method's alone, and far fewer steps
+/// than Dormand-Prince alone. On the (non-stiff) oscillator it never leaves Dormand-Prince.
+#[test]
+fn auto_switches_to_rodas4_while_stiff_and_back() {
+    let ode = Scalar(|t: f64, y: f64| -1e5 * (-10.0 * t).exp() * (y - t.sin()) + t.cos());
+    let run = |mut integ: Integrator| {
+        let (mut t, mut y) = (0.0, [0.0; 8]);
+        integ.advance(&ode, &mut t, &mut y, 3.0, None).unwrap();
+        ((y[0] - 3f64.sin()).abs(), integ.stats)
+    };
+    let (e_auto, st) = run(auto(1e-8));
+    let (e_dp, st_dp) = run(Integrator::new(
+        Method::Dopri5 {
+            rtol: 1e-8,
+            atol: 1e-8,
+            max_step: 0.1,
+        },
+        10_000_000,
+    ));
+    assert_eq!(st.switches, 2, "{st:?}");
     assert!(
-        r.summary.steps * 3 < dopri5.summary.steps,
-        "rodas4 {} steps, dopri5 {}",
-        r.summary.steps,
-        dopri5.summary.steps
+        st.implicit_steps > 0 && st.implicit_steps < st.steps,
+        "{st:?}"
+    );
+    assert!(e_auto < 1e-7, "auto error {e_auto:e}");
+    assert!(e_dp < 1e-7, "dopri5 error {e_dp:e}");
+    assert!(st.steps * 5 < st_dp.steps, "auto {st:?}, dopri5 {st_dp:?}");
+
+    let osc = Oscillator { w: 3.0 };
+    let mut integ = auto(1e-8);
+    let (mut t, mut y) = (0.0, [1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0]);
+    integ.advance(&osc, &mut t, &mut y, 5.0, None).unwrap();
+    assert_eq!((integ.stats.switches, integ.stats.implicit_steps), (0, 0));
+    assert_eq!(
+        integ.stats.evaluations,
+        1 + 6 * (integ.stats.steps + integ.stats.rejected),
+        "auto costs Dormand-Prince's evaluations while it is explicit"
     );
 }
