@@ -8,6 +8,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::error::{Result, SimError};
 use crate::profile::{self, DesignPlant};
+use crate::runner;
 use crate::spec::{
     self, ActuatorSpec, ControlLaw, ControllerSpec, DatabaseSource, DesignKind, FrictionPair,
     FrictionSpec, GridSpec, IntegratorSpec, JobSpec, MotionBlock, PlannerSpec, PlantSpec,
@@ -111,25 +112,6 @@ pub struct Database {
     pub contrarium: Vec<Row>,
 }
 
-/// The closed-form inputs for a plant and its ground friction.
-pub fn design_plant(
-    plant: &PlantSpec,
-    ground: &FrictionSpec,
-    actuator: Option<&ActuatorSpec>,
-) -> DesignPlant {
-    let (mu, mu_static) = ground.coefficients();
-    DesignPlant {
-        shell_mass: plant.capsule_mass,
-        inner_mass: plant.inner_mass,
-        half_stroke: plant.half_stroke,
-        end_stop: plant.end_stop(),
-        ground_load: plant.ground_normal_load(),
-        mu,
-        mu_static,
-        max_acceleration: actuator.map(|a| a.max_acceleration),
-    }
-}
-
 /// Watches a database build; shared by the rows that run in parallel.
 pub trait BuildObserver: Sync {
     /// Called after each row with the integration steps it took (0 for analytic rows).
@@ -149,7 +131,7 @@ pub fn build(spec: &DatabaseSpec) -> Result<Database> {
 
 /// [`build`], reporting each row to `observer`, which may stop the build.
 pub fn build_observed(spec: &DatabaseSpec, observer: &dyn BuildObserver) -> Result<Database> {
-    let dp = design_plant(&spec.plant, &spec.friction.ground, Some(&spec.actuator));
+    let dp = profile::design_plant(&spec.plant, &spec.friction.ground, Some(&spec.actuator));
     let grid = |g: &GridSpec, profile: ProfileKind| -> Vec<(f64, f64, Vec<f64>, ProfileKind)> {
         let (ns, nb) = (spec::grid_count(g.small), spec::grid_count(g.big));
         let mut out = Vec::with_capacity(ns * nb);
@@ -268,7 +250,7 @@ fn simulated_row(
         },
     }
     .normalize()?;
-    let r = crate::simulate::simulate(&job).map_err(|e| match e {
+    let r = runner::run_motion(&job, &mut ()).map_err(|e| match e {
         SimError::NonFinite { t, state, what } => SimError::NonFinite {
             t,
             state,

@@ -6,9 +6,8 @@
 //! plus a separator), every cycle, segment or event record about [`BYTES_PER_RECORD`].
 //! The in-memory and stored forms (8 bytes a value) are smaller.
 
-use crate::database;
 use crate::profile;
-use crate::simulate::nominal_duration;
+use crate::runner::nominal_duration;
 use crate::spec::{FrictionSpec, GridSpec, JobSpec, ProfileKind, grid_count, grid_value};
 
 /// Bytes of one series value in the served JSON document (upper bound).
@@ -59,7 +58,7 @@ pub fn estimate(spec: &JobSpec) -> Footprint {
         }
         (None, Some(blocks)) => {
             let dp =
-                database::design_plant(&spec.plant, &spec.friction.ground, Some(&spec.actuator));
+                profile::design_plant(&spec.plant, &spec.friction.ground, Some(&spec.actuator));
             let mut left = duration;
             let mut n = 0u64;
             for b in blocks {
@@ -86,7 +85,7 @@ pub fn estimate(spec: &JobSpec) -> Footprint {
 
 /// The shortest cycle [s] of a grid: its strongest corner (largest magnitudes).
 fn shortest_cycle(spec: &JobSpec, g: &GridSpec, utorque: bool) -> f64 {
-    let dp = database::design_plant(&spec.plant, &spec.friction.ground, Some(&spec.actuator));
+    let dp = profile::design_plant(&spec.plant, &spec.friction.ground, Some(&spec.actuator));
     let (s, b) = (
         grid_value(g.small, grid_count(g.small) - 1),
         grid_value(g.big, grid_count(g.big) - 1),

@@ -5,7 +5,12 @@
 //! sliding velocity exactly zero (up to the break-away level F_s). That is why no sgn
 //! function appears here: the sliding direction comes from the mode, not from the sign of a
 //! velocity that is zero up to rounding. LuGre is smooth and carries a bristle state z.
+//!
+//! Each law is written once, generic over [`Scalar`]: the hybrid model evaluates it in `f64`
+//! with the exact |v| and the mode's direction, the linearization in dual numbers with the
+//! smooth sign of (3.35) in their place.
 
+use crate::scalar::Scalar;
 use crate::spec::FrictionSpec;
 
 /// A contact's friction law in forces [N] (levels already multiplied by the normal load).
@@ -101,16 +106,26 @@ impl Law {
     /// Sliding force [N] of a Coulomb/Stribeck contact sliding in direction `dir` (+1/-1)
     /// at velocity v [m/s]. The magnitude uses |v|, the sign comes from the mode.
     pub fn sliding_force(&self, v: f64, dir: f64) -> f64 {
+        self.sliding(v, v.abs(), dir)
+    }
+
+    /// The Coulomb/Stribeck sliding force [N], `dir` F(speed) + viscous v, at velocity v
+    /// [m/s] with `speed` = |v| [m/s] and `dir` = sgn(v) as the caller defines them (exact in
+    /// the hybrid model, smooth in the linearization). 0 for the other laws.
+    pub fn sliding<T: Scalar>(&self, v: T, speed: T, dir: T) -> T {
         match *self {
-            Law::Coulomb { fc, .. } => dir * fc,
+            Law::Coulomb { fc, .. } => dir * T::c(fc),
             Law::Stribeck {
                 fc,
                 fs,
                 vs,
                 delta,
                 viscous,
-            } => dir * (fc + (fs - fc) * (-(v.abs() / vs).powf(delta)).exp()) + viscous * v,
-            Law::None | Law::Lugre { .. } => 0.0,
+            } => {
+                dir * (T::c(fc) + T::c(fs - fc) * (-(speed / T::c(vs)).powf(delta)).exp())
+                    + T::c(viscous) * v
+            }
+            Law::None | Law::Lugre { .. } => T::c(0.0),
         }
     }
 
@@ -118,22 +133,31 @@ impl Law {
     ///
     /// The thesis multiplies F_c by sgn(v) here ((3.13), (3.16), (3.21), (3.26)); that makes
     /// g negative for v < 0 and the bristle state diverge. g is a level, not a signed force.
-    pub fn lugre_g(&self, v: f64) -> f64 {
+    pub fn lugre_g<T: Scalar>(&self, v: T) -> T {
         match *self {
-            Law::Lugre { fc, fs, vs, .. } => fc + (fs - fc) * (-(v / vs) * (v / vs)).exp(),
-            _ => 0.0,
+            Law::Lugre { fc, fs, vs, .. } => {
+                let r = v / T::c(vs);
+                T::c(fc) + T::c(fs - fc) * (-r * r).exp()
+            }
+            _ => T::c(0.0),
         }
     }
 
     /// LuGre (force [N], dz/dt [m/s]) at sliding velocity v [m/s] and bristle deflection z [m]:
     /// z' = v - sigma0 |v| z / g(v), f = sigma0 z + sigma1 z' + sigma2 v.
     pub fn lugre(&self, v: f64, z: f64) -> (f64, f64) {
+        self.lugre_with(v, v.abs(), z)
+    }
+
+    /// [`Law::lugre`] with `speed` = |v| [m/s] as the caller defines it. (0, 0) for the other
+    /// laws.
+    pub fn lugre_with<T: Scalar>(&self, v: T, speed: T, z: T) -> (T, T) {
         match *self {
             Law::Lugre { s0, s1, s2, .. } => {
-                let zdot = v - s0 * v.abs() * z / self.lugre_g(v);
-                (s0 * z + s1 * zdot + s2 * v, zdot)
+                let zdot = v - T::c(s0) * speed * z / self.lugre_g(v);
+                (T::c(s0) * z + T::c(s1) * zdot + T::c(s2) * v, zdot)
             }
-            _ => (0.0, 0.0),
+            _ => (T::c(0.0), T::c(0.0)),
         }
     }
 

@@ -19,6 +19,8 @@ pub mod model;
 pub mod planner;
 pub mod profile;
 pub mod result;
+mod runner;
+pub mod scalar;
 pub mod simulate;
 pub mod spec;
 

@@ -6,14 +6,13 @@
 //! differentiation (dual numbers) of that smooth model and reported with the largest
 //! deviation from central differences.
 
-use std::ops::{Add, Div, Mul, Neg, Sub};
-
 use nalgebra::DMatrix;
 use serde::{Deserialize, Serialize};
 
 use crate::bounds;
 use crate::error::Result;
 use crate::friction::Law;
+use crate::scalar::{Dual, Scalar};
 use crate::spec::{self, FrictionPair, FrictionSpec, PlantSpec};
 
 /// What to linearize, and where.
@@ -155,112 +154,18 @@ pub fn smooth_sign_slope(x: f64, k: f64) -> f64 {
     k * (1.0 - s * s) / (1.0 - x * x)
 }
 
-/// Numbers the smooth model is written over: f64 for values, Dual for derivatives.
-trait Scalar:
-    Copy
-    + Add<Output = Self>
-    + Sub<Output = Self>
-    + Mul<Output = Self>
-    + Div<Output = Self>
-    + Neg<Output = Self>
-{
-    fn c(v: f64) -> Self;
-    fn exp(self) -> Self;
-    fn powf(self, e: f64) -> Self;
+/// The smooth sign over the scalars the smooth model is written over.
+trait SmoothSign: Scalar {
     fn sgn_k(self, k: f64) -> Self;
 }
 
-impl Scalar for f64 {
-    fn c(v: f64) -> Self {
-        v
-    }
-    fn exp(self) -> Self {
-        f64::exp(self)
-    }
-    fn powf(self, e: f64) -> Self {
-        f64::powf(self, e)
-    }
+impl SmoothSign for f64 {
     fn sgn_k(self, k: f64) -> Self {
         smooth_sign(self, k)
     }
 }
 
-/// A forward-mode dual number re + du eps, eps^2 = 0.
-#[derive(Debug, Clone, Copy, PartialEq)]
-struct Dual {
-    re: f64,
-    du: f64,
-}
-
-impl Add for Dual {
-    type Output = Dual;
-    fn add(self, o: Dual) -> Dual {
-        Dual {
-            re: self.re + o.re,
-            du: self.du + o.du,
-        }
-    }
-}
-impl Sub for Dual {
-    type Output = Dual;
-    fn sub(self, o: Dual) -> Dual {
-        Dual {
-            re: self.re - o.re,
-            du: self.du - o.du,
-        }
-    }
-}
-impl Mul for Dual {
-    type Output = Dual;
-    fn mul(self, o: Dual) -> Dual {
-        Dual {
-            re: self.re * o.re,
-            du: self.du * o.re + self.re * o.du,
-        }
-    }
-}
-impl Div for Dual {
-    type Output = Dual;
-    fn div(self, o: Dual) -> Dual {
-        Dual {
-            re: self.re / o.re,
-            du: (self.du * o.re - self.re * o.du) / (o.re * o.re),
-        }
-    }
-}
-impl Neg for Dual {
-    type Output = Dual;
-    fn neg(self) -> Dual {
-        Dual {
-            re: -self.re,
-            du: -self.du,
-        }
-    }
-}
-
-impl Scalar for Dual {
-    fn c(v: f64) -> Self {
-        Dual { re: v, du: 0.0 }
-    }
-    fn exp(self) -> Self {
-        let e = self.re.exp();
-        Dual {
-            re: e,
-            du: e * self.du,
-        }
-    }
-    fn powf(self, e: f64) -> Self {
-        // x^e at x = 0 (|v| at rest): slope 0 for e > 1, 1 for e = 1.
-        let du = if self.re == 0.0 {
-            if e > 1.0 { 0.0 } else { self.du }
-        } else {
-            e * self.re.powf(e - 1.0) * self.du
-        };
-        Dual {
-            re: self.re.powf(e),
-            du,
-        }
-    }
+impl SmoothSign for Dual {
     fn sgn_k(self, k: f64) -> Self {
         Dual {
             re: smooth_sign(self.re, k),
@@ -269,35 +174,14 @@ impl Scalar for Dual {
     }
 }
 
-/// (force, dz/dt) of one contact at sliding velocity v and bristle z, smooth version.
-fn contact<T: Scalar>(law: &Law, v: T, z: T, k: f64) -> (T, T) {
-    let abs = |x: T| x * x.sgn_k(k);
-    match *law {
-        Law::None => (T::c(0.0), T::c(0.0)),
-        Law::Coulomb { fc, .. } => (T::c(fc) * v.sgn_k(k), T::c(0.0)),
-        Law::Stribeck {
-            fc,
-            fs,
-            vs,
-            delta,
-            viscous,
-        } => {
-            let level = T::c(fc) + T::c(fs - fc) * (-(abs(v) / T::c(vs)).powf(delta)).exp();
-            (v.sgn_k(k) * level + T::c(viscous) * v, T::c(0.0))
-        }
-        Law::Lugre {
-            fc,
-            fs,
-            vs,
-            s0,
-            s1,
-            s2,
-        } => {
-            let r = v / T::c(vs);
-            let g = T::c(fc) + T::c(fs - fc) * (-(r * r)).exp();
-            let zdot = v - T::c(s0) * abs(v) * z / g;
-            (T::c(s0) * z + T::c(s1) * zdot + T::c(s2) * v, zdot)
-        }
+/// (force, dz/dt) of one contact at sliding velocity v and bristle z, smooth version: the
+/// laws of `friction` with sgn_k(v) for the direction and v sgn_k(v) for |v| (3.36).
+fn contact<T: SmoothSign>(law: &Law, v: T, z: T, k: f64) -> (T, T) {
+    let dir = v.sgn_k(k);
+    let speed = v * dir;
+    match law {
+        Law::Lugre { .. } => law.lugre_with(v, speed, z),
+        _ => (law.sliding(v, speed, dir), T::c(0.0)),
     }
 }
 
@@ -323,7 +207,7 @@ impl Smooth {
     }
 
     /// Right-hand side over the reduced state (only the bristles that exist).
-    fn rhs<T: Scalar>(&self, x: &[T], u: T) -> Vec<T> {
+    fn rhs<T: SmoothSign>(&self, x: &[T], u: T) -> Vec<T> {
         let lg = self.ground.is_lugre();
         let li = self.inner.is_lugre();
         let (vm_i, zg_i) = (1, 2);

@@ -8,7 +8,7 @@
 
 use serde::{Deserialize, Serialize};
 
-use crate::spec::{DesignKind, ProfileKind};
+use crate::spec::{ActuatorSpec, DesignKind, FrictionSpec, PlantSpec, ProfileKind};
 
 /// What the closed forms need to know about the plant.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -91,6 +91,25 @@ impl Design {
             t = t_end;
         }
         out
+    }
+}
+
+/// The closed-form inputs for a plant and its ground friction.
+pub fn design_plant(
+    plant: &PlantSpec,
+    ground: &FrictionSpec,
+    actuator: Option<&ActuatorSpec>,
+) -> DesignPlant {
+    let (mu, mu_static) = ground.coefficients();
+    DesignPlant {
+        shell_mass: plant.capsule_mass,
+        inner_mass: plant.inner_mass,
+        half_stroke: plant.half_stroke,
+        end_stop: plant.end_stop(),
+        ground_load: plant.ground_normal_load(),
+        mu,
+        mu_static,
+        max_acceleration: actuator.map(|a| a.max_acceleration),
     }
 }
 
@@ -345,11 +364,11 @@ fn check_common(p: &DesignPlant, d: &mut Design) {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct DesignSpec {
-    pub plant: crate::spec::PlantSpec,
+    pub plant: PlantSpec,
     /// The job's friction block; only `ground` enters the closed forms.
     pub friction: DesignFriction,
     #[serde(default)]
-    pub actuator: crate::spec::ActuatorSpec,
+    pub actuator: ActuatorSpec,
     pub profile: ProfileKind,
     /// Step magnitudes [m/s^2]: four for utorque, two for contrarium.
     pub accelerations: Vec<f64>,
@@ -364,9 +383,9 @@ pub struct DesignSpec {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct DesignFriction {
-    pub ground: crate::spec::FrictionSpec,
+    pub ground: FrictionSpec,
     #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub inner: Option<crate::spec::FrictionSpec>,
+    pub inner: Option<FrictionSpec>,
 }
 
 impl DesignSpec {
@@ -397,8 +416,7 @@ impl DesignSpec {
 
     /// Designs the cycle of a normalized spec.
     pub fn run(&self) -> Design {
-        let dp =
-            crate::database::design_plant(&self.plant, &self.friction.ground, Some(&self.actuator));
+        let dp = design_plant(&self.plant, &self.friction.ground, Some(&self.actuator));
         let mut d = design(
             &dp,
             self.profile,
@@ -406,10 +424,7 @@ impl DesignSpec {
             self.design,
             self.start_relative_position,
         );
-        if !matches!(
-            self.friction.ground,
-            crate::spec::FrictionSpec::Coulomb { .. }
-        ) {
+        if !matches!(self.friction.ground, FrictionSpec::Coulomb { .. }) {
             d.warnings.push(format!(
                 "the closed forms assume Coulomb ground friction; mu and mu_static of the {} law were used",
                 self.friction.ground.model_name()

@@ -624,13 +624,13 @@ pub struct IntegratorSpec {
     /// RK4 step [s]. Default 2e-5 (docs/integrator.md).
     #[serde(default = "default_dt")]
     pub dt: f64,
-    /// Relative tolerance of dopri5 and rodas4 [-]. Default 1e-8.
+    /// Relative tolerance of the adaptive methods (auto, dopri5, rodas4) [-]. Default 1e-8.
     #[serde(default = "default_rtol")]
     pub rtol: f64,
-    /// Absolute tolerance of dopri5 and rodas4 [SI units of each state]. Default 1e-10.
+    /// Absolute tolerance of the adaptive methods [SI units of each state]. Default 1e-10.
     #[serde(default = "default_atol")]
     pub atol: f64,
-    /// Largest dopri5 and rodas4 step [s]. Default 1e-2.
+    /// Largest step of the adaptive methods [s]. Default 1e-2.
     #[serde(default = "default_max_step")]
     pub max_step: f64,
     /// Sampling interval of the stored series [s]. Default 1e-3.

@@ -8,6 +8,7 @@ mod common;
 mod determinism;
 mod friction;
 mod integrator;
+mod layers;
 mod linearization;
 mod planning;
 mod profiles;

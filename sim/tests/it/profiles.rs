@@ -1,7 +1,7 @@
 //! Closed-form cycles (3.48)-(3.60), (4.1)-(4.9) against the event-located simulator.
 
-use capsubot_sim::database::design_plant;
 use capsubot_sim::profile::design;
+use capsubot_sim::profile::design_plant;
 use capsubot_sim::simulate;
 use capsubot_sim::spec::*;
 

@@ -1,0 +1,80 @@
+//! The core's modules depend on each other in one direction: each uses only the modules
+//! listed before it in `LAYERS` (read from the sources, so a new `crate::` reference that
+//! points upwards, or a new module left out of the list, fails here).
+
+/// From the bottom up. `lib` (the facade) may use everything.
+const LAYERS: &[&str] = &[
+    "error",
+    "bounds",
+    "spec",
+    "scalar",
+    "result",
+    "friction",
+    "model",
+    "integrate",
+    "profile",
+    "runner",
+    "database",
+    "planner",
+    "footprint",
+    "linearize",
+    "simulate",
+];
+
+/// The modules a source file names as `crate::<module>`.
+fn uses(text: &str) -> Vec<String> {
+    let mut out = Vec::new();
+    for (i, _) in text.match_indices("crate::") {
+        let rest = &text[i + "crate::".len()..];
+        let name: String = rest
+            .chars()
+            .take_while(|c| c.is_ascii_lowercase() || *c == '_')
+            .collect();
+        // `crate::Result` and the like are the facade's re-exports of `error`.
+        let name = if name.is_empty() {
+            "error".into()
+        } else {
+            name
+        };
+        if !out.contains(&name) {
+            out.push(name);
+        }
+    }
+    out
+}
+
+#[test]
+fn modules_depend_on_each_other_in_one_direction() {
+    let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("src");
+    let mut seen = Vec::new();
+    for entry in std::fs::read_dir(&dir).unwrap() {
+        let path = entry.unwrap().path();
+        let module = path.file_stem().unwrap().to_str().unwrap().to_string();
+        if module == "lib" {
+            continue;
+        }
+        let level = LAYERS
+            .iter()
+            .position(|m| *m == module)
+            .unwrap_or_else(|| panic!("module {module} is not in LAYERS"));
+        for used in uses(&std::fs::read_to_string(&path).unwrap()) {
+            if used == module {
+                continue;
+            }
+            let at = LAYERS
+                .iter()
+                .position(|m| *m == used)
+                .unwrap_or_else(|| panic!("{module} uses unknown module {used}"));
+            assert!(
+                at < level,
+                "{module} uses {used}, which is above it in LAYERS"
+            );
+        }
+        seen.push(module);
+    }
+    assert_eq!(
+        seen.len(),
+        LAYERS.len(),
+        "every listed module exists: {seen:?}"
+    );
+}
