@@ -1,8 +1,9 @@
 //! The server's error type, and the one place where it maps to HTTP statuses and gRPC codes.
+//! HTTP errors are RFC 9457 problem documents (`application/problem+json`) whose `type` names
+//! one of a closed set of problems, each documented at its own URL (`/problems/{slug}`).
 //! 5xx answers stay generic; the real error is logged inside the request's span.
 
-use axum::Json;
-use axum::http::StatusCode;
+use axum::http::{HeaderValue, StatusCode, header};
 use axum::response::{IntoResponse, Response};
 use capsubot_sim::SimError;
 use serde_json::json;
@@ -81,17 +82,21 @@ impl ApiError {
         )
     }
 
-    fn status(&self) -> StatusCode {
+    fn problem(&self) -> Problem {
         match self {
-            ApiError::InvalidArgument { .. } => StatusCode::BAD_REQUEST,
-            ApiError::NotFound(_) => StatusCode::NOT_FOUND,
-            ApiError::QueueFull { .. } => StatusCode::TOO_MANY_REQUESTS,
-            ApiError::Unauthenticated => StatusCode::UNAUTHORIZED,
-            ApiError::Conflict(_) => StatusCode::CONFLICT,
-            ApiError::Unavailable => StatusCode::SERVICE_UNAVAILABLE,
-            ApiError::Internal(_) | ApiError::Deterministic(_) => StatusCode::INTERNAL_SERVER_ERROR,
-            ApiError::UnsupportedMediaType(_) => StatusCode::UNSUPPORTED_MEDIA_TYPE,
+            ApiError::InvalidArgument { .. } => Problem::InvalidArgument,
+            ApiError::NotFound(_) => Problem::NotFound,
+            ApiError::QueueFull { .. } => Problem::QueueFull,
+            ApiError::Unauthenticated => Problem::Unauthenticated,
+            ApiError::Conflict(_) => Problem::Conflict,
+            ApiError::Unavailable => Problem::Unavailable,
+            ApiError::Internal(_) | ApiError::Deterministic(_) => Problem::Internal,
+            ApiError::UnsupportedMediaType(_) => Problem::UnsupportedMediaType,
         }
+    }
+
+    fn status(&self) -> StatusCode {
+        self.problem().status()
     }
 
     /// What the client may see: everything but internal details.
@@ -110,14 +115,15 @@ impl ApiError {
 }
 
 impl ApiError {
-    /// The error as an HTTP body, `{"error": {code, message[, field, reason]}}`: the whole
-    /// answer of a failed request, or one entry of a batch answer.
+    /// The error as an RFC 9457 problem document: `type`, `title`, `status`, `detail`, and
+    /// for bad input the extension members `field` (the JSON path) and `reason`. The whole
+    /// body of a failed request, or the `error` of one entry of a batch answer.
     pub fn body(&self) -> serde_json::Value {
         self.log();
-        let mut body = json!({ "error": { "code": self.status().as_u16(), "message": self.public_message() } });
+        let mut body = self.problem().document(&self.public_message());
         if let ApiError::InvalidArgument { field, reason } = self {
-            body["error"]["field"] = json!(field);
-            body["error"]["reason"] = json!(reason);
+            body["field"] = json!(field);
+            body["reason"] = json!(reason);
         }
         body
     }
@@ -140,15 +146,177 @@ impl ApiError {
 
 impl IntoResponse for ApiError {
     fn into_response(self) -> Response {
-        let body = self.body();
-        let mut resp = (self.status(), Json(body)).into_response();
-        if matches!(self, ApiError::Unauthenticated) {
-            resp.headers_mut().insert(
-                "www-authenticate",
-                axum::http::HeaderValue::from_static("Bearer"),
-            );
+        let mut resp = problem_response(self.status(), &self.body());
+        let headers = resp.headers_mut();
+        match self {
+            ApiError::Unauthenticated => {
+                headers.insert(header::WWW_AUTHENTICATE, HeaderValue::from_static("Bearer"));
+            }
+            // The queue drains (or the replica restarts) within seconds.
+            ApiError::QueueFull { .. } | ApiError::Unavailable => {
+                headers.insert(header::RETRY_AFTER, HeaderValue::from_static("1"));
+            }
+            _ => {}
         }
         resp
+    }
+}
+
+/// A problem document as the whole answer, with its media type.
+pub(crate) fn problem_response(status: StatusCode, body: &serde_json::Value) -> Response {
+    (
+        status,
+        [(header::CONTENT_TYPE, PROBLEM_JSON)],
+        body.to_string(),
+    )
+        .into_response()
+}
+
+/// The media type of RFC 9457 problem documents.
+pub(crate) const PROBLEM_JSON: &str = "application/problem+json";
+
+/// The closed set of problems an HTTP answer reports: the `type` of its problem document.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Problem {
+    InvalidArgument,
+    Unauthenticated,
+    NotFound,
+    MethodNotAllowed,
+    Conflict,
+    PayloadTooLarge,
+    UnsupportedMediaType,
+    QueueFull,
+    Internal,
+    Unavailable,
+}
+
+impl Problem {
+    pub const ALL: [Problem; 10] = [
+        Problem::InvalidArgument,
+        Problem::Unauthenticated,
+        Problem::NotFound,
+        Problem::MethodNotAllowed,
+        Problem::Conflict,
+        Problem::PayloadTooLarge,
+        Problem::UnsupportedMediaType,
+        Problem::QueueFull,
+        Problem::Internal,
+        Problem::Unavailable,
+    ];
+
+    /// The last path segment of the problem's `type` URL.
+    pub fn slug(self) -> &'static str {
+        match self {
+            Problem::InvalidArgument => "invalid-argument",
+            Problem::Unauthenticated => "unauthenticated",
+            Problem::NotFound => "not-found",
+            Problem::MethodNotAllowed => "method-not-allowed",
+            Problem::Conflict => "conflict",
+            Problem::PayloadTooLarge => "payload-too-large",
+            Problem::UnsupportedMediaType => "unsupported-media-type",
+            Problem::QueueFull => "queue-full",
+            Problem::Internal => "internal",
+            Problem::Unavailable => "unavailable",
+        }
+    }
+
+    pub fn from_slug(slug: &str) -> Option<Problem> {
+        Problem::ALL.into_iter().find(|p| p.slug() == slug)
+    }
+
+    /// The `type` member: a URL of this server, resolved against the request's.
+    pub fn type_url(self) -> String {
+        format!("/problems/{}", self.slug())
+    }
+
+    pub fn title(self) -> &'static str {
+        match self {
+            Problem::InvalidArgument => "Invalid argument",
+            Problem::Unauthenticated => "Unauthenticated",
+            Problem::NotFound => "Not found",
+            Problem::MethodNotAllowed => "Method not allowed",
+            Problem::Conflict => "Conflict",
+            Problem::PayloadTooLarge => "Payload too large",
+            Problem::UnsupportedMediaType => "Unsupported media type",
+            Problem::QueueFull => "Queue full",
+            Problem::Internal => "Internal error",
+            Problem::Unavailable => "Unavailable",
+        }
+    }
+
+    pub fn status(self) -> StatusCode {
+        match self {
+            Problem::InvalidArgument => StatusCode::BAD_REQUEST,
+            Problem::Unauthenticated => StatusCode::UNAUTHORIZED,
+            Problem::NotFound => StatusCode::NOT_FOUND,
+            Problem::MethodNotAllowed => StatusCode::METHOD_NOT_ALLOWED,
+            Problem::Conflict => StatusCode::CONFLICT,
+            Problem::PayloadTooLarge => StatusCode::PAYLOAD_TOO_LARGE,
+            Problem::UnsupportedMediaType => StatusCode::UNSUPPORTED_MEDIA_TYPE,
+            Problem::QueueFull => StatusCode::TOO_MANY_REQUESTS,
+            Problem::Internal => StatusCode::INTERNAL_SERVER_ERROR,
+            Problem::Unavailable => StatusCode::SERVICE_UNAVAILABLE,
+        }
+    }
+
+    /// What the problem means and what to do about it (the page at its `type` URL).
+    pub fn description(self) -> &'static str {
+        match self {
+            Problem::InvalidArgument => {
+                "The request or its spec is invalid. `field` is the JSON path of the offending \
+                 value (for example `integrator.output_dt`, or `jobs[2].spec.plant.inner_mass` in a \
+                 batch) and `reason` says what is wrong with it. Nothing was stored. Fix the value \
+                 and send the request again."
+            }
+            Problem::Unauthenticated => {
+                "The request needs a bearer token (`Authorization: Bearer ...`), and none or a \
+                 wrong one was sent."
+            }
+            Problem::NotFound => "No such job, database, route or problem type.",
+            Problem::MethodNotAllowed => "The route exists, but not with this HTTP method.",
+            Problem::Conflict => {
+                "The resource is not in a state that allows this: a result of a job that has not \
+                 succeeded, an idempotency key sent before with another spec, a cancel of a \
+                 finished job."
+            }
+            Problem::PayloadTooLarge => {
+                "The body is larger than the server's limit (`--body-limit`)."
+            }
+            Problem::UnsupportedMediaType => "POST bodies under /v1 must be `application/json`.",
+            Problem::QueueFull => {
+                "The job queue is at its limit (`--queue-limit`); nothing was stored. Retry after \
+                 the `Retry-After` seconds."
+            }
+            Problem::Internal => {
+                "The server failed; the detail is in its log, in the span of this request."
+            }
+            Problem::Unavailable => {
+                "The server is shutting down or not ready; retry (another replica may answer)."
+            }
+        }
+    }
+
+    /// The problem document with this `detail` (and no extension members).
+    pub fn document(self, detail: &str) -> serde_json::Value {
+        json!({
+            "type": self.type_url(),
+            "title": self.title(),
+            "status": self.status().as_u16(),
+            "detail": detail,
+        })
+    }
+
+    /// The problem of an error status that was not answered with a problem document (the
+    /// framework's own rejections: body limit, method, unknown route).
+    pub fn of_status(status: StatusCode) -> Problem {
+        Problem::ALL
+            .into_iter()
+            .find(|p| p.status() == status)
+            .unwrap_or(if status.is_server_error() {
+                Problem::Internal
+            } else {
+                Problem::InvalidArgument
+            })
     }
 }
 
@@ -161,19 +329,20 @@ impl From<ApiError> for tonic::Status {
 
 pub type ApiResult<T> = Result<T, ApiError>;
 
-/// The body of every error answer (documentation type for the OpenAPI document).
+/// The body of every error answer: an RFC 9457 problem document, served as
+/// `application/problem+json` (documentation type for the OpenAPI document).
 #[derive(Debug, serde::Serialize, utoipa::ToSchema)]
 pub struct ErrorBody {
-    pub error: ErrorDetail,
-}
-
-#[derive(Debug, serde::Serialize, utoipa::ToSchema)]
-pub struct ErrorDetail {
+    /// The problem's URL, `/problems/{slug}` on this server, where it is described.
+    pub r#type: String,
+    /// The problem's short name.
+    pub title: String,
     /// The HTTP status.
-    pub code: u16,
-    pub message: String,
-    /// JSON path of the bad field (400 only).
+    pub status: u16,
+    /// What went wrong in this request.
+    pub detail: String,
+    /// JSON path of the bad field (invalid-argument only).
     pub field: Option<String>,
-    /// Why the field is bad (400 only).
+    /// Why the field is bad (invalid-argument only).
     pub reason: Option<String>,
 }

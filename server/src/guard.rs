@@ -25,10 +25,10 @@ fn is_open(path: &str) -> bool {
 }
 
 /// Calls that change state or build something: they need the bearer token whenever the
-/// server has one. (design and linearize only compute.)
+/// server has one. Every POST is one (jobs, batches, cancels, database builds, and whatever
+/// is added later) except the two that only compute and the sign-in form.
 fn is_mutation(method: &Method, path: &str) -> bool {
-    method == Method::POST
-        && (path == "/v1/jobs" || path.ends_with("/cancel") || path == "/v1/database")
+    method == Method::POST && !matches!(path, "/v1/design" | "/v1/linearize" | "/login")
 }
 
 pub async fn auth(State(state): State<AppState>, req: Request, next: Next) -> Response {

@@ -24,6 +24,8 @@ use crate::service::{
 };
 use crate::service::{JobPage, JobView};
 
+// The deprecated alias is routed on purpose (for one more version).
+#[allow(deprecated)]
 pub fn router(state: AppState) -> Router {
     let limit = state.config.body_limit;
     Router::new()
@@ -34,8 +36,10 @@ pub fn router(state: AppState) -> Router {
         .route("/v1/jobs/{id}/events", get(events))
         .route("/v1/jobs/{id}/cancel", post(cancel))
         .route("/v1/design", post(design))
-        .route("/v1/database", post(database))
-        .route("/v1/databases", get(list_databases))
+        .route("/v1/databases", post(database).get(list_databases))
+        // The singular path of earlier versions, kept as an alias for one version.
+        .route("/v1/database", post(database_alias))
+        .route("/problems/{slug}", get(problem_page))
         .route("/v1/databases/{key}", get(get_database))
         .route("/v1/linearize", post(linearize))
         .route("/healthz", get(healthz))
@@ -47,15 +51,84 @@ pub fn router(state: AppState) -> Router {
             get(crate::guard::login_page).post(crate::guard::login),
         )
         .merge(crate::dashboard::router())
+        .fallback(not_found)
         .layer(DefaultBodyLimit::max(limit))
+        .layer(middleware::from_fn(problems))
         .layer(middleware::from_fn(crate::guard::json_only))
         .layer(middleware::from_fn_with_state(
             state.clone(),
             crate::guard::auth,
         ))
         .layer(middleware::from_fn(crate::guard::security_headers))
+        // gzip or brotli as the client accepts (the default predicate leaves event streams,
+        // images and tiny bodies alone).
+        .layer(tower_http::compression::CompressionLayer::new())
         .layer(tower_http::trace::TraceLayer::new_for_http())
         .with_state(state)
+}
+
+async fn not_found(uri: axum::http::Uri) -> ApiError {
+    ApiError::NotFound(format!("route {}", uri.path()))
+}
+
+/// Answers that the framework made itself (a body over the limit, a method the route does
+/// not have) carry plain text or nothing; every error of the API is a problem document, so
+/// they are rewritten as one, their text kept as the `detail`. HTML pages (the dashboard's
+/// own 404) and problem documents pass unchanged.
+async fn problems(req: axum::extract::Request, next: middleware::Next) -> Response {
+    // The probes answer plain text, for load balancers.
+    let probe = matches!(req.uri().path(), "/healthz" | "/readyz");
+    let resp = next.run(req).await;
+    if probe {
+        return resp;
+    }
+    let status = resp.status();
+    if !(status.is_client_error() || status.is_server_error()) {
+        return resp;
+    }
+    let plain = resp
+        .headers()
+        .get(header::CONTENT_TYPE)
+        .and_then(|v| v.to_str().ok())
+        .is_none_or(|ct| ct.starts_with("text/plain"));
+    if !plain {
+        return resp;
+    }
+    let (parts, body) = resp.into_parts();
+    let text = axum::body::to_bytes(body, 64 * 1024)
+        .await
+        .unwrap_or_default();
+    let problem = crate::error::Problem::of_status(status);
+    let detail = String::from_utf8_lossy(&text).trim().to_string();
+    let detail = if detail.is_empty() {
+        problem.title().to_string()
+    } else {
+        detail
+    };
+    let mut out = crate::error::problem_response(status, &problem.document(&detail));
+    for (name, value) in &parts.headers {
+        if name != header::CONTENT_TYPE && name != header::CONTENT_LENGTH {
+            out.headers_mut().insert(name.clone(), value.clone());
+        }
+    }
+    out
+}
+
+/// The page a problem document's `type` points to.
+async fn problem_page(Path(slug): Path<String>) -> ApiResult<Response> {
+    let p = crate::error::Problem::from_slug(&slug)
+        .ok_or_else(|| ApiError::NotFound(format!("problem type {slug:?}")))?;
+    Ok((
+        [(header::CONTENT_TYPE, "text/plain; charset=utf-8")],
+        format!(
+            "{} ({} {})\n\n{}\n",
+            p.title(),
+            p.status().as_u16(),
+            p.status().canonical_reason().unwrap_or(""),
+            p.description()
+        ),
+    )
+        .into_response())
 }
 
 /// The whole HTTP surface of a `--role worker` replica: probes and metrics.
@@ -100,8 +173,8 @@ pub(crate) struct SubmitQuery {
            ("Idempotency-Key" = Option<String>, Header, description = "The same key returns the same job")),
     request_body(content = Object, description = "A capsubot job spec", content_type = "application/json"),
     responses((status = 202, description = "Queued", body = JobView), (status = 200, description = "An existing job (idempotency key or dedupe)", body = JobView),
-              (status = 400, description = "Invalid spec: error.field is the JSON path", body = ErrorBody), (status = 401, description = "Missing or wrong bearer token", body = ErrorBody),
-              (status = 409, description = "Idempotency key used with another spec", body = ErrorBody), (status = 429, description = "Queue full", body = ErrorBody)),
+              (status = 400, description = "Invalid spec: error.field is the JSON path", body = ErrorBody, content_type = "application/problem+json"), (status = 401, description = "Missing or wrong bearer token", body = ErrorBody, content_type = "application/problem+json"),
+              (status = 409, description = "Idempotency key used with another spec", body = ErrorBody, content_type = "application/problem+json"), (status = 429, description = "Queue full", body = ErrorBody, content_type = "application/problem+json")),
     security((), ("bearer" = [])))]
 pub(crate) async fn submit(
     State(state): State<AppState>,
@@ -178,16 +251,16 @@ pub(crate) struct BatchJob {
 /// Validate and queue several job specs at once.
 ///
 /// Answers 200 with one entry per job, in order: the job (with `existing`), or `{"error":
-/// {...}}` for a job that is invalid (`field` is its path in this body, e.g.
+/// problem}` (an RFC 9457 problem document) for a job that is invalid (`field` is its path in this body, e.g.
 /// `jobs[3].spec.integrator.dt`) or whose idempotency key was used with another spec. Valid
 /// jobs are queued in one transaction; when they do not fit in the queue the whole batch is
 /// refused (429) and nothing is stored.
 #[utoipa::path(post, path = "/v1/jobs:batch", tag = "jobs",
     request_body(content = BatchRequest, content_type = "application/json"),
     responses((status = 200, description = "One entry per job, in order: a job or an error"),
-              (status = 400, description = "Not a batch, or more jobs than max-batch-jobs", body = ErrorBody),
-              (status = 401, description = "Missing or wrong bearer token", body = ErrorBody),
-              (status = 429, description = "Queue full: nothing was stored", body = ErrorBody)),
+              (status = 400, description = "Not a batch, or more jobs than max-batch-jobs", body = ErrorBody, content_type = "application/problem+json"),
+              (status = 401, description = "Missing or wrong bearer token", body = ErrorBody, content_type = "application/problem+json"),
+              (status = 429, description = "Queue full: nothing was stored", body = ErrorBody, content_type = "application/problem+json")),
     security((), ("bearer" = [])))]
 pub(crate) async fn submit_batch(
     State(state): State<AppState>,
@@ -227,7 +300,7 @@ pub(crate) async fn submit_batch(
                 v["existing"] = json!(existing);
                 Ok(v)
             }
-            Err(e) => Ok(e.body()),
+            Err(e) => Ok(json!({ "error": e.body() })),
         })
         .collect::<ApiResult<Vec<_>>>()?;
     Ok(Json(json!({ "jobs": jobs })).into_response())
@@ -246,7 +319,7 @@ pub(crate) struct ListQuery {
     params(("state" = Option<String>, Query, description = "queued, running, succeeded, failed or cancelled"),
            ("limit" = Option<i64>, Query, description = "Page size 1..=500, default 50"),
            ("cursor" = Option<String>, Query, description = "next_cursor of the previous page")),
-    responses((status = 200, description = "A page of jobs", body = JobPage), (status = 400, description = "Bad filter", body = ErrorBody)))]
+    responses((status = 200, description = "A page of jobs", body = JobPage), (status = 400, description = "Bad filter", body = ErrorBody, content_type = "application/problem+json")))]
 pub(crate) async fn list(
     State(state): State<AppState>,
     q: Result<Query<ListQuery>, QueryRejection>,
@@ -262,7 +335,7 @@ pub(crate) async fn list(
 
 /// A job with its normalized spec.
 #[utoipa::path(get, path = "/v1/jobs/{id}", tag = "jobs", params(("id" = String, Path, description = "Job id")),
-    responses((status = 200, description = "The job, with `spec`", body = JobView), (status = 404, description = "Unknown id", body = ErrorBody)))]
+    responses((status = 200, description = "The job, with `spec`", body = JobView), (status = 404, description = "Unknown id", body = ErrorBody, content_type = "application/problem+json")))]
 pub(crate) async fn get_job(
     State(state): State<AppState>,
     Path(id): Path<String>,
@@ -283,22 +356,45 @@ pub(crate) struct ResultQuery {
 /// The stored result: the same bytes `capsubot simulate` prints, or the series as CSV.
 #[utoipa::path(get, path = "/v1/jobs/{id}/result", tag = "jobs",
     params(("id" = String, Path, description = "Job id"), ("format" = Option<String>, Query, description = "json (default) or csv")),
-    responses((status = 200, description = "The result document (application/json) or the series (text/csv)"),
-              (status = 404, description = "Unknown id", body = ErrorBody), (status = 409, description = "The job has not succeeded", body = ErrorBody)))]
+    responses((status = 200, description = "The result document (application/json) or the series (text/csv), with an ETag and Cache-Control: immutable"),
+              (status = 304, description = "Not modified: If-None-Match named this result's ETag"),
+              (status = 404, description = "Unknown id", body = ErrorBody, content_type = "application/problem+json"), (status = 409, description = "The job has not succeeded", body = ErrorBody, content_type = "application/problem+json")))]
 pub(crate) async fn result(
     State(state): State<AppState>,
     Path(id): Path<String>,
+    headers: HeaderMap,
     q: Result<Query<ResultQuery>, QueryRejection>,
 ) -> ApiResult<Response> {
     let Query(q) = q.map_err(query_error)?;
     let format = ResultFormat::parse(q.format.as_deref())?;
+    // A succeeded job's result never changes, so one validator per (job, format, server
+    // version) is exact, and caches may keep it for good.
+    let etag = format!("\"{id}.{}.{}\"", format.name(), env!("CARGO_PKG_VERSION"));
+    let cache = if state.config.auth_reads {
+        "private, max-age=31536000, immutable"
+    } else {
+        "public, max-age=31536000, immutable"
+    };
+    let validators = [
+        (header::ETAG, etag.clone()),
+        (header::CACHE_CONTROL, cache.into()),
+    ];
+    if if_none_match(&headers, &etag) {
+        // Still answer 404/409 for a job that is gone or has no result.
+        state.result_ready(&id, format).await?;
+        return Ok((StatusCode::NOT_MODIFIED, validators).into_response());
+    }
     Ok(match state.result_body(&id, format).await? {
-        ResultBody::Json(bytes) => {
-            ([(header::CONTENT_TYPE, "application/json")], bytes).into_response()
-        }
+        ResultBody::Json(bytes) => (
+            validators,
+            [(header::CONTENT_TYPE, "application/json")],
+            bytes,
+        )
+            .into_response(),
         ResultBody::Csv(chunks) => {
             let stream = futures::stream::iter(chunks.map(|c| Ok::<_, Infallible>(Bytes::from(c))));
             (
+                validators,
                 [(header::CONTENT_TYPE, "text/csv; charset=utf-8")],
                 axum::body::Body::from_stream(stream),
             )
@@ -307,9 +403,20 @@ pub(crate) async fn result(
     })
 }
 
+/// Whether an `If-None-Match` header matches `etag` (weak comparison, RFC 9110 13.1.2).
+fn if_none_match(headers: &HeaderMap, etag: &str) -> bool {
+    headers
+        .get_all(header::IF_NONE_MATCH)
+        .iter()
+        .filter_map(|v| v.to_str().ok())
+        .flat_map(|v| v.split(','))
+        .map(str::trim)
+        .any(|t| t == "*" || t.strip_prefix("W/").unwrap_or(t) == etag)
+}
+
 /// Server-Sent Events: `snapshot`, then `started` / `progress`, then `finished`.
 #[utoipa::path(get, path = "/v1/jobs/{id}/events", tag = "jobs", params(("id" = String, Path, description = "Job id")),
-    responses((status = 200, description = "text/event-stream"), (status = 404, description = "Unknown id", body = ErrorBody)))]
+    responses((status = 200, description = "text/event-stream"), (status = 404, description = "Unknown id", body = ErrorBody, content_type = "application/problem+json")))]
 pub(crate) async fn events(
     State(state): State<AppState>,
     Path(id): Path<String>,
@@ -325,8 +432,8 @@ pub(crate) async fn events(
 
 /// Cancel a queued or running job (a finished job is returned unchanged).
 #[utoipa::path(post, path = "/v1/jobs/{id}/cancel", tag = "jobs", params(("id" = String, Path, description = "Job id")),
-    responses((status = 200, description = "The job", body = JobView), (status = 401, description = "Missing or wrong bearer token", body = ErrorBody),
-              (status = 404, description = "Unknown id", body = ErrorBody)),
+    responses((status = 200, description = "The job", body = JobView), (status = 401, description = "Missing or wrong bearer token", body = ErrorBody, content_type = "application/problem+json"),
+              (status = 404, description = "Unknown id", body = ErrorBody, content_type = "application/problem+json")),
     security((), ("bearer" = [])))]
 pub(crate) async fn cancel(
     State(state): State<AppState>,
@@ -342,7 +449,7 @@ fn json_text(s: String) -> Response {
 /// Design one profile cycle from the closed forms (body: a design spec).
 #[utoipa::path(post, path = "/v1/design", tag = "compute",
     request_body(content = Object, description = "A design spec", content_type = "application/json"),
-    responses((status = 200, description = "The design: durations, cycle_time, shell_stop_time, displacement, ..."), (status = 400, description = "Invalid spec", body = ErrorBody)))]
+    responses((status = 200, description = "The design: durations, cycle_time, shell_stop_time, displacement, ..."), (status = 400, description = "Invalid spec", body = ErrorBody, content_type = "application/problem+json")))]
 pub(crate) async fn design(State(state): State<AppState>, body: Bytes) -> ApiResult<Response> {
     Ok(json_text(state.design(body_text(&body)?).await?))
 }
@@ -350,19 +457,19 @@ pub(crate) async fn design(State(state): State<AppState>, body: Bytes) -> ApiRes
 /// Linearize the smooth-sign model (body: a linearization spec).
 #[utoipa::path(post, path = "/v1/linearize", tag = "compute",
     request_body(content = Object, description = "A linearization spec", content_type = "application/json"),
-    responses((status = 200, description = "A, B, C, D, eigenvalues, controllability"), (status = 400, description = "Invalid spec", body = ErrorBody)))]
+    responses((status = 200, description = "A, B, C, D, eigenvalues, controllability"), (status = 400, description = "Invalid spec", body = ErrorBody, content_type = "application/problem+json")))]
 pub(crate) async fn linearize(State(state): State<AppState>, body: Bytes) -> ApiResult<Response> {
     Ok(json_text(state.linearize(body_text(&body)?).await?))
 }
 
 /// Fetch the stored profile database for a database spec, or build it as a job (queued on the
 /// worker pool, cancellable, with progress) and wait for it up to `?wait=SECONDS`.
-#[utoipa::path(post, path = "/v1/database", tag = "databases",
+#[utoipa::path(post, path = "/v1/databases", tag = "databases",
     params(("wait" = Option<f64>, Query, description = "Most seconds to wait for a build, 0..=300, default 30")),
     request_body(content = Object, description = "A database spec", content_type = "application/json"),
     responses((status = 200, description = "The database"), (status = 202, description = "Still building: the database job", body = JobView),
-              (status = 400, description = "Invalid spec", body = ErrorBody), (status = 409, description = "The build failed or was cancelled", body = ErrorBody),
-              (status = 401, description = "Missing or wrong bearer token", body = ErrorBody)),
+              (status = 400, description = "Invalid spec", body = ErrorBody, content_type = "application/problem+json"), (status = 409, description = "The build failed or was cancelled", body = ErrorBody, content_type = "application/problem+json"),
+              (status = 401, description = "Missing or wrong bearer token", body = ErrorBody, content_type = "application/problem+json")),
     security((), ("bearer" = [])))]
 pub(crate) async fn database(
     State(state): State<AppState>,
@@ -382,6 +489,22 @@ pub(crate) async fn database(
     }
 }
 
+/// The singular path of earlier versions: the same operation as `POST /v1/databases`, kept
+/// as an alias for one version (removed in the next).
+#[utoipa::path(post, path = "/v1/database", tag = "databases",
+    params(("wait" = Option<f64>, Query, description = "Most seconds to wait for a build, 0..=300, default 30")),
+    request_body(content = Object, description = "A database spec", content_type = "application/json"),
+    responses((status = 200, description = "The database"), (status = 202, description = "Still building: the database job", body = JobView)),
+    security((), ("bearer" = [])))]
+#[deprecated = "POST /v1/databases"]
+pub(crate) async fn database_alias(
+    state: State<AppState>,
+    q: Result<Query<DatabaseQuery>, QueryRejection>,
+    body: Bytes,
+) -> ApiResult<Response> {
+    database(state, q, body).await
+}
+
 #[derive(Debug, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub(crate) struct DatabaseQuery {
@@ -397,7 +520,7 @@ pub(crate) async fn list_databases(State(state): State<AppState>) -> ApiResult<R
 
 /// A stored profile database.
 #[utoipa::path(get, path = "/v1/databases/{key}", tag = "databases", params(("key" = String, Path, description = "Database key")),
-    responses((status = 200, description = "The database"), (status = 404, description = "Unknown key", body = ErrorBody)))]
+    responses((status = 200, description = "The database"), (status = 404, description = "Unknown key", body = ErrorBody, content_type = "application/problem+json")))]
 pub(crate) async fn get_database(
     State(state): State<AppState>,
     Path(key): Path<String>,

@@ -5,19 +5,21 @@ use serde_json::Value;
 use utoipa::OpenApi;
 use utoipa::openapi::security::{HttpAuthScheme, HttpBuilder, SecurityScheme};
 
-use crate::error::{ErrorBody, ErrorDetail};
+use crate::error::ErrorBody;
 use crate::http;
 use crate::service::{JobPage, JobView};
 
+// The document lists the deprecated alias, marked as such.
+#[allow(deprecated)]
 #[derive(Debug, OpenApi)]
 #[openapi(
     info(title = "capsubot", description = "Capsule-robot simulation jobs. SI units. Specs: sim/src/spec.rs and README.md."),
     paths(
         http::submit, http::submit_batch, http::list, http::get_job, http::result, http::events, http::cancel, http::design,
-        http::database, http::list_databases, http::get_database, http::linearize, http::healthz, http::readyz,
+        http::database, http::database_alias, http::list_databases, http::get_database, http::linearize, http::healthz, http::readyz,
         http::metrics, http::openapi
     ),
-    components(schemas(JobView, JobPage, ErrorBody, ErrorDetail, http::BatchRequest, http::BatchJob)),
+    components(schemas(JobView, JobPage, ErrorBody, http::BatchRequest, http::BatchJob)),
     modifiers(&Bearer)
 )]
 pub struct ApiDoc;

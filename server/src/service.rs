@@ -160,6 +160,13 @@ impl ResultFormat {
             )),
         }
     }
+
+    pub fn name(self) -> &'static str {
+        match self {
+            ResultFormat::Json => "json",
+            ResultFormat::Csv => "csv",
+        }
+    }
 }
 
 /// A result as served.
@@ -446,10 +453,22 @@ impl Shared {
     /// A job's stored result as served: 404 for an unknown job, 409 while it has not
     /// succeeded. The JSON document is the stored bytes (no parsing); CSV is written from
     /// the stored columns in chunks. A database job's result is its database (JSON only).
-    pub async fn result_body(&self, id: &str, format: ResultFormat) -> ApiResult<ResultBody> {
+    /// Checks that job `id` has a result in `format` (the answer to a conditional request
+    /// that matched), without reading it.
+    pub async fn result_ready(&self, id: &str, format: ResultFormat) -> ApiResult<()> {
+        self.stored_result(id, format, false).await.map(|_| ())
+    }
+
+    /// The job's stored result row, checked: it exists, it succeeded, and it has `format`.
+    async fn stored_result(
+        &self,
+        id: &str,
+        format: ResultFormat,
+        document: bool,
+    ) -> ApiResult<crate::store::StoredResult> {
         let stored = self
             .store
-            .result_document(id, format == ResultFormat::Json)
+            .result_document(id, document)
             .await?
             .ok_or_else(|| ApiError::NotFound(format!("job {id}")))?;
         if stored.state != JobState::Succeeded {
@@ -458,13 +477,20 @@ impl Shared {
                 stored.state
             )));
         }
+        if stored.kind == JobKind::Database && format != ResultFormat::Json {
+            return Err(ApiError::invalid(
+                "format",
+                "a database job's result is JSON only, got \"csv\"",
+            ));
+        }
+        Ok(stored)
+    }
+
+    pub async fn result_body(&self, id: &str, format: ResultFormat) -> ApiResult<ResultBody> {
+        let stored = self
+            .stored_result(id, format, format == ResultFormat::Json)
+            .await?;
         if stored.kind == JobKind::Database {
-            if format != ResultFormat::Json {
-                return Err(ApiError::invalid(
-                    "format",
-                    "a database job's result is JSON only, got \"csv\"",
-                ));
-            }
             let body = self
                 .store
                 .get_database(&stored.spec_hash)

@@ -43,14 +43,14 @@ async fn a_batch_answers_each_job_in_order() {
     assert_eq!(jobs.len(), 6);
     assert_eq!(jobs[0]["name"], "a");
     assert_eq!(jobs[0]["existing"], false);
-    assert_eq!(jobs[1]["error"]["code"], 400);
+    assert_eq!(jobs[1]["error"]["status"], 400);
     assert_eq!(
         jobs[1]["error"]["field"], "jobs[1].spec.integrator.output_dt",
         "{}",
         jobs[1]
     );
     assert_eq!(jobs[2]["priority"], 5);
-    assert_eq!(jobs[3]["error"]["code"], 409, "{}", jobs[3]);
+    assert_eq!(jobs[3]["error"]["status"], 409, "{}", jobs[3]);
     assert_eq!(jobs[4]["id"], jobs[2]["id"]);
     assert_eq!(jobs[4]["existing"], true);
     assert_eq!(jobs[5]["error"]["field"], "jobs[5].priority", "{}", jobs[5]);
@@ -89,12 +89,9 @@ async fn a_batch_is_stored_whole_or_not_at_all() {
     let r = batch(&base, five).await;
     assert_eq!(r.status(), 400);
     let e: Value = r.json().await.unwrap();
-    assert_eq!(e["error"]["field"], "jobs", "{e}");
+    assert_eq!(e["field"], "jobs", "{e}");
     assert!(
-        e["error"]["reason"]
-            .as_str()
-            .unwrap()
-            .contains("max-batch-jobs"),
+        e["reason"].as_str().unwrap().contains("max-batch-jobs"),
         "{e}"
     );
     for (body, field) in [
@@ -107,7 +104,7 @@ async fn a_batch_is_stored_whole_or_not_at_all() {
         assert_eq!(r.status(), 400, "{body}");
         let e: Value = r.json().await.unwrap();
         assert!(
-            e["error"]["field"].as_str().unwrap().starts_with(field),
+            e["field"].as_str().unwrap().starts_with(field),
             "{body}: {e}"
         );
     }

@@ -48,8 +48,8 @@ async fn a_memory_bomb_is_refused_at_the_door_and_a_job_just_under_the_limit_run
     let s = start().await;
     let base = format!("http://{}", s.addr);
     let e = rejected(&base, memory_bomb()).await;
-    assert_eq!(e["error"]["field"], "integrator.output_dt", "{e}");
-    let reason = e["error"]["reason"].as_str().unwrap();
+    assert_eq!(e["field"], "integrator.output_dt", "{e}");
+    let reason = e["reason"].as_str().unwrap();
     assert!(
         reason.contains("13000001 samples x 10 columns")
             && reason.contains("max-result-bytes 268435456"),
@@ -81,7 +81,7 @@ async fn a_memory_bomb_is_refused_at_the_door_and_a_job_just_under_the_limit_run
         "the estimate bounds the served document"
     );
     let e = rejected(&base, over).await;
-    assert_eq!(e["error"]["field"], "integrator.output_dt", "{e}");
+    assert_eq!(e["field"], "integrator.output_dt", "{e}");
     let m = get(format!("{base}/metrics")).await.text().await.unwrap();
     assert!(m.contains("capsubot_jobs_rejected_limits_total 1\n"), "{m}");
     s.shutdown().await.unwrap();
@@ -99,20 +99,17 @@ async fn a_huge_grid_is_refused_at_submission_and_by_the_database_endpoint() {
         }),
     )
     .await;
-    assert_eq!(e["error"]["field"], "planner.utorque_grid", "{e}");
+    assert_eq!(e["field"], "planner.utorque_grid", "{e}");
     assert!(
-        e["error"]["reason"]
-            .as_str()
-            .unwrap()
-            .contains("1002274 rows")
-            && e["error"]["reason"]
+        e["reason"].as_str().unwrap().contains("1002274 rows")
+            && e["reason"]
                 .as_str()
                 .unwrap()
                 .contains("max-database-rows 100000"),
         "{e}"
     );
     let r = post_body(
-        format!("{base}/v1/database"),
+        format!("{base}/v1/databases"),
         edited("database_coulomb.json", |v| {
             v["utorque_grid"] = grid.clone()
         }),
@@ -120,7 +117,7 @@ async fn a_huge_grid_is_refused_at_submission_and_by_the_database_endpoint() {
     .await;
     assert_eq!(r.status(), 400);
     let e: Value = r.json().await.unwrap();
-    assert_eq!(e["error"]["field"], "utorque_grid", "{e}");
+    assert_eq!(e["field"], "utorque_grid", "{e}");
     assert_eq!(database_count(&base).await, 0, "nothing stored");
     s.shutdown().await.unwrap();
 }
@@ -133,9 +130,9 @@ async fn bad_documents_and_fields_are_named_and_nothing_is_stored() {
     // Trailing data.
     for body in [format!("{spec} xyz"), format!("{spec}{spec}")] {
         let e = rejected(&base, body).await;
-        assert_eq!(e["error"]["field"], "(document)");
+        assert_eq!(e["field"], "(document)");
         assert!(
-            e["error"]["reason"]
+            e["reason"]
                 .as_str()
                 .unwrap()
                 .starts_with("invalid JSON: trailing characters at line"),
@@ -150,7 +147,7 @@ async fn bad_documents_and_fields_are_named_and_nothing_is_stored() {
         }),
     )
     .await;
-    assert_eq!(e["error"]["field"], "friction.inner.mu", "{e}");
+    assert_eq!(e["field"], "friction.inner.mu", "{e}");
     // Absurd but finite values.
     for (ptr, field) in [
         ("/plant/capsule_mass", "plant.capsule_mass"),
@@ -164,13 +161,8 @@ async fn bad_documents_and_fields_are_named_and_nothing_is_stored() {
             }),
         )
         .await;
-        assert_eq!(e["error"]["field"], field, "{e}");
-        assert!(
-            e["error"]["reason"]
-                .as_str()
-                .unwrap()
-                .contains("must be within")
-        );
+        assert_eq!(e["field"], field, "{e}");
+        assert!(e["reason"].as_str().unwrap().contains("must be within"));
     }
     // Names are bounded.
     let e = rejected(
@@ -180,7 +172,7 @@ async fn bad_documents_and_fields_are_named_and_nothing_is_stored() {
         }),
     )
     .await;
-    assert_eq!(e["error"]["field"], "name", "{e}");
+    assert_eq!(e["field"], "name", "{e}");
     // Idempotency keys: visible ASCII, at most 200 characters.
     for key in ["clé", "a b", &"k".repeat(201)] {
         let r = http()
@@ -196,11 +188,11 @@ async fn bad_documents_and_fields_are_named_and_nothing_is_stored() {
         assert_eq!(r.status(), 400, "key {key:?}");
         let e: Value = r.json().await.unwrap();
         assert!(
-            e["error"]["field"]
+            e["field"]
                 .as_str()
                 .unwrap()
                 .eq_ignore_ascii_case("idempotency-key")
-                || e["error"]["field"] == "idempotency_key",
+                || e["field"] == "idempotency_key",
             "{e}"
         );
     }
@@ -210,7 +202,7 @@ async fn bad_documents_and_fields_are_named_and_nothing_is_stored() {
         "application/x-www-form-urlencoded",
         "multipart/form-data; boundary=x",
     ] {
-        for path in ["/v1/jobs", "/v1/design", "/v1/database", "/v1/linearize"] {
+        for path in ["/v1/jobs", "/v1/design", "/v1/databases", "/v1/linearize"] {
             let r = reqwest::Client::new()
                 .post(format!("{base}{path}"))
                 .header("content-type", ct)
@@ -413,13 +405,13 @@ async fn database_builds_are_jobs_with_progress_cancel_and_a_bounded_wait() {
     let s = start_with(|c| c.max_steps = 2_000_000_000).await;
     let base = format!("http://{}", s.addr);
     // wait=0: the build is queued as a job and answered at once with 202 and its id.
-    let r = post_body(format!("{base}/v1/database?wait=0"), slow_database()).await;
+    let r = post_body(format!("{base}/v1/databases?wait=0"), slow_database()).await;
     assert_eq!(r.status(), 202);
     let j: Value = r.json().await.unwrap();
     assert_eq!(j["kind"], "database", "{j}");
     let id = j["id"].as_str().unwrap().to_string();
     // The same request again joins the same job instead of building twice.
-    let again: Value = post_body(format!("{base}/v1/database?wait=0"), slow_database())
+    let again: Value = post_body(format!("{base}/v1/databases?wait=0"), slow_database())
         .await
         .json()
         .await
@@ -449,7 +441,7 @@ async fn database_builds_are_jobs_with_progress_cancel_and_a_bounded_wait() {
     assert_eq!(database_count(&base).await, 0, "nothing stored");
     // A bad wait is named.
     let r = post_body(
-        format!("{base}/v1/database?wait=301"),
+        format!("{base}/v1/databases?wait=301"),
         example("database_coulomb.json"),
     )
     .await;
@@ -459,7 +451,7 @@ async fn database_builds_are_jobs_with_progress_cancel_and_a_bounded_wait() {
     let small = edited("database_coulomb.json", |v| {
         v["source"] = json!("simulated")
     });
-    let r = post_body(format!("{base}/v1/database?wait=60"), small.clone()).await;
+    let r = post_body(format!("{base}/v1/databases?wait=60"), small.clone()).await;
     assert_eq!(r.status(), 200);
     let served: Value = r.json().await.unwrap();
     let spec = capsubot_sim::database::DatabaseSpec::from_json(&small)
@@ -498,10 +490,10 @@ async fn database_builds_are_jobs_with_progress_cancel_and_a_bounded_wait() {
 async fn a_simulated_database_over_max_steps_fails_without_being_stored() {
     let s = start_with(|c| c.max_steps = 1_000_000).await;
     let base = format!("http://{}", s.addr);
-    let r = post_body(format!("{base}/v1/database?wait=60"), slow_database()).await;
+    let r = post_body(format!("{base}/v1/databases?wait=60"), slow_database()).await;
     assert_eq!(r.status(), 409);
     let e: Value = r.json().await.unwrap();
-    let msg = e["error"]["message"].as_str().unwrap();
+    let msg = e["detail"].as_str().unwrap();
     assert!(
         msg.contains("failed") && msg.contains("max-steps 1000000"),
         "{e}"
@@ -538,7 +530,7 @@ async fn synchronous_submission_returns_the_finished_job_or_the_queued_one() {
     .await;
     assert_eq!(r.status(), 400);
     let e: Value = r.json().await.unwrap();
-    assert_eq!(e["error"]["field"], "wait");
+    assert_eq!(e["field"], "wait");
     // gRPC: the same with wait_seconds.
     let mut c = pb::simulation_client::SimulationClient::connect(base.clone())
         .await

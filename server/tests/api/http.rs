@@ -114,11 +114,8 @@ async fn invalid_specs_are_rejected_with_the_field_and_nothing_is_stored() {
         let r = post_body(format!("{base}/v1/jobs"), body).await;
         assert_eq!(r.status(), 400);
         let e: Value = r.json().await.unwrap();
-        assert_eq!(e["error"]["field"], field, "{e}");
-        assert!(
-            e["error"]["message"].as_str().unwrap().starts_with(field),
-            "{e}"
-        );
+        assert_eq!(e["field"], field, "{e}");
+        assert!(e["detail"].as_str().unwrap().starts_with(field), "{e}");
     }
     // Too many steps for the server's limit: estimated before anything is stored.
     let mut v: Value = serde_json::from_str(&example("thesis_triangle_coulomb.json")).unwrap();
@@ -126,9 +123,9 @@ async fn invalid_specs_are_rejected_with_the_field_and_nothing_is_stored() {
     let r = post_body(format!("{base}/v1/jobs"), v.to_string()).await;
     assert_eq!(r.status(), 400);
     let e: Value = r.json().await.unwrap();
-    assert_eq!(e["error"]["field"], "integrator.max_steps", "{e}");
+    assert_eq!(e["field"], "integrator.max_steps", "{e}");
     assert!(
-        e["error"]["reason"]
+        e["reason"]
             .as_str()
             .unwrap()
             .contains("integration steps, more than the spec's own integrator.max_steps"),
@@ -149,10 +146,7 @@ async fn invalid_specs_are_rejected_with_the_field_and_nothing_is_stored() {
     .await;
     assert_eq!(r.status(), 400, "an unknown query parameter is refused");
     let e: Value = r.json().await.unwrap();
-    assert!(
-        e["error"]["reason"].as_str().unwrap().contains("priorty"),
-        "{e}"
-    );
+    assert!(e["reason"].as_str().unwrap().contains("priorty"), "{e}");
     let r = get(format!("{base}/v1/jobs?state=lost")).await;
     assert_eq!(r.status(), 400);
     let r = get(format!("{base}/v1/jobs/nope")).await;
@@ -200,14 +194,10 @@ async fn a_full_queue_answers_429() {
     let b = submit_id(&base, &slow_spec("b")).await;
     let r = post_body(format!("{base}/v1/jobs"), slow_spec("c")).await;
     assert_eq!(r.status(), 429);
+    assert_eq!(r.headers()["retry-after"], "1", "a 429 says when to retry");
     let e: Value = r.json().await.unwrap();
-    assert!(
-        e["error"]["message"]
-            .as_str()
-            .unwrap()
-            .contains("queue full"),
-        "{e}"
-    );
+    assert_eq!(e["type"], "/problems/queue-full", "{e}");
+    assert!(e["detail"].as_str().unwrap().contains("queue full"), "{e}");
     for id in [&a, &b] {
         post_body(format!("{base}/v1/jobs/{id}/cancel"), "").await;
     }
@@ -241,12 +231,16 @@ async fn the_auth_token_guards_mutating_calls() {
     assert_eq!(r.status(), 200, "reads stay open");
     let r = post_body(format!("{base}/v1/design"), example("design_utorque.json")).await;
     assert_eq!(r.status(), 200, "pure computations stay open");
-    let r = post_body(
-        format!("{base}/v1/database"),
-        example("database_coulomb.json"),
-    )
-    .await;
-    assert_eq!(r.status(), 401);
+    for path in ["/v1/databases", "/v1/database"] {
+        let r = post_body(format!("{base}{path}"), example("database_coulomb.json")).await;
+        assert_eq!(r.status(), 401, "{path}");
+    }
+    let batch = format!(
+        "{{\"jobs\": [{{\"spec\": {}}}]}}",
+        example("utorque_forward_cycle.json")
+    );
+    let r = post_body(format!("{base}/v1/jobs:batch"), batch).await;
+    assert_eq!(r.status(), 401, "a batch is a submission");
     s.shutdown().await.unwrap();
 }
 
@@ -382,9 +376,10 @@ async fn every_documented_operation_is_routed() {
             assert_ne!(status, 405, "{method} {path}");
             if status == 404 {
                 let body: Value = r.json().await.unwrap_or_default();
+                let detail = body["detail"].as_str().unwrap_or("route");
                 assert!(
-                    body["error"].is_object(),
-                    "{method} {path}: 404 is not ours (not routed)"
+                    !detail.starts_with("route "),
+                    "{method} {path}: 404 is not ours (not routed): {body}"
                 );
             }
         }
@@ -438,9 +433,9 @@ async fn numerical_failures_are_final_and_the_step_limit_is_enforced_while_runni
     let r = post_body(format!("{base}/v1/jobs"), v.to_string()).await;
     assert_eq!(r.status(), 400);
     let e: Value = r.json().await.unwrap();
-    assert_eq!(e["error"]["field"], "integrator.max_steps", "{e}");
+    assert_eq!(e["field"], "integrator.max_steps", "{e}");
     assert!(
-        e["error"]["reason"].as_str().unwrap().contains(
+        e["reason"].as_str().unwrap().contains(
             "at least 19 integration steps, more than the spec's own integrator.max_steps 10"
         ),
         "{e}"

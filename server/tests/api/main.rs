@@ -4,6 +4,7 @@
 mod batch;
 mod common;
 mod conformance;
+mod conventions;
 mod crash;
 mod dashboard;
 mod deploy;

@@ -169,8 +169,8 @@ async fn replicas_share_work_keys_and_database_builds() {
     // Two replicas asked for the same database at once: one build, both answers equal.
     let db = example("database_coulomb.json").replace("\"analytic\"", "\"simulated\"");
     let (ra, rb) = tokio::join!(
-        post_body(format!("{ba}/v1/database?wait=60"), db.clone()),
-        post_body(format!("{bb}/v1/database?wait=60"), db.clone())
+        post_body(format!("{ba}/v1/databases?wait=60"), db.clone()),
+        post_body(format!("{bb}/v1/databases?wait=60"), db.clone())
     );
     assert_eq!((ra.status().as_u16(), rb.status().as_u16()), (200, 200));
     let (da, dbody) = (ra.text().await.unwrap(), rb.text().await.unwrap());
