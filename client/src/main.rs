@@ -13,7 +13,7 @@ use std::path::PathBuf;
 use std::process::ExitCode;
 
 use capsubot_proto::v1 as pb;
-use clap::{Parser, Subcommand, ValueEnum};
+use clap::{CommandFactory, Parser, Subcommand, ValueEnum};
 use indicatif::{MultiProgress, ProgressBar, ProgressDrawTarget, ProgressStyle};
 
 use crate::error::{BadInput, bad};
@@ -54,6 +54,41 @@ pub enum Format {
     Csv,
 }
 
+/// A job's state, as `list --state` filters it.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+enum JobState {
+    Queued,
+    Running,
+    Succeeded,
+    Failed,
+    Cancelled,
+}
+
+impl JobState {
+    fn name(self) -> &'static str {
+        match self {
+            JobState::Queued => "queued",
+            JobState::Running => "running",
+            JobState::Succeeded => "succeeded",
+            JobState::Failed => "failed",
+            JobState::Cancelled => "cancelled",
+        }
+    }
+}
+
+/// The file of `-o/--out`. A bare `json`, `table` or `csv` is refused: that is what a kubectl
+/// or gh user types for an output format (here `--output` or `--format`), and a file of that
+/// name is still `./json`.
+fn out_file(s: &str) -> Result<PathBuf, String> {
+    match s {
+        "json" | "table" | "csv" | "yaml" => Err(format!(
+            "-o/--out is the output file; for the {s} format write --output {s} (job commands) or \
+             --format {s} (results), or ./{s} for a file of that name"
+        )),
+        _ => Ok(PathBuf::from(s)),
+    }
+}
+
 #[derive(Debug, Subcommand)]
 enum Command {
     /// Run a job spec locally and print the result (JSON, or the series as CSV).
@@ -61,7 +96,7 @@ enum Command {
         /// Job spec file, or - for standard input.
         spec: String,
         /// Write here instead of standard output.
-        #[arg(short = 'o', long = "out")]
+        #[arg(short = 'o', long = "out", value_parser = out_file)]
         output: Option<PathBuf>,
         #[arg(long, value_enum, default_value_t = Format::Json)]
         format: Format,
@@ -80,7 +115,7 @@ enum Command {
     Database {
         spec: String,
         /// Write here instead of standard output.
-        #[arg(short = 'o', long = "out")]
+        #[arg(short = 'o', long = "out", value_parser = out_file)]
         output: Option<PathBuf>,
         /// Build (or fetch the stored one) on the server.
         #[arg(long)]
@@ -116,8 +151,8 @@ enum Command {
     Status { id: String },
     /// List jobs, newest first.
     List {
-        #[arg(long)]
-        state: Option<String>,
+        #[arg(long, value_enum)]
+        state: Option<JobState>,
         #[arg(long, default_value_t = 50)]
         limit: i32,
     },
@@ -129,7 +164,7 @@ enum Command {
         #[arg(long, value_enum, default_value_t = Format::Json)]
         format: Format,
         /// Write here instead of standard output.
-        #[arg(short = 'o', long = "out")]
+        #[arg(short = 'o', long = "out", value_parser = out_file)]
         output: Option<PathBuf>,
     },
     /// Plot results (a result file or a job id) like the thesis's Figs 5.1-5.6.
@@ -137,7 +172,7 @@ enum Command {
         /// Result file or job id.
         input: String,
         /// Output file, .svg or .png.
-        #[arg(short = 'o', long = "out")]
+        #[arg(short = 'o', long = "out", value_parser = out_file)]
         output: PathBuf,
         /// More results (files or ids) to overlay.
         #[arg(long, num_args = 1..)]
@@ -153,15 +188,43 @@ enum Command {
         /// Jobs in flight at once.
         #[arg(long, default_value_t = 4)]
         concurrency: usize,
-        /// CSV output (default: standard output).
-        /// Write here instead of standard output.
-        #[arg(short = 'o', long = "out")]
+        /// Write the CSV here instead of standard output.
+        #[arg(short = 'o', long = "out", value_parser = out_file)]
         output: Option<PathBuf>,
     },
+    /// Print a completion script for a shell, e.g.
+    /// `capsubot completions bash > /etc/bash_completion.d/capsubot`.
+    Completions {
+        #[arg(value_enum)]
+        shell: clap_complete::Shell,
+    },
+    /// Print the manual page (roff), e.g. `capsubot man > capsubot.1`.
+    Man,
 }
 
 fn main() -> ExitCode {
     let cli = Cli::parse();
+    match cli.command {
+        Command::Completions { shell } => {
+            clap_complete::generate(
+                shell,
+                &mut Cli::command(),
+                "capsubot",
+                &mut std::io::stdout(),
+            );
+            return ExitCode::SUCCESS;
+        }
+        Command::Man => {
+            return match clap_mangen::Man::new(Cli::command()).render(&mut std::io::stdout()) {
+                Ok(()) => ExitCode::SUCCESS,
+                Err(e) => {
+                    eprintln!("capsubot: writing the manual page: {e}");
+                    ExitCode::from(1)
+                }
+            };
+        }
+        _ => {}
+    }
     let rt = match tokio::runtime::Builder::new_multi_thread()
         .worker_threads(2)
         .enable_all()
@@ -410,7 +473,8 @@ async fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             }
         }
         Command::List { state, limit } => {
-            let jobs = remote(&cli).await?.list(state.clone(), *limit).await?;
+            let state = state.map(|s| s.name().to_string());
+            let jobs = remote(&cli).await?.list(state, *limit).await?;
             print_jobs(cli.output_mode, &jobs)?;
         }
         Command::Cancel { id } => {
@@ -451,6 +515,7 @@ async fn run(cli: Cli) -> anyhow::Result<ExitCode> {
         } => {
             return run_sweep(&cli, file, (*concurrency).max(1), output.as_ref()).await;
         }
+        Command::Completions { .. } | Command::Man => unreachable!("answered in main"),
     }
     Ok(ExitCode::SUCCESS)
 }

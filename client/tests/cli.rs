@@ -164,3 +164,62 @@ fn trailing_data_after_the_spec_exits_2() {
         assert!(o.stdout.is_empty());
     }
 }
+
+/// Shell completions for each supported shell, and a manual page, generated from the same
+/// command definitions (so they list every subcommand).
+#[test]
+fn completions_and_the_manual_page_cover_every_subcommand() {
+    for (shell, marker) in [
+        ("bash", "complete -F _capsubot"),
+        ("zsh", "#compdef capsubot"),
+        ("fish", "complete -c capsubot"),
+        ("powershell", "Register-ArgumentCompleter"),
+        ("elvish", "edit:completion:arg-completer[capsubot]"),
+    ] {
+        let o = capsubot(&["completions", shell], None);
+        assert!(o.status.success(), "{shell}: {}", stderr(&o));
+        let text = String::from_utf8(o.stdout).unwrap();
+        assert!(text.contains(marker), "{shell} script lacks {marker:?}");
+        for sub in ["simulate", "sweep", "completions"] {
+            assert!(text.contains(sub), "{shell} script lacks {sub}");
+        }
+    }
+    let o = capsubot(&["man"], None);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let page = String::from_utf8(o.stdout).unwrap();
+    assert!(page.contains(".TH capsubot 1"), "{page}");
+    assert!(
+        page.contains("sweep") && page.contains("\\-\\-server"),
+        "{page}"
+    );
+    assert_eq!(
+        capsubot(&["completions", "tcsh"], None).status.code(),
+        Some(2)
+    );
+}
+
+/// `-o` is the output file, as in the rest of this CLI; the kubectl/gh habit `-o json` gets
+/// an exit code 2 that points at `--output`, instead of a file named `json`. Closed sets are
+/// checked by the parser.
+#[test]
+fn an_output_format_given_as_the_file_and_unknown_states_exit_2() {
+    let o = capsubot(
+        &[
+            "simulate",
+            "examples/utorque_forward_cycle.json",
+            "-o",
+            "json",
+        ],
+        None,
+    );
+    assert_eq!(o.status.code(), Some(2));
+    assert!(stderr(&o).contains("--output json"), "{}", stderr(&o));
+    assert!(!std::path::Path::new(&format!("{}/json", root())).exists());
+    let o = capsubot(&["list", "--state", "done"], None);
+    assert_eq!(o.status.code(), Some(2));
+    assert!(
+        stderr(&o).contains("succeeded"),
+        "the valid states are listed: {}",
+        stderr(&o)
+    );
+}
