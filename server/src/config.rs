@@ -95,6 +95,17 @@ pub struct Config {
     /// Write the bound address to this file once listening (for scripts and tests).
     #[arg(long, env = "CAPSUBOT_ADDR_FILE")]
     pub addr_file: Option<PathBuf>,
+    /// Log lines as text for people, or one JSON object per line for a log pipeline (the
+    /// level filter is RUST_LOG, default info).
+    #[arg(long, env = "CAPSUBOT_LOG_FORMAT", value_enum, default_value_t = LogFormat::Text)]
+    pub log_format: LogFormat,
+}
+
+/// How log lines are written.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum LogFormat {
+    Text,
+    Json,
 }
 
 /// What a replica does.

@@ -292,3 +292,24 @@ impl pb::simulation_server::Simulation for GrpcService {
         }))
     }
 }
+
+/// Counts a call under its full method and the status code of its response head (a unary
+/// error is a trailers-only response, its `grpc-status` in the head; absent there, the call
+/// went on as OK).
+pub(crate) async fn count_call(
+    axum::extract::State(state): axum::extract::State<AppState>,
+    req: axum::extract::Request,
+    next: axum::middleware::Next,
+) -> axum::response::Response {
+    let method = req.uri().path().to_string();
+    let start = std::time::Instant::now();
+    let resp = next.run(req).await;
+    let code = resp
+        .headers()
+        .get("grpc-status")
+        .and_then(|v| v.to_str().ok())
+        .and_then(|v| v.parse::<i32>().ok())
+        .map_or(tonic::Code::Ok, tonic::Code::from_i32);
+    state.metrics.grpc_request(&method, code, start.elapsed());
+    resp
+}

@@ -60,11 +60,36 @@ pub fn router(state: AppState) -> Router {
             crate::guard::auth,
         ))
         .layer(middleware::from_fn(crate::guard::security_headers))
+        .layer(middleware::from_fn_with_state(state.clone(), count_request))
         // gzip or brotli as the client accepts (the default predicate leaves event streams,
         // images and tiny bodies alone).
         .layer(tower_http::compression::CompressionLayer::new())
         .layer(tower_http::trace::TraceLayer::new_for_http())
         .with_state(state)
+}
+
+/// Counts the request under its declared route (`/v1/jobs/{id}`, not the id), method and
+/// status, with the time to the response head.
+async fn count_request(
+    State(state): State<AppState>,
+    req: axum::extract::Request,
+    next: middleware::Next,
+) -> Response {
+    let route = req
+        .extensions()
+        .get::<axum::extract::MatchedPath>()
+        .map_or("unmatched", |m| m.as_str())
+        .to_string();
+    let method = req.method().clone();
+    let start = std::time::Instant::now();
+    let resp = next.run(req).await;
+    state.metrics.http_request(
+        &route,
+        method.as_str(),
+        resp.status().as_u16(),
+        start.elapsed(),
+    );
+    resp
 }
 
 async fn not_found(uri: axum::http::Uri) -> ApiError {
@@ -560,7 +585,7 @@ pub(crate) async fn metrics(State(state): State<AppState>) -> ApiResult<Response
     let text = state
         .metrics
         .render(&counts, state.config.worker_count(), running);
-    Ok(([(header::CONTENT_TYPE, "text/plain; version=0.0.4")], text).into_response())
+    Ok(([(header::CONTENT_TYPE, crate::metrics::CONTENT_TYPE)], text).into_response())
 }
 
 /// This document.

@@ -97,6 +97,10 @@ pub fn app(state: AppState) -> Router {
         .add_service(reflection_v1alpha)
         .prepare()
         .into_axum_router()
+        .layer(axum::middleware::from_fn_with_state(
+            state.clone(),
+            grpc::count_call,
+        ))
         .layer(tower_http::trace::TraceLayer::new_for_grpc());
     let rest = http::router(state);
     Router::new().fallback_service(tower::service_fn(move |req: Request| {

@@ -82,10 +82,7 @@ pub async fn serve(
             }
         };
         let Ok(permit) = permits.clone().try_acquire_owned() else {
-            state
-                .metrics
-                .connections_refused
-                .fetch_add(1, Ordering::Relaxed);
+            state.metrics.connections_refused.inc();
             drop(tcp);
             continue;
         };
@@ -93,9 +90,9 @@ pub async fn serve(
         let (app, drain, state) = (app.clone(), drain_rx.clone(), state.clone());
         tokio::spawn(async move {
             let metrics = &state.metrics;
-            metrics.connections_open.fetch_add(1, Ordering::Relaxed);
+            metrics.connections_open.inc();
             connection(tcp, app, limits, drain, epoch, metrics).await;
-            metrics.connections_open.fetch_sub(1, Ordering::Relaxed);
+            metrics.connections_open.dec();
             drop(permit);
         });
     }
@@ -157,13 +154,13 @@ async fn connection(
             _ = tick.tick() => {
                 if !served.load(Ordering::Relaxed) && opened.elapsed() > limits.header_timeout {
                     // Nothing usable arrived in time: close without ceremony.
-                    metrics.connections_timed_out.fetch_add(1, Ordering::Relaxed);
+                    metrics.connections_timed_out.inc();
                     return;
                 }
                 let idle = millis(epoch).saturating_sub(last.load(Ordering::Relaxed));
                 if !closing && Duration::from_millis(idle) > limits.idle_timeout {
                     closing = true;
-                    metrics.connections_timed_out.fetch_add(1, Ordering::Relaxed);
+                    metrics.connections_timed_out.inc();
                     conn.as_mut().graceful_shutdown();
                 }
             }

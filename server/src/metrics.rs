@@ -1,180 +1,309 @@
-//! Prometheus metrics, kept as atomics and rendered as text on /metrics.
+//! Prometheus metrics (the prometheus-client crate), rendered in the OpenMetrics text format
+//! on /metrics. Names follow the Prometheus conventions: the `capsubot_` prefix, base units
+//! in the name (`_seconds`), `_total` on counters; rates (steps per second, requests per
+//! second) are `rate()` of the counters, not gauges.
 
-use std::fmt::Write;
-use std::sync::Mutex;
-use std::sync::atomic::{AtomicU64, Ordering};
+use std::time::Duration;
+
+use prometheus_client::encoding::EncodeLabelSet;
+use prometheus_client::metrics::counter::Counter;
+use prometheus_client::metrics::family::{Family, MetricConstructor};
+use prometheus_client::metrics::gauge::Gauge;
+use prometheus_client::metrics::histogram::Histogram;
+use prometheus_client::registry::{Registry, Unit};
+
+use crate::job::JobState;
 
 /// Upper bounds [s] of the job-duration histogram buckets.
-const BUCKETS: [f64; 10] = [0.01, 0.05, 0.1, 0.5, 1.0, 5.0, 10.0, 60.0, 300.0, 1800.0];
+const JOB_BUCKETS: [f64; 10] = [0.01, 0.05, 0.1, 0.5, 1.0, 5.0, 10.0, 60.0, 300.0, 1800.0];
+/// Upper bounds [s] of the request-duration histogram buckets.
+const REQUEST_BUCKETS: [f64; 10] = [
+    0.0005, 0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.5, 2.5,
+];
 
-#[derive(Debug, Default)]
-pub struct Metrics {
-    pub submitted: AtomicU64,
-    pub deduplicated: AtomicU64,
-    pub rejected_queue_full: AtomicU64,
-    pub databases_built: AtomicU64,
-    pub databases_reused: AtomicU64,
-    pub steps: AtomicU64,
-    pub rejected_limits: AtomicU64,
-    pub connections_open: AtomicU64,
-    pub connections_refused: AtomicU64,
-    pub connections_timed_out: AtomicU64,
-    /// Integration steps per second of the last finished job, as f64 bits.
-    last_steps_per_second: AtomicU64,
-    durations: Mutex<Histogram>,
+/// The media type of the exposition.
+pub const CONTENT_TYPE: &str = "application/openmetrics-text; version=1.0.0; charset=utf-8";
+
+#[derive(Clone, Debug, Hash, PartialEq, Eq, EncodeLabelSet)]
+struct StateLabel {
+    state: &'static str,
 }
 
-#[derive(Debug, Default)]
-struct Histogram {
-    counts: [u64; BUCKETS.len()],
-    count: u64,
-    sum: f64,
+#[derive(Clone, Debug, Hash, PartialEq, Eq, EncodeLabelSet)]
+struct OutcomeLabel {
+    /// succeeded, failed, cancelled, retried, requeued or lease_lost.
+    outcome: &'static str,
+}
+
+#[derive(Clone, Debug, Hash, PartialEq, Eq, EncodeLabelSet)]
+struct HttpLabels {
+    /// The route as declared (`/v1/jobs/{id}`), so that ids do not make new series.
+    route: String,
+    method: String,
+    status: u16,
+}
+
+#[derive(Clone, Debug, Hash, PartialEq, Eq, EncodeLabelSet)]
+struct HttpRouteLabels {
+    route: String,
+    method: String,
+}
+
+#[derive(Clone, Debug, Hash, PartialEq, Eq, EncodeLabelSet)]
+struct GrpcLabels {
+    /// The full method, `/capsubot.v1.Simulation/SubmitJob`.
+    method: String,
+    /// The gRPC status code name (`OK`, `INVALID_ARGUMENT`, ...).
+    code: &'static str,
+}
+
+#[derive(Clone, Debug, Hash, PartialEq, Eq, EncodeLabelSet)]
+struct GrpcMethodLabel {
+    method: String,
+}
+
+/// Makes histograms with one set of buckets (a `Family` needs a constructor).
+#[derive(Clone)]
+struct Buckets(&'static [f64]);
+
+impl MetricConstructor<Histogram> for Buckets {
+    fn new_metric(&self) -> Histogram {
+        Histogram::new(self.0.iter().copied())
+    }
+}
+
+pub struct Metrics {
+    registry: Registry,
+    pub submitted: Counter,
+    pub deduplicated: Counter,
+    pub rejected_queue_full: Counter,
+    pub rejected_limits: Counter,
+    pub databases_built: Counter,
+    pub databases_reused: Counter,
+    pub steps: Counter,
+    pub connections_open: Gauge,
+    pub connections_refused: Counter,
+    pub connections_timed_out: Counter,
+    jobs: Family<StateLabel, Gauge>,
+    queue_depth: Gauge,
+    workers: Gauge,
+    running_here: Gauge,
+    job_duration: Family<OutcomeLabel, Histogram, Buckets>,
+    http_requests: Family<HttpLabels, Counter>,
+    http_duration: Family<HttpRouteLabels, Histogram, Buckets>,
+    grpc_requests: Family<GrpcLabels, Counter>,
+    grpc_duration: Family<GrpcMethodLabel, Histogram, Buckets>,
+}
+
+impl std::fmt::Debug for Metrics {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Metrics").finish_non_exhaustive()
+    }
+}
+
+impl Default for Metrics {
+    fn default() -> Metrics {
+        let mut registry = Registry::with_prefix("capsubot");
+        let counter = |registry: &mut Registry, name: &str, help: &str| {
+            let c = Counter::default();
+            registry.register(name, help, c.clone());
+            c
+        };
+        let gauge = |registry: &mut Registry, name: &str, help: &str| {
+            let g = Gauge::default();
+            registry.register(name, help, g.clone());
+            g
+        };
+        let r = &mut registry;
+        let submitted = counter(r, "jobs_submitted", "Jobs accepted");
+        let deduplicated = counter(
+            r,
+            "jobs_deduplicated",
+            "Submissions answered with an existing job",
+        );
+        let rejected_queue_full = counter(
+            r,
+            "jobs_rejected_queue_full",
+            "Submissions refused because the queue was full",
+        );
+        let rejected_limits = counter(
+            r,
+            "jobs_rejected_limits",
+            "Submissions refused at the door by an estimate (steps, result bytes, database rows)",
+        );
+        let databases_built = counter(r, "databases_built", "Profile databases built");
+        let databases_reused = counter(
+            r,
+            "databases_reused",
+            "Profile databases taken from the store",
+        );
+        let steps = counter(
+            r,
+            "integration_steps",
+            "Integration steps of finished runs (rate() is steps per second)",
+        );
+        let connections_open = gauge(r, "connections_open", "Open client connections");
+        let connections_refused = counter(
+            r,
+            "connections_refused",
+            "Connections closed at once because max-connections were open",
+        );
+        let connections_timed_out = counter(
+            r,
+            "connections_timed_out",
+            "Connections closed by the header or idle timeout",
+        );
+        let jobs = Family::<StateLabel, Gauge>::default();
+        r.register("jobs", "Jobs in the store by state", jobs.clone());
+        let queue_depth = gauge(r, "queue_depth", "Queued jobs");
+        let workers = gauge(r, "workers", "Simulation workers of this server");
+        let running_here = gauge(r, "jobs_running_here", "Jobs this server is running");
+        let job_duration = Family::new_with_constructor(Buckets(&JOB_BUCKETS));
+        r.register_with_unit(
+            "job_duration",
+            "Wall time of job runs, by outcome",
+            Unit::Seconds,
+            job_duration.clone(),
+        );
+        let http_requests = Family::<HttpLabels, Counter>::default();
+        r.register(
+            "http_requests",
+            "HTTP requests by route, method and status",
+            http_requests.clone(),
+        );
+        let http_duration = Family::new_with_constructor(Buckets(&REQUEST_BUCKETS));
+        r.register_with_unit(
+            "http_request_duration",
+            "Time to the response head of HTTP requests, by route and method",
+            Unit::Seconds,
+            http_duration.clone(),
+        );
+        let grpc_requests = Family::<GrpcLabels, Counter>::default();
+        r.register(
+            "grpc_requests",
+            "gRPC calls by method and status code (of the response head: a stream that fails later counts as OK)",
+            grpc_requests.clone(),
+        );
+        let grpc_duration = Family::new_with_constructor(Buckets(&REQUEST_BUCKETS));
+        r.register_with_unit(
+            "grpc_request_duration",
+            "Time to the response head of gRPC calls, by method",
+            Unit::Seconds,
+            grpc_duration.clone(),
+        );
+        Metrics {
+            registry,
+            submitted,
+            deduplicated,
+            rejected_queue_full,
+            rejected_limits,
+            databases_built,
+            databases_reused,
+            steps,
+            connections_open,
+            connections_refused,
+            connections_timed_out,
+            jobs,
+            queue_depth,
+            workers,
+            running_here,
+            job_duration,
+            http_requests,
+            http_duration,
+            grpc_requests,
+            grpc_duration,
+        }
+    }
 }
 
 impl Metrics {
-    /// Records a finished run: wall time [s] and integration steps.
-    pub fn job_finished(&self, seconds: f64, steps: u64) {
-        self.steps.fetch_add(steps, Ordering::Relaxed);
-        if seconds > 0.0 {
-            self.last_steps_per_second
-                .store((steps as f64 / seconds).to_bits(), Ordering::Relaxed);
-        }
-        let mut h = self.durations.lock().expect("metrics lock");
-        for (i, b) in BUCKETS.iter().enumerate() {
-            if seconds <= *b {
-                h.counts[i] += 1;
-            }
-        }
-        h.count += 1;
-        h.sum += seconds;
+    /// Records a finished run: its outcome, wall time [s] and integration steps.
+    pub fn job_finished(&self, outcome: &'static str, seconds: f64, steps: u64) {
+        self.steps.inc_by(steps);
+        self.job_duration
+            .get_or_create(&OutcomeLabel { outcome })
+            .observe(seconds);
     }
 
-    /// The text exposition format; `states` are the job counts by state, `queued` the depth.
+    /// Records an HTTP request: the declared route (or `unmatched`), method, status and the
+    /// time to the response head.
+    pub fn http_request(&self, route: &str, method: &str, status: u16, elapsed: Duration) {
+        self.http_requests
+            .get_or_create(&HttpLabels {
+                route: route.to_string(),
+                method: method.to_string(),
+                status,
+            })
+            .inc();
+        self.http_duration
+            .get_or_create(&HttpRouteLabels {
+                route: route.to_string(),
+                method: method.to_string(),
+            })
+            .observe(elapsed.as_secs_f64());
+    }
+
+    /// Records a gRPC call: its full method, status code and the time to the response head.
+    pub fn grpc_request(&self, method: &str, code: tonic::Code, elapsed: Duration) {
+        self.grpc_requests
+            .get_or_create(&GrpcLabels {
+                method: method.to_string(),
+                code: code_name(code),
+            })
+            .inc();
+        self.grpc_duration
+            .get_or_create(&GrpcMethodLabel {
+                method: method.to_string(),
+            })
+            .observe(elapsed.as_secs_f64());
+    }
+
+    /// The exposition; `states` are the job counts by state.
     pub fn render(
         &self,
-        states: &[(crate::job::JobState, i64)],
+        states: &[(JobState, i64)],
         workers: usize,
         running_here: usize,
     ) -> String {
-        let mut s = String::new();
-        let _ = writeln!(
-            s,
-            "# HELP capsubot_jobs Jobs in the store by state.\n# TYPE capsubot_jobs gauge"
-        );
-        for st in crate::job::JobState::ALL {
+        for st in JobState::ALL {
             let n = states.iter().find(|(k, _)| *k == st).map_or(0, |(_, n)| *n);
-            let _ = writeln!(s, "capsubot_jobs{{state=\"{st}\"}} {n}");
+            self.jobs
+                .get_or_create(&StateLabel { state: st.as_str() })
+                .set(n);
+            if st == JobState::Queued {
+                self.queue_depth.set(n);
+            }
         }
-        let queued = states
-            .iter()
-            .find(|(k, _)| *k == crate::job::JobState::Queued)
-            .map_or(0, |(_, n)| *n);
-        let _ = writeln!(
-            s,
-            "# HELP capsubot_queue_depth Queued jobs.\n# TYPE capsubot_queue_depth gauge\ncapsubot_queue_depth {queued}"
-        );
-        let _ = writeln!(
-            s,
-            "# HELP capsubot_workers Simulation workers of this server.\n# TYPE capsubot_workers gauge\ncapsubot_workers {workers}"
-        );
-        let _ = writeln!(
-            s,
-            "# HELP capsubot_jobs_running_here Jobs this server is running.\n# TYPE capsubot_jobs_running_here gauge\ncapsubot_jobs_running_here {running_here}"
-        );
-        let c = |s: &mut String, name: &str, help: &str, v: &AtomicU64| {
-            let _ = writeln!(
-                s,
-                "# HELP {name} {help}\n# TYPE {name} counter\n{name} {}",
-                v.load(Ordering::Relaxed)
-            );
-        };
-        c(
-            &mut s,
-            "capsubot_jobs_submitted_total",
-            "Jobs accepted.",
-            &self.submitted,
-        );
-        c(
-            &mut s,
-            "capsubot_jobs_deduplicated_total",
-            "Submissions answered with an existing job.",
-            &self.deduplicated,
-        );
-        c(
-            &mut s,
-            "capsubot_jobs_rejected_queue_full_total",
-            "Submissions refused because the queue was full.",
-            &self.rejected_queue_full,
-        );
-        c(
-            &mut s,
-            "capsubot_databases_built_total",
-            "Profile databases built.",
-            &self.databases_built,
-        );
-        c(
-            &mut s,
-            "capsubot_databases_reused_total",
-            "Profile databases taken from the store.",
-            &self.databases_reused,
-        );
-        c(
-            &mut s,
-            "capsubot_integration_steps_total",
-            "Integration steps of finished runs.",
-            &self.steps,
-        );
-        c(
-            &mut s,
-            "capsubot_jobs_rejected_limits_total",
-            "Submissions refused at the door by an estimate (steps, result bytes, database rows).",
-            &self.rejected_limits,
-        );
-        c(
-            &mut s,
-            "capsubot_connections_refused_total",
-            "Connections closed at once because max-connections were open.",
-            &self.connections_refused,
-        );
-        c(
-            &mut s,
-            "capsubot_connections_timed_out_total",
-            "Connections closed by the header or idle timeout.",
-            &self.connections_timed_out,
-        );
-        let _ = writeln!(
-            s,
-            "# HELP capsubot_connections_open Open client connections.\n# TYPE capsubot_connections_open gauge\ncapsubot_connections_open {}",
-            self.connections_open.load(Ordering::Relaxed)
-        );
-        let sps = f64::from_bits(self.last_steps_per_second.load(Ordering::Relaxed));
-        let _ = writeln!(
-            s,
-            "# HELP capsubot_integration_steps_per_second Steps per second of the last finished run.\n\
-             # TYPE capsubot_integration_steps_per_second gauge\ncapsubot_integration_steps_per_second {sps}"
-        );
-        let h = self.durations.lock().expect("metrics lock");
-        let _ = writeln!(
-            s,
-            "# HELP capsubot_job_duration_seconds Wall time of job runs.\n# TYPE capsubot_job_duration_seconds histogram"
-        );
-        for (i, b) in BUCKETS.iter().enumerate() {
-            let _ = writeln!(
-                s,
-                "capsubot_job_duration_seconds_bucket{{le=\"{b}\"}} {}",
-                h.counts[i]
-            );
-        }
-        let _ = writeln!(
-            s,
-            "capsubot_job_duration_seconds_bucket{{le=\"+Inf\"}} {}",
-            h.count
-        );
-        let _ = writeln!(
-            s,
-            "capsubot_job_duration_seconds_sum {}\ncapsubot_job_duration_seconds_count {}",
-            h.sum, h.count
-        );
-        s
+        self.workers.set(i64::try_from(workers).unwrap_or(i64::MAX));
+        self.running_here
+            .set(i64::try_from(running_here).unwrap_or(i64::MAX));
+        let mut text = String::new();
+        // Writing to a String cannot fail.
+        let _ = prometheus_client::encoding::text::encode(&mut text, &self.registry);
+        text
+    }
+}
+
+/// The canonical name of a gRPC status code, as in the gRPC specification.
+fn code_name(code: tonic::Code) -> &'static str {
+    use tonic::Code;
+    match code {
+        Code::Ok => "OK",
+        Code::Cancelled => "CANCELLED",
+        Code::Unknown => "UNKNOWN",
+        Code::InvalidArgument => "INVALID_ARGUMENT",
+        Code::DeadlineExceeded => "DEADLINE_EXCEEDED",
+        Code::NotFound => "NOT_FOUND",
+        Code::AlreadyExists => "ALREADY_EXISTS",
+        Code::PermissionDenied => "PERMISSION_DENIED",
+        Code::ResourceExhausted => "RESOURCE_EXHAUSTED",
+        Code::FailedPrecondition => "FAILED_PRECONDITION",
+        Code::Aborted => "ABORTED",
+        Code::OutOfRange => "OUT_OF_RANGE",
+        Code::Unimplemented => "UNIMPLEMENTED",
+        Code::Internal => "INTERNAL",
+        Code::Unavailable => "UNAVAILABLE",
+        Code::DataLoss => "DATA_LOSS",
+        Code::Unauthenticated => "UNAUTHENTICATED",
     }
 }

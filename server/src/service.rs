@@ -309,7 +309,7 @@ impl Shared {
         }
         let spec = JobSpec::from_json(spec_text)?.normalize()?;
         if let Err(e) = self.admit(&spec) {
-            self.metrics.rejected_limits.fetch_add(1, Ordering::Relaxed);
+            self.metrics.rejected_limits.inc();
             return Err(e);
         }
         if let Some(k) = &opts.idempotency_key {
@@ -349,9 +349,7 @@ impl Shared {
     async fn insert(&self, news: &[NewJob]) -> ApiResult<Vec<ApiResult<(JobView, bool)>>> {
         let rows = match self.store.insert_jobs(news, self.config.queue_limit).await {
             Err(e @ ApiError::QueueFull { .. }) => {
-                self.metrics
-                    .rejected_queue_full
-                    .fetch_add(1, Ordering::Relaxed);
+                self.metrics.rejected_queue_full.inc();
                 return Err(e);
             }
             other => other?,
@@ -362,7 +360,7 @@ impl Shared {
             .map(|r| {
                 let (row, existing) = r?;
                 if existing {
-                    self.metrics.deduplicated.fetch_add(1, Ordering::Relaxed);
+                    self.metrics.deduplicated.inc();
                 } else {
                     queued += 1;
                 }
@@ -371,7 +369,7 @@ impl Shared {
             })
             .collect();
         if queued > 0 {
-            self.metrics.submitted.fetch_add(queued, Ordering::Relaxed);
+            self.metrics.submitted.inc_by(queued);
             if queued > 1 {
                 self.wake.notify_waiters();
             }
@@ -536,9 +534,7 @@ impl Shared {
         self.admit_database(&spec.utorque_grid, &spec.contrarium_grid, "")?;
         let key = spec.key();
         if let Some(body) = self.store.get_database(&key).await? {
-            self.metrics
-                .databases_reused
-                .fetch_add(1, Ordering::Relaxed);
+            self.metrics.databases_reused.inc();
             return Ok(DatabaseAnswer::Ready(body));
         }
         let rows = footprint::database_rows(&spec.utorque_grid, &spec.contrarium_grid);
@@ -721,9 +717,7 @@ impl Shared {
     ) -> ApiResult<(String, bool)> {
         let key = spec.key();
         if let Some(body) = self.store.get_database(&key).await? {
-            self.metrics
-                .databases_reused
-                .fetch_add(1, Ordering::Relaxed);
+            self.metrics.databases_reused.inc();
             return Ok((body, false));
         }
         // Build once: whoever holds the key's locks builds, the others wait and reuse.
@@ -737,9 +731,7 @@ impl Shared {
         let _local = local.lock().await;
         let _remote = self.store.lock_key(&key).await?;
         if let Some(body) = self.store.get_database(&key).await? {
-            self.metrics
-                .databases_reused
-                .fetch_add(1, Ordering::Relaxed);
+            self.metrics.databases_reused.inc();
             return Ok((body, false));
         }
         let s = spec.clone();
@@ -780,7 +772,7 @@ impl Shared {
             }
             (Err(e), _) => return Err(e.into()),
         };
-        self.metrics.databases_built.fetch_add(1, Ordering::Relaxed);
+        self.metrics.databases_built.inc();
         self.store
             .put_database(&serde_json::to_string(spec)?, &db)
             .await?;

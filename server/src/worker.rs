@@ -66,14 +66,21 @@ enum Ready {
 
 impl Ready {
     fn of(state: &AppState, outcome: Outcome, secs: f64) -> Ready {
+        let (name, steps) = match &outcome {
+            Outcome::Succeeded(result) => ("succeeded", result.summary.steps),
+            Outcome::Database(_) => ("succeeded", 0),
+            Outcome::Failed(_) => ("failed", 0),
+            Outcome::Cancelled => ("cancelled", 0),
+            Outcome::Retry(_) => ("retried", 0),
+            Outcome::LeaseLost => ("lease_lost", 0),
+            Outcome::Requeue => ("requeued", 0),
+        };
+        state.metrics.job_finished(name, secs, steps);
         match outcome {
-            Outcome::Succeeded(result) => {
-                state.metrics.job_finished(secs, result.summary.steps);
-                match EncodedResult::encode(*result) {
-                    Ok(stored) => Ready::Success(stored),
-                    Err(e) => Ready::Other(Outcome::Failed(format!("storing the result: {e}"))),
-                }
-            }
+            Outcome::Succeeded(result) => match EncodedResult::encode(*result) {
+                Ok(stored) => Ready::Success(stored),
+                Err(e) => Ready::Other(Outcome::Failed(format!("storing the result: {e}"))),
+            },
             other => Ready::Other(other),
         }
     }

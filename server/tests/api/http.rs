@@ -317,7 +317,7 @@ async fn a_profile_database_is_built_once_and_reused() {
         "{metrics}"
     );
     assert!(
-        metrics.contains("capsubot_job_duration_seconds_count 2\n"),
+        metrics.contains("capsubot_job_duration_seconds_count{outcome=\"succeeded\"} 2\n"),
         "{metrics}"
     );
     // The stored database is fetchable and equals a local build.

@@ -11,6 +11,7 @@ mod deploy;
 mod grpc;
 mod hardening;
 mod http;
+mod observability;
 mod processes;
 mod readme;
 mod replicas;
