@@ -56,7 +56,7 @@ fn page(title: &str, body: &str, extra_head: &str) -> Html<String> {
     Html(format!(
         "<!DOCTYPE html>\n<html lang=\"en\"><head><meta charset=\"utf-8\"><meta name=\"viewport\" content=\"width=device-width, initial-scale=1\">\
          <title>{} - capsubot</title><style>{STYLE}</style>{extra_head}</head><body>\
-         <header><h1><a href=\"/\">capsubot</a></h1><nav><a href=\"/\">jobs</a> &middot; <a href=\"/databases\">databases</a></nav></header>\
+         <header><h1><a href=\"/\">capsubot</a></h1><nav><a href=\"/\">jobs</a> &middot; <a href=\"/databases\">databases</a> &middot; <a href=\"/v1/schemas/job.json\">job spec schema</a> &middot; <a href=\"/openapi.json\">API</a></nav></header>\
          <main>{body}</main></body></html>",
         esc(title)
     ))

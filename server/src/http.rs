@@ -40,6 +40,7 @@ pub fn router(state: AppState) -> Router {
         // The singular path of earlier versions, kept as an alias for one version.
         .route("/v1/database", post(database_alias))
         .route("/problems/{slug}", get(problem_page))
+        .route("/v1/schemas/{file}", get(spec_schema))
         .route("/v1/databases/{key}", get(get_database))
         .route("/v1/linearize", post(linearize))
         .route("/healthz", get(healthz))
@@ -137,6 +138,27 @@ async fn problems(req: axum::extract::Request, next: middleware::Next) -> Respon
         }
     }
     out
+}
+
+/// The JSON Schema (draft 2020-12) of a spec: `job.json`, `design.json`, `database.json` or
+/// `linearize.json`.
+#[utoipa::path(get, path = "/v1/schemas/{file}", tag = "operations",
+    params(("file" = String, Path, description = "job.json, design.json, database.json or linearize.json")),
+    responses((status = 200, description = "The schema (application/schema+json)"),
+              (status = 404, description = "No such schema", body = ErrorBody, content_type = "application/problem+json")))]
+pub(crate) async fn spec_schema(Path(file): Path<String>) -> ApiResult<Response> {
+    let kind = file
+        .strip_suffix(".json")
+        .and_then(capsubot_sim::schema::SpecKind::from_name)
+        .ok_or_else(|| ApiError::NotFound(format!("schema {file:?}")))?;
+    Ok((
+        [
+            (header::CONTENT_TYPE, "application/schema+json"),
+            (header::CACHE_CONTROL, "public, max-age=3600"),
+        ],
+        capsubot_sim::schema::json_schema(kind).to_string(),
+    )
+        .into_response())
 }
 
 /// The page a problem document's `type` points to.

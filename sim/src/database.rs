@@ -16,7 +16,7 @@ use crate::spec::{
 };
 
 /// What determines a database. A job's database is derived from the job's fields.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields)]
 pub struct DatabaseSpec {
     pub plant: PlantSpec,

@@ -21,6 +21,7 @@ pub mod profile;
 pub mod result;
 mod runner;
 pub mod scalar;
+pub mod schema;
 pub mod simulate;
 pub mod spec;
 

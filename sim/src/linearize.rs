@@ -16,7 +16,7 @@ use crate::scalar::{Dual, Scalar};
 use crate::spec::{self, FrictionPair, FrictionSpec, PlantSpec};
 
 /// What to linearize, and where.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields)]
 pub struct LinearizeSpec {
     pub plant: PlantSpec,
@@ -33,7 +33,7 @@ fn default_sharpness() -> f64 {
 }
 
 /// Operating point; every field defaults to 0 (rest, F = 0).
-#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields)]
 pub struct OperatingPoint {
     /// [m]

@@ -361,7 +361,7 @@ fn check_common(p: &DesignPlant, d: &mut Design) {
 }
 
 /// Input of a stand-alone design (`capsubot design`).
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields)]
 pub struct DesignSpec {
     pub plant: PlantSpec,
@@ -380,7 +380,7 @@ pub struct DesignSpec {
     pub start_relative_position: Option<f64>,
 }
 
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields)]
 pub struct DesignFriction {
     pub ground: FrictionSpec,

@@ -15,7 +15,7 @@ pub const MAX_NAME_CHARS: usize = 200;
 pub const STANDARD_GRAVITY: f64 = 9.81;
 
 /// A trajectory-tracking or explicit-motion job.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields)]
 pub struct JobSpec {
     /// Free-form label shown in listings, at most 200 characters. Default: empty.
@@ -44,7 +44,7 @@ pub struct JobSpec {
 }
 
 /// Masses, stroke and load convention.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields)]
 pub struct PlantSpec {
     /// Shell mass M [kg]: everything but the inner mass.
@@ -69,7 +69,9 @@ fn default_gravity() -> f64 {
 }
 
 /// Which weight presses the shell on the ground.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[derive(
+    Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize, schemars::JsonSchema,
+)]
 #[serde(rename_all = "snake_case")]
 pub enum GroundLoad {
     /// (M + m) g: the IM's weight reaches the floor through the shell (physical).
@@ -80,7 +82,7 @@ pub enum GroundLoad {
 }
 
 /// Friction models of the two contacts, chosen independently.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields)]
 pub struct FrictionPair {
     /// Shell against the ground; normal load from `plant.ground_load`.
@@ -91,7 +93,7 @@ pub struct FrictionPair {
 
 /// One contact's friction law. Coefficients are dimensionless (F_c = mu N, F_s = mu_static N);
 /// everything else is absolute.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(tag = "model", rename_all = "snake_case", deny_unknown_fields)]
 pub enum FrictionSpec {
     /// Frictionless contact.
@@ -254,7 +256,7 @@ fn check_static(path: &str, mu: f64, mu_static: f64) -> Result<()> {
 }
 
 /// Actuator limits (thesis Table 5.3 defaults).
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields)]
 pub struct ActuatorSpec {
     /// Peak actuator force [N]; controlled drives saturate at it. Default 9.26.
@@ -282,7 +284,7 @@ impl Default for ActuatorSpec {
 }
 
 /// Desired capsule path: piecewise-linear waypoints `[t [s], x [m]]`, t strictly increasing.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields)]
 pub struct PathSpec {
     pub waypoints: Vec<[f64; 2]>,
@@ -311,7 +313,7 @@ impl PathSpec {
 }
 
 /// The four acceleration profiles (absolute IM accelerations).
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(rename_all = "snake_case")]
 pub enum ProfileKind {
     /// (+A1, -A2, -A3, +A4), IM from x_r = -k back to -k; shell moves forward.
@@ -375,7 +377,9 @@ impl ProfileKind {
 }
 
 /// How the step durations of a utorque cycle are designed.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[derive(
+    Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize, schemars::JsonSchema,
+)]
 #[serde(rename_all = "snake_case")]
 pub enum DesignKind {
     /// The IM's relative position peaks exactly at +k (never exceeds the stroke).
@@ -386,7 +390,7 @@ pub enum DesignKind {
 }
 
 /// An explicit block of identical cycles.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields)]
 pub struct MotionBlock {
     pub profile: ProfileKind,
@@ -405,7 +409,9 @@ fn default_cycles() -> u32 {
 }
 
 /// Segment-wise desired mean velocity (4.12) or (4.13).
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[derive(
+    Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize, schemars::JsonSchema,
+)]
 #[serde(rename_all = "snake_case")]
 pub enum Feedback {
     /// (4.12): from the desired path only.
@@ -416,7 +422,9 @@ pub enum Feedback {
 }
 
 /// Where the planner's average velocities come from.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[derive(
+    Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize, schemars::JsonSchema,
+)]
 #[serde(rename_all = "snake_case")]
 pub enum DatabaseSource {
     /// Closed forms (4.1)-(4.9), which assume Coulomb ground friction.
@@ -427,7 +435,9 @@ pub enum DatabaseSource {
 }
 
 /// How a row is chosen for a segment.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[derive(
+    Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize, schemars::JsonSchema,
+)]
 #[serde(rename_all = "snake_case")]
 pub enum Selection {
     /// (4.15): the row whose average velocity is nearest the desired one; then (4.17).
@@ -439,7 +449,7 @@ pub enum Selection {
 }
 
 /// An acceleration grid `[min, max, step]` [m/s^2] for the small and the big magnitudes.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields)]
 pub struct GridSpec {
     /// Small magnitude: utorque A1 = A4, contrarium A2 (the shell sticks).
@@ -494,7 +504,7 @@ pub fn grid_value(g: [f64; 3], i: usize) -> f64 {
 }
 
 /// Two-stage planner settings (ch. 4). The thesis gives none of these values.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields)]
 pub struct PlannerSpec {
     /// Segment length T [s]. Default 1.
@@ -539,7 +549,9 @@ impl Default for PlannerSpec {
 }
 
 /// Inner-mass drive.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[derive(
+    Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize, schemars::JsonSchema,
+)]
 #[serde(rename_all = "snake_case")]
 pub enum ControlLaw {
     /// The IM's absolute acceleration equals the desired one (kinematic drive).
@@ -552,7 +564,9 @@ pub enum ControlLaw {
 }
 
 /// Friction compensation beta of the controlled drives.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[derive(
+    Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize, schemars::JsonSchema,
+)]
 #[serde(rename_all = "snake_case")]
 pub enum Compensation {
     None,
@@ -563,7 +577,7 @@ pub enum Compensation {
     Model,
 }
 
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields)]
 pub struct ControllerSpec {
     /// Default `feedback_linearization`.
@@ -599,7 +613,9 @@ impl Default for ControllerSpec {
 }
 
 /// Integration method.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[derive(
+    Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize, schemars::JsonSchema,
+)]
 #[serde(rename_all = "snake_case")]
 pub enum Method {
     /// Classical Runge-Kutta 4 with fixed step `dt`.
@@ -615,7 +631,7 @@ pub enum Method {
     Auto,
 }
 
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields)]
 pub struct IntegratorSpec {
     /// Default `auto` (the choice rule and its measurement are in docs/integrator.md).

@@ -204,3 +204,48 @@ async fn databases_are_built_and_listed_at_one_plural_path() {
     assert!(old.status().is_success(), "{}", old.status());
     s.shutdown().await.unwrap();
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn spec_schemas_are_served_and_type_the_openapi_request_bodies() {
+    let s = start().await;
+    let base = format!("http://{}", s.addr);
+    for kind in capsubot_sim::schema::SpecKind::ALL {
+        let r = get(format!("{base}/v1/schemas/{}.json", kind.name())).await;
+        assert_eq!(r.status(), 200);
+        assert_eq!(r.headers()["content-type"], "application/schema+json");
+        let served: Value = r.json().await.unwrap();
+        assert_eq!(served, capsubot_sim::schema::json_schema(kind));
+    }
+    let p = problem(get(format!("{base}/v1/schemas/nothing.json")).await).await;
+    assert_eq!(p["type"], "/problems/not-found");
+
+    let doc: Value = get(format!("{base}/openapi.json"))
+        .await
+        .json()
+        .await
+        .unwrap();
+    let body =
+        &doc["paths"]["/v1/jobs"]["post"]["requestBody"]["content"]["application/json"]["schema"];
+    assert_eq!(body["$ref"], "#/components/schemas/JobSpec", "{body}");
+    assert_eq!(
+        doc["paths"]["/v1/databases"]["post"]["requestBody"]["content"]["application/json"]["schema"]
+            ["$ref"],
+        "#/components/schemas/DatabaseSpec"
+    );
+    let job = &doc["components"]["schemas"]["JobSpec"];
+    assert!(job["properties"]["plant"].is_object(), "{job}");
+    assert_eq!(
+        doc["components"]["schemas"]["BatchJob"]["properties"]["spec"]["$ref"],
+        "#/components/schemas/JobSpec"
+    );
+    // Every reference in the document resolves inside it.
+    let text = doc.to_string();
+    for piece in text.split("\"$ref\":\"#/components/schemas/").skip(1) {
+        let name = piece.split('"').next().unwrap();
+        assert!(
+            doc["components"]["schemas"][name].is_object(),
+            "dangling $ref {name}"
+        );
+    }
+    s.shutdown().await.unwrap();
+}

@@ -19,6 +19,7 @@ const LAYERS: &[&str] = &[
     "footprint",
     "linearize",
     "simulate",
+    "schema",
 ];
 
 /// The modules a source file names as `crate::<module>`.

@@ -13,4 +13,5 @@ mod linearization;
 mod planning;
 mod profiles;
 mod rigs;
+mod schema;
 mod validation;
