@@ -65,5 +65,24 @@ pub fn document() -> Value {
     if spec.is_object() {
         *spec = reference(SpecKind::Job);
     }
+    // Any other status (a bad query, a body over the limit, the wrong media type, a server
+    // fault) answers a problem document: say so once per operation.
+    let problem = json!({
+        "description": "An error: an RFC 9457 problem document (`type` names the problem)",
+        "content": {"application/problem+json": {"schema": {"$ref": "#/components/schemas/ErrorBody"}}}
+    });
+    if let Some(paths) = doc["paths"].as_object_mut() {
+        for item in paths.values_mut() {
+            if let Some(ops) = item.as_object_mut() {
+                for op in ops.values_mut() {
+                    if let Some(responses) = op["responses"].as_object_mut() {
+                        responses
+                            .entry("default")
+                            .or_insert_with(|| problem.clone());
+                    }
+                }
+            }
+        }
+    }
     doc
 }
