@@ -415,8 +415,9 @@ pub(crate) async fn result(
     let Query(q) = q.map_err(query_error)?;
     let format = ResultFormat::parse(q.format.as_deref())?;
     // A succeeded job's result never changes, so one validator per (job, format, server
-    // version) is exact, and caches may keep it for good.
-    let etag = format!("\"{id}.{}.{}\"", format.name(), env!("CARGO_PKG_VERSION"));
+    // version) is exact, and caches may keep it for good. It is weak because the compression
+    // layer may send the same result gzip- or brotli-coded under it.
+    let etag = format!("W/\"{id}.{}.{}\"", format.name(), env!("CARGO_PKG_VERSION"));
     let cache = if state.config.auth_reads {
         "private, max-age=31536000, immutable"
     } else {
@@ -450,15 +451,17 @@ pub(crate) async fn result(
     })
 }
 
-/// Whether an `If-None-Match` header matches `etag` (weak comparison, RFC 9110 13.1.2).
+/// Whether an `If-None-Match` header matches `etag` (weak comparison, RFC 9110 13.1.2: the
+/// opaque tags are compared, `W/` ignored on both sides).
 fn if_none_match(headers: &HeaderMap, etag: &str) -> bool {
+    let opaque = etag.strip_prefix("W/").unwrap_or(etag);
     headers
         .get_all(header::IF_NONE_MATCH)
         .iter()
         .filter_map(|v| v.to_str().ok())
         .flat_map(|v| v.split(','))
         .map(str::trim)
-        .any(|t| t == "*" || t.strip_prefix("W/").unwrap_or(t) == etag)
+        .any(|t| t == "*" || t.strip_prefix("W/").unwrap_or(t) == opaque)
 }
 
 /// Server-Sent Events: `snapshot`, then `started` / `progress`, then `finished`.

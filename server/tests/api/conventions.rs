@@ -101,7 +101,9 @@ async fn results_carry_validators_are_immutable_and_revalidate_to_304() {
     let r = get(&url).await;
     assert_eq!(r.status(), 200);
     let etag = r.headers()["etag"].to_str().unwrap().to_string();
-    assert!(etag.starts_with('"') && etag.ends_with('"'), "{etag}");
+    // Weak: the same result may be sent gzip-coded under it.
+    assert!(etag.starts_with("W/\"") && etag.ends_with('"'), "{etag}");
+    let opaque = etag.trim_start_matches("W/").to_string();
     assert_eq!(
         r.headers()["cache-control"],
         "public, max-age=31536000, immutable"
@@ -118,10 +120,10 @@ async fn results_carry_validators_are_immutable_and_revalidate_to_304() {
     assert_eq!(again.status(), 304);
     assert_eq!(again.headers()["etag"], etag.as_str());
     assert!(again.bytes().await.unwrap().is_empty(), "a 304 has no body");
-    // A list of tags, one of them weak, matches too; another tag does not.
+    // A list of tags matches when one does, weak or not; another tag does not.
     let listed = http()
         .get(&url)
-        .header("if-none-match", format!("\"other\", W/{etag}"))
+        .header("if-none-match", format!("\"other\", {opaque}"))
         .send()
         .await
         .unwrap();
