@@ -2,10 +2,12 @@
 //! linearization. Generated from the Rust types that parse them (schemars, the deserialize
 //! side), so the published schema and the parser agree on every name, type, required field,
 //! closed set and default; doc comments, units included, become the descriptions. The
-//! plausible ranges are checked by `normalize` and tabled in docs/spec-ranges.md.
+//! plausible ranges that `normalize` checks (bounds.rs) are added as `minimum`/`maximum`.
 
 use schemars::generate::SchemaSettings;
-use serde_json::{Map, Value};
+use serde_json::{Map, Value, json};
+
+use crate::bounds::{self, Bound};
 
 use crate::database::DatabaseSpec;
 use crate::linearize::LinearizeSpec;
@@ -63,12 +65,118 @@ pub fn json_schema(kind: SpecKind) -> Value {
         SpecKind::Database => g.into_root_schema_for::<DatabaseSpec>(),
         SpecKind::Linearize => g.into_root_schema_for::<LinearizeSpec>(),
     };
-    schema.to_value()
+    let mut v = schema.to_value();
+    if let Some(defs) = v.get_mut("$defs").and_then(Value::as_object_mut) {
+        add_ranges(defs);
+    }
+    // The root type is the document itself, not one of its definitions.
+    let mut top = Map::new();
+    top.insert(kind.type_name().to_string(), v);
+    add_ranges(&mut top);
+    top.remove(kind.type_name()).expect("inserted above")
+}
+
+/// The bounded fields: (type, field, its range). A field of a friction law is bounded in
+/// every variant that has it; an array field bounds its items.
+const RANGES: &[(&str, &str, Bound)] = &[
+    ("PlantSpec", "capsule_mass", bounds::MASS),
+    ("PlantSpec", "inner_mass", bounds::MASS),
+    ("PlantSpec", "half_stroke", bounds::HALF_STROKE),
+    ("PlantSpec", "gravity", bounds::GRAVITY),
+    ("FrictionSpec", "mu", bounds::FRICTION_COEFFICIENT),
+    ("FrictionSpec", "mu_static", bounds::FRICTION_COEFFICIENT),
+    (
+        "FrictionSpec",
+        "stribeck_velocity",
+        bounds::STRIBECK_VELOCITY,
+    ),
+    ("FrictionSpec", "delta", bounds::STRIBECK_DELTA),
+    ("FrictionSpec", "viscous", bounds::VISCOUS),
+    ("FrictionSpec", "sigma0", bounds::BRISTLE_STIFFNESS),
+    ("FrictionSpec", "sigma1", bounds::BRISTLE_DAMPING),
+    ("FrictionSpec", "sigma2", bounds::VISCOUS),
+    ("FrictionSpec", "z0", bounds::BRISTLE_DEFLECTION),
+    ("ActuatorSpec", "max_force", bounds::FORCE),
+    ("ActuatorSpec", "max_acceleration", bounds::ACCELERATION),
+    ("MotionBlock", "accelerations", bounds::ACCELERATION),
+    ("DesignSpec", "accelerations", bounds::ACCELERATION),
+    ("PlannerSpec", "segment_time", bounds::SEGMENT_TIME),
+    ("JobSpec", "duration", bounds::DURATION),
+    ("ControllerSpec", "k1", bounds::GAIN_VELOCITY),
+    ("ControllerSpec", "k2", bounds::GAIN_POSITION),
+    ("IntegratorSpec", "dt", bounds::TIME_STEP),
+    ("IntegratorSpec", "max_step", bounds::TIME_STEP),
+    ("IntegratorSpec", "output_dt", bounds::TIME_STEP),
+    ("IntegratorSpec", "rtol", bounds::RTOL),
+    ("IntegratorSpec", "atol", bounds::ATOL),
+    ("LinearizeSpec", "sharpness", bounds::SHARPNESS),
+    ("OperatingPoint", "capsule_position", bounds::POSITION),
+    ("OperatingPoint", "inner_position", bounds::POSITION),
+    ("OperatingPoint", "capsule_velocity", bounds::VELOCITY),
+    ("OperatingPoint", "inner_velocity", bounds::VELOCITY),
+    (
+        "OperatingPoint",
+        "ground_bristle",
+        bounds::BRISTLE_DEFLECTION,
+    ),
+    (
+        "OperatingPoint",
+        "inner_bristle",
+        bounds::BRISTLE_DEFLECTION,
+    ),
+    ("OperatingPoint", "force", bounds::OPERATING_FORCE),
+];
+
+/// Adds the [`RANGES`] of the types present in `defs` (keyed by type name); returns the
+/// entries whose field was not found in a present type (none, when the table is right).
+fn add_ranges(defs: &mut Map<String, Value>) -> Vec<String> {
+    let mut missing = Vec::new();
+    for (ty, field, bound) in RANGES {
+        let Some(schema) = defs.get_mut(*ty) else {
+            continue;
+        };
+        let mut found = false;
+        let objects: Vec<&mut Value> = if schema.get("oneOf").is_some() {
+            schema["oneOf"]
+                .as_array_mut()
+                .map(|v| v.iter_mut().collect())
+                .unwrap_or_default()
+        } else {
+            vec![schema]
+        };
+        for object in objects {
+            if let Some(p) = object.get_mut("properties").and_then(|p| p.get_mut(*field)) {
+                let target = match p.get_mut("items") {
+                    Some(items) => items,
+                    None => p,
+                };
+                if let Some(t) = target.as_object_mut() {
+                    t.insert("minimum".into(), json!(bound.lo));
+                    t.insert("maximum".into(), json!(bound.hi));
+                }
+                found = true;
+            }
+        }
+        if !found {
+            missing.push(format!("{ty}.{field}"));
+        }
+    }
+    missing
 }
 
 /// Every spec and every part of one, as OpenAPI 3.1 components (their references point to
 /// `#/components/schemas/...`), keyed by type name.
 pub fn openapi_components() -> Map<String, Value> {
+    components().0
+}
+
+/// The [`RANGES`] entries that name no field of the generated schemas (empty unless a field
+/// was renamed or removed: checked by a test).
+pub fn unmatched_ranges() -> Vec<String> {
+    components().1
+}
+
+fn components() -> (Map<String, Value>, Vec<String>) {
     let mut g = SchemaSettings::draft2020_12()
         .with(|s| {
             s.definitions_path = "/components/schemas".into();
@@ -79,7 +187,15 @@ pub fn openapi_components() -> Map<String, Value> {
     let _ = g.subschema_for::<DesignSpec>();
     let _ = g.subschema_for::<DatabaseSpec>();
     let _ = g.subschema_for::<LinearizeSpec>();
-    g.take_definitions(true)
+    let mut defs = g.take_definitions(true);
+    let mut missing = add_ranges(&mut defs);
+    missing.extend(
+        RANGES
+            .iter()
+            .filter(|(ty, _, _)| !defs.contains_key(*ty))
+            .map(|(ty, f, _)| format!("{ty}.{f} (no type {ty})")),
+    );
+    (defs, missing)
 }
 
 /// docs/spec.md: every type of every spec with its fields, their types, defaults and
@@ -233,14 +349,20 @@ fn type_of(p: &Value) -> String {
             other => other.to_string(),
         }
     };
-    match p.get("type") {
+    let base = match p.get("type") {
         Some(Value::String(t)) => one(t),
         Some(Value::Array(ts)) => {
             let list: Vec<String> = ts.iter().filter_map(Value::as_str).map(one).collect();
             list.join(" or ")
         }
         _ => "any".into(),
-    }
+    };
+    let range = |q: &Value| match (q.get("minimum"), q.get("maximum")) {
+        (Some(lo), Some(hi)) => format!(" in [{lo}, {hi}]"),
+        _ => String::new(),
+    };
+    let items = p.get("items").map_or(String::new(), &range);
+    format!("{base}{}{items}", range(p))
 }
 
 /// A description on one table line.

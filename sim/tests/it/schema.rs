@@ -116,6 +116,72 @@ fn documents_the_parser_refuses_the_schema_refuses() {
     }
 }
 
+/// The plausible ranges `normalize` checks are the schema's `minimum`/`maximum`: a value just
+/// outside is refused by both, the bounds themselves are accepted by both.
+#[test]
+fn the_schemas_state_the_ranges_that_normalize_checks() {
+    assert_eq!(schema::unmatched_ranges(), Vec::<String>::new());
+    let base: Value = serde_json::from_str(&example("utorque_forward_cycle.json")).unwrap();
+    let job = validator(SpecKind::Job);
+    let normalizes = |v: &Value| {
+        capsubot_sim::JobSpec::from_json(&v.to_string())
+            .and_then(|s| s.normalize())
+            .is_ok()
+    };
+    let lugre = json!({"model": "lugre", "mu": 0.1, "sigma0": 1e5, "sigma1": 316.0, "sigma2": 0.4});
+    let cases: Vec<(&str, Edit, Edit)> = vec![
+        (
+            "plant.capsule_mass",
+            Box::new(|v| v["plant"]["capsule_mass"] = json!(1e3)),
+            Box::new(|v| v["plant"]["capsule_mass"] = json!(1.001e3)),
+        ),
+        (
+            "integrator.rtol",
+            Box::new(|v| v["integrator"] = json!({"rtol": 1.0})),
+            Box::new(|v| v["integrator"] = json!({"rtol": 1.5})),
+        ),
+        (
+            "motion[0].accelerations[1]",
+            Box::new(|v| v["motion"][0]["accelerations"][1] = json!(1e5)),
+            Box::new(|v| v["motion"][0]["accelerations"][1] = json!(2e5)),
+        ),
+        (
+            "friction.ground.sigma0",
+            {
+                let l = lugre.clone();
+                Box::new(move |v| {
+                    v["friction"]["ground"] = l.clone();
+                    v["friction"]["ground"]["sigma0"] = json!(1e12);
+                })
+            },
+            {
+                let l = lugre.clone();
+                Box::new(move |v| {
+                    v["friction"]["ground"] = l.clone();
+                    v["friction"]["ground"]["sigma0"] = json!(2e12);
+                })
+            },
+        ),
+    ];
+    for (field, inside, outside) in cases {
+        let (mut a, mut b) = (base.clone(), base.clone());
+        inside(&mut a);
+        outside(&mut b);
+        assert!(
+            job.is_valid(&a) && normalizes(&a),
+            "{field} at its bound is accepted"
+        );
+        assert!(
+            !normalizes(&b),
+            "normalize refuses {field} beyond its bound"
+        );
+        assert!(
+            !job.is_valid(&b),
+            "the schema refuses {field} beyond its bound"
+        );
+    }
+}
+
 #[test]
 fn the_schemas_carry_the_units_and_defaults_of_the_fields() {
     let s = schema::json_schema(SpecKind::Job);
