@@ -50,8 +50,17 @@ pub enum Method {
 #[derive(Debug, Clone, Copy, PartialEq)]
 enum Active {
     Rk4 { dt: f64 },
-    Dopri5 { rtol: f64, atol: f64, max_step: f64 },
-    Rodas4 { rtol: f64, atol: f64, max_step: f64 },
+    Dopri5(Control),
+    Rodas4(Control),
+}
+
+/// The error control of an adaptive method: tolerances [-] and [state units], largest step
+/// [s].
+#[derive(Debug, Clone, Copy, PartialEq)]
+struct Control {
+    rtol: f64,
+    atol: f64,
+    max_step: f64,
 }
 
 /// Hairer's stiffness test (dopri5.f): h |lambda| above this on a step means Dormand-Prince
@@ -212,44 +221,35 @@ impl Integrator {
     }
 
     fn active(&self) -> Active {
+        let control = |rtol, atol, max_step| Control {
+            rtol,
+            atol,
+            max_step,
+        };
         match self.method {
             Method::Rk4 { dt } => Active::Rk4 { dt },
             Method::Dopri5 {
                 rtol,
                 atol,
                 max_step,
-            } => Active::Dopri5 {
-                rtol,
-                atol,
-                max_step,
-            },
+            } => Active::Dopri5(control(rtol, atol, max_step)),
             Method::Rodas4 {
                 rtol,
                 atol,
                 max_step,
-            } => Active::Rodas4 {
-                rtol,
-                atol,
-                max_step,
-            },
+            } => Active::Rodas4(control(rtol, atol, max_step)),
             Method::Auto {
                 rtol,
                 atol,
                 max_step,
-            } if self.switch.stiff => Active::Rodas4 {
-                rtol,
-                atol,
-                max_step,
-            },
-            Method::Auto {
-                rtol,
-                atol,
-                max_step,
-            } => Active::Dopri5 {
-                rtol,
-                atol,
-                max_step,
-            },
+            } => {
+                let c = control(rtol, atol, max_step);
+                if self.switch.stiff {
+                    Active::Rodas4(c)
+                } else {
+                    Active::Dopri5(c)
+                }
+            }
         }
     }
 
@@ -317,13 +317,13 @@ impl Integrator {
         mut grid: Option<&mut Grid>,
     ) -> Result<Advance> {
         let g0 = match self.active() {
-            Active::Dopri5 { .. } => {
+            Active::Dopri5(_) => {
                 let (k1, g0) = ode.rhs_guards(*t, y);
                 self.stats.evaluations += 1;
                 self.k1 = Some(k1);
                 g0
             }
-            Active::Rk4 { .. } | Active::Rodas4 { .. } => {
+            Active::Rk4 { .. } | Active::Rodas4(_) => {
                 self.k1 = None;
                 ode.guards(*t, y)
             }
@@ -404,7 +404,7 @@ impl Integrator {
             if switched {
                 // The other method goes on from here; Dormand-Prince needs its first stage.
                 self.k1 = None;
-                if let Active::Dopri5 { .. } = self.active() {
+                if let Active::Dopri5(_) = self.active() {
                     self.k1 = Some(ode.rhs(*t, y));
                     self.stats.evaluations += 1;
                 }
@@ -451,11 +451,11 @@ impl Integrator {
                     dense: Dense::None,
                 })
             }
-            Active::Dopri5 {
+            Active::Dopri5(Control {
                 rtol,
                 atol,
                 max_step,
-            } => {
+            }) => {
                 let k1 = self.k1.expect("advance sets the first stage");
                 loop {
                     let hp = self.h.min(max_step);
@@ -504,11 +504,11 @@ impl Integrator {
                     });
                 }
             }
-            Active::Rodas4 {
+            Active::Rodas4(Control {
                 rtol,
                 atol,
                 max_step,
-            } => {
+            }) => {
                 let (lin, evaluations) = linearize(ode, t, y);
                 self.jacobian = Some(Box::new(lin));
                 self.stats.evaluations += evaluations;
@@ -640,14 +640,14 @@ impl Integrator {
     /// One step of the method without error control (used inside root finding): for
     /// Dormand-Prince the 5th-order solution from the step's first stage (five evaluations).
     fn single_step(&mut self, ode: &impl Ode, t: f64, y: &State, h: f64) -> State {
-        if let (Active::Rodas4 { .. }, Some(lin)) = (self.active(), self.jacobian.as_deref()) {
+        if let (Active::Rodas4(_), Some(lin)) = (self.active(), self.jacobian.as_deref()) {
             // Its own stages: the accepted step's are still needed for the dense output.
             let mut scratch = [[0.0; N]; 6];
             self.stats.evaluations += 5;
             return rodas4_step(ode, t, y, lin, h, &mut scratch).unwrap_or([f64::NAN; N]);
         }
         match (self.active(), self.k1) {
-            (Active::Dopri5 { .. }, Some(k1)) => {
+            (Active::Dopri5(_), Some(k1)) => {
                 // Its own stages: the accepted step's are still needed for the dense output.
                 let mut scratch = [[0.0; N]; 7];
                 self.stats.evaluations += 5;
