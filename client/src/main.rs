@@ -35,6 +35,10 @@ struct Cli {
     /// Bearer token for the server's mutating calls.
     #[arg(long, global = true, env = "CAPSUBOT_TOKEN", hide_env_values = true)]
     token: Option<String>,
+    /// PEM file of the CA (or self-signed certificate) that signed an https:// server's
+    /// certificate, trusted beside the system's roots.
+    #[arg(long, global = true, env = "CAPSUBOT_CA_CERT")]
+    ca_cert: Option<PathBuf>,
     /// Output of the job commands: a table for people, JSON for scripts.
     #[arg(long = "output", id = "output_mode", global = true, value_enum, default_value_t = Output::Table)]
     output_mode: Output,
@@ -64,14 +68,14 @@ enum JobState {
     Cancelled,
 }
 
-impl JobState {
-    fn name(self) -> &'static str {
-        match self {
-            JobState::Queued => "queued",
-            JobState::Running => "running",
-            JobState::Succeeded => "succeeded",
-            JobState::Failed => "failed",
-            JobState::Cancelled => "cancelled",
+impl From<JobState> for pb::JobState {
+    fn from(s: JobState) -> Self {
+        match s {
+            JobState::Queued => pb::JobState::Queued,
+            JobState::Running => pb::JobState::Running,
+            JobState::Succeeded => pb::JobState::Succeeded,
+            JobState::Failed => pb::JobState::Failed,
+            JobState::Cancelled => pb::JobState::Cancelled,
         }
     }
 }
@@ -249,8 +253,16 @@ fn main() -> ExitCode {
     }
 }
 
+fn target(cli: &Cli) -> remote::Target {
+    remote::Target {
+        server: cli.server.clone(),
+        token: cli.token.clone(),
+        ca_cert: cli.ca_cert.clone(),
+    }
+}
+
 async fn remote(cli: &Cli) -> anyhow::Result<Remote> {
-    remote::connect(&cli.server, cli.token.as_deref()).await
+    target(cli).connect().await
 }
 
 fn multi() -> MultiProgress {
@@ -273,23 +285,23 @@ fn print_jobs(out: Output, jobs: &[pb::Job]) -> anyhow::Result<()> {
                 "ID", "STATE", "GROUND", "INNER", "RUN [s]", "RMS [mm]"
             );
             for j in jobs {
-                let s: serde_json::Value =
-                    serde_json::from_str(&j.summary_json).unwrap_or_default();
-                let rms = s["tracking"]["rms_error"]
-                    .as_f64()
-                    .map_or(String::new(), |x| format!("{:.3}", x * 1e3));
-                let run = match (
-                    humantime::parse_rfc3339_weak(&j.started_at),
-                    humantime::parse_rfc3339_weak(&j.finished_at),
-                ) {
-                    (Ok(a), Ok(b)) => b
-                        .duration_since(a)
-                        .map_or(String::new(), |d| format!("{:.2}", d.as_secs_f64())),
-                    _ => String::new(),
-                };
+                let rms = match &j.summary {
+                    Some(pb::job::Summary::SimulationSummary(s)) => s.tracking,
+                    _ => None,
+                }
+                .map_or(String::new(), |t| format!("{:.3}", t.rms_error * 1e3));
+                let run = j
+                    .wall_time()
+                    .map_or(String::new(), |d| format!("{:.2}", d.as_secs_f64()));
                 println!(
                     "{:<36}  {:<9}  {:<8}  {:<8}  {:>8}  {:>9}  {}",
-                    j.id, j.state, j.ground_friction, j.inner_friction, run, rms, j.name
+                    j.id,
+                    j.state().name(),
+                    j.ground_friction,
+                    j.inner_friction,
+                    run,
+                    rms,
+                    j.name
                 );
             }
         }
@@ -297,18 +309,39 @@ fn print_jobs(out: Output, jobs: &[pb::Job]) -> anyhow::Result<()> {
     Ok(())
 }
 
+/// A job as the HTTP API writes it (`GET /v1/jobs/{id}`), for `--output json`.
 fn job_json(j: &pb::Job) -> serde_json::Value {
+    use capsubot_proto::convert::rfc3339;
+    let time = |t: Option<prost_types::Timestamp>| Some(rfc3339(t)).filter(|s| !s.is_empty());
     serde_json::json!({
-        "id": j.id, "state": j.state, "name": j.name, "spec_hash": j.spec_hash, "priority": j.priority,
-        "created_at": j.created_at, "started_at": j.started_at, "finished_at": j.finished_at,
-        "worker": j.worker, "attempts": j.attempts, "error": j.error,
+        "id": j.id, "kind": j.kind().name(),
+        "state": j.state().name(), "name": j.name, "spec_hash": j.spec_hash, "priority": j.priority,
+        "created_at": time(j.create_time), "started_at": time(j.start_time),
+        "finished_at": time(j.finish_time), "worker": j.worker, "attempts": j.attempts,
+        "max_attempts": j.max_attempts, "error": j.error,
+        "errors": j.errors.iter().map(|e| serde_json::json!({
+            "attempt": e.attempt, "at": time(e.time), "worker": e.worker, "error": e.error,
+        })).collect::<Vec<_>>(),
         "ground_friction": j.ground_friction, "inner_friction": j.inner_friction,
-        "summary": serde_json::from_str::<serde_json::Value>(&j.summary_json).unwrap_or(serde_json::Value::Null),
+        "summary": summary_json(j),
     })
 }
 
-fn exit_for(states: &[String]) -> ExitCode {
-    if states.iter().all(|s| s == "succeeded") {
+/// A job's summary in the JSON shape of the result's `summary` (null without one).
+fn summary_json(j: &pb::Job) -> serde_json::Value {
+    match &j.summary {
+        Some(pb::job::Summary::SimulationSummary(s)) => {
+            serde_json::to_value(capsubot_sim::result::Summary::from(s)).unwrap_or_default()
+        }
+        Some(pb::job::Summary::DatabaseSummary(d)) => {
+            serde_json::json!({"key": d.key, "rows": d.rows})
+        }
+        None => serde_json::Value::Null,
+    }
+}
+
+fn exit_for(states: &[pb::JobState]) -> ExitCode {
+    if states.iter().all(|s| *s == pb::JobState::Succeeded) {
         ExitCode::SUCCESS
     } else {
         ExitCode::from(1)
@@ -377,16 +410,13 @@ async fn run(cli: Cli) -> anyhow::Result<ExitCode> {
                 .map(|(i, spec_json)| pb::BatchJob {
                     spec_json,
                     priority: *priority,
-                    idempotency_key: key
-                        .as_ref()
-                        .map(|k| {
-                            if specs.len() == 1 {
-                                k.clone()
-                            } else {
-                                format!("{k}-{i}")
-                            }
-                        })
-                        .unwrap_or_default(),
+                    idempotency_key: key.as_ref().map(|k| {
+                        if specs.len() == 1 {
+                            k.clone()
+                        } else {
+                            format!("{k}-{i}")
+                        }
+                    }),
                     dedupe: *dedupe,
                 })
                 .collect();
@@ -421,13 +451,13 @@ async fn run(cli: Cli) -> anyhow::Result<ExitCode> {
                 let (mut r, bar, id) = (r.clone(), remote::bar(&m, &j.id), j.id.clone());
                 tasks.spawn(async move { (i, r.watch(&id, &bar).await) });
             }
-            let mut states = vec![String::new(); jobs.len()];
+            let mut states = vec![pb::JobState::Unspecified; jobs.len()];
             while let Some(res) = tasks.join_next().await {
                 let (i, w) = res?;
                 states[i] = w?.0;
             }
             for (j, s) in jobs.iter().zip(&states) {
-                println!("{}  {s}", j.id);
+                println!("{}  {}", j.id, s.name());
             }
             return Ok(exit_for(&states));
         }
@@ -436,7 +466,8 @@ async fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             let m = multi();
             let (state, err) = r.watch(id, &remote::bar(&m, id)).await?;
             println!(
-                "{id}  {state}{}",
+                "{id}  {}{}",
+                state.name(),
                 if err.is_empty() {
                     String::new()
                 } else {
@@ -450,41 +481,45 @@ async fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             match cli.output_mode {
                 Output::Json => println!("{}", serde_json::to_string_pretty(&job_json(&j))?),
                 Output::Table => {
-                    for (k, v) in [
-                        ("id", &j.id),
-                        ("name", &j.name),
-                        ("state", &j.state),
-                        ("spec_hash", &j.spec_hash),
-                        ("created_at", &j.created_at),
-                        ("started_at", &j.started_at),
-                        ("finished_at", &j.finished_at),
-                        ("worker", &j.worker),
-                        ("error", &j.error),
+                    let v = job_json(&j);
+                    for k in [
+                        "id",
+                        "name",
+                        "state",
+                        "spec_hash",
+                        "created_at",
+                        "started_at",
+                        "finished_at",
+                        "worker",
+                        "error",
                     ] {
-                        if !v.is_empty() {
-                            println!("{k:<12} {v}");
+                        match &v[k] {
+                            serde_json::Value::String(s) if !s.is_empty() => {
+                                println!("{k:<12} {s}")
+                            }
+                            _ => {}
                         }
                     }
                     println!("{:<12} {}", "attempts", j.attempts);
-                    if !j.summary_json.is_empty() {
-                        println!("{:<12} {}", "summary", j.summary_json);
+                    if j.summary.is_some() {
+                        println!("{:<12} {}", "summary", summary_json(&j));
                     }
                 }
             }
         }
         Command::List { state, limit } => {
-            let state = state.map(|s| s.name().to_string());
+            let state = state.map(pb::JobState::from);
             let jobs = remote(&cli).await?.list(state, *limit).await?;
             print_jobs(cli.output_mode, &jobs)?;
         }
         Command::Cancel { id } => {
             let j = remote(&cli).await?.cancel(id).await?;
-            println!("{}  {}", j.id, j.state);
+            println!("{}  {}", j.id, j.state().name());
         }
         Command::Result { id, format, output } => {
             let f = match format {
-                Format::Json => "json",
-                Format::Csv => "csv",
+                Format::Json => pb::ResultFormat::Json,
+                Format::Csv => pb::ResultFormat::Csv,
             };
             let body = remote(&cli).await?.result(id, f).await?;
             local::write_out(output.as_ref(), &body)?;
@@ -497,14 +532,7 @@ async fn run(cli: Cli) -> anyhow::Result<ExitCode> {
         } => {
             let mut inputs = vec![input.clone()];
             inputs.extend(compare.iter().cloned());
-            let bytes = plot::render(
-                &cli.server,
-                cli.token.as_deref(),
-                &inputs,
-                output,
-                title.as_deref(),
-            )
-            .await?;
+            let bytes = plot::render(&target(&cli), &inputs, output, title.as_deref()).await?;
             std::fs::write(output, bytes)
                 .map_err(|e| anyhow::anyhow!("writing {}: {e}", output.display()))?;
         }
@@ -560,7 +588,7 @@ async fn run_sweep(
                     Ok(pb::BatchJob {
                         spec_json: serde_json::to_string(&p.spec)?,
                         priority: 0,
-                        idempotency_key: p.key.clone(),
+                        idempotency_key: Some(p.key.clone()),
                         dedupe: false,
                     })
                 })
@@ -569,7 +597,10 @@ async fn run_sweep(
                 let i = next + offset;
                 let (job, existing) = answer?;
                 reused += usize::from(existing);
-                if matches!(job.state.as_str(), "succeeded" | "failed" | "cancelled") {
+                if matches!(
+                    job.state(),
+                    pb::JobState::Succeeded | pb::JobState::Failed | pb::JobState::Cancelled
+                ) {
                     jobs.insert(i, job);
                     bar.inc(1);
                 } else {
@@ -613,7 +644,7 @@ async fn run_sweep(
     bar.finish_and_clear();
     let csv = sweep::csv(&sweep, &points, &jobs);
     local::write_out(output, csv.as_bytes())?;
-    let count = |s: &str| jobs.values().filter(|j| j.state == s).count();
+    let count = |s: pb::JobState| jobs.values().filter(|j| j.state() == s).count();
     if interrupted {
         eprintln!(
             "capsubot: sweep interrupted: {} of {total} jobs finished; run the same command again to resume",
@@ -624,11 +655,11 @@ async fn run_sweep(
     eprintln!(
         "sweep {}: {total} jobs, {} succeeded, {} failed, {} cancelled ({reused} already on the server)",
         sweep.name,
-        count("succeeded"),
-        count("failed"),
-        count("cancelled")
+        count(pb::JobState::Succeeded),
+        count(pb::JobState::Failed),
+        count(pb::JobState::Cancelled)
     );
-    Ok(if count("succeeded") == total {
+    Ok(if count(pb::JobState::Succeeded) == total {
         ExitCode::SUCCESS
     } else {
         ExitCode::from(1)

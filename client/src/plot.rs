@@ -10,8 +10,7 @@ use crate::error::bad;
 /// Loads each input (a result file, or else a job id on the server) and renders the figure
 /// in the format the output's extension names.
 pub async fn render(
-    server: &str,
-    token: Option<&str>,
+    target: &crate::remote::Target,
     inputs: &[String],
     output: &Path,
     title: Option<&str>,
@@ -43,11 +42,13 @@ pub async fn render(
             results.push((label, r));
         } else {
             if remote.is_none() {
-                remote = Some(crate::remote::connect(server, token).await?);
+                remote = Some(target.connect().await?);
             }
             let rc = remote.as_mut().expect("connected above");
             let job = rc.job(input).await?;
-            let body = rc.result(input, "json").await?;
+            let body = rc
+                .result(input, capsubot_proto::v1::ResultFormat::Json)
+                .await?;
             let r: SimResult = serde_json::from_slice(&body)?;
             let label = if job.name.is_empty() {
                 input.clone()

@@ -3,11 +3,11 @@
 use std::time::Duration;
 
 use capsubot_proto::v1 as pb;
-use capsubot_proto::v1::job_event::Event;
+use capsubot_proto::v1::watch_job_response::Event;
 use indicatif::{MultiProgress, ProgressBar, ProgressStyle};
-use pb::simulation_client::SimulationClient;
+use pb::simulation_service_client::SimulationServiceClient;
 use tonic::service::interceptor::InterceptedService;
-use tonic::transport::Channel;
+use tonic::transport::{Certificate, Channel, ClientTlsConfig};
 
 use crate::error::status;
 
@@ -24,7 +24,7 @@ impl tonic::service::Interceptor for Auth {
     }
 }
 
-pub type Client = SimulationClient<InterceptedService<Channel, Auth>>;
+pub type Client = SimulationServiceClient<InterceptedService<Channel, Auth>>;
 
 /// Jobs per batch request: below the server's default max-batch-jobs (1000).
 pub const BATCH: usize = 500;
@@ -36,10 +36,46 @@ pub struct Remote {
     pub server: String,
 }
 
-pub async fn connect(server: &str, token: Option<&str>) -> anyhow::Result<Remote> {
-    let endpoint = Channel::from_shared(server.to_string())
+/// Where the remote commands go: the `--server`, `--token` and `--ca-cert` of the command line.
+#[derive(Debug, Clone)]
+pub struct Target {
+    pub server: String,
+    pub token: Option<String>,
+    pub ca_cert: Option<std::path::PathBuf>,
+}
+
+impl Target {
+    pub async fn connect(&self) -> anyhow::Result<Remote> {
+        connect(&self.server, self.token.as_deref(), self.ca_cert.as_deref()).await
+    }
+}
+
+/// Connects to `server` (`http://` or `https://`). Over TLS the server's certificate is
+/// checked against the system's roots, and the PEM certificates of `ca_cert` beside them (a
+/// private CA).
+pub async fn connect(
+    server: &str,
+    token: Option<&str>,
+    ca_cert: Option<&std::path::Path>,
+) -> anyhow::Result<Remote> {
+    let mut endpoint = Channel::from_shared(server.to_string())
         .map_err(|e| crate::error::bad(format!("--server {server}: {e}")))?
         .connect_timeout(Duration::from_secs(5));
+    if server.starts_with("https://") {
+        let mut tls = ClientTlsConfig::new().with_native_roots();
+        if let Some(path) = ca_cert {
+            let pem = std::fs::read(path)
+                .map_err(|e| crate::error::bad(format!("--ca-cert {}: {e}", path.display())))?;
+            tls = tls.ca_certificate(Certificate::from_pem(pem));
+        }
+        endpoint = endpoint
+            .tls_config(tls)
+            .map_err(|e| crate::error::bad(format!("--server {server}: {}", source_chain(&e))))?;
+    } else if ca_cert.is_some() {
+        return Err(crate::error::bad(format!(
+            "--ca-cert is for an https:// server, not {server}"
+        )));
+    }
     let channel = endpoint.connect().await.map_err(|e| {
         anyhow::anyhow!("cannot reach the server at {server}: {}", source_chain(&e))
     })?;
@@ -51,7 +87,7 @@ pub async fn connect(server: &str, token: Option<&str>) -> anyhow::Result<Remote
         ),
         None => None,
     };
-    let client = SimulationClient::with_interceptor(channel, Auth(auth))
+    let client = SimulationServiceClient::with_interceptor(channel, Auth(auth))
         .max_decoding_message_size(512 * 1024 * 1024);
     Ok(Remote {
         client,
@@ -109,22 +145,24 @@ impl Remote {
     }
 
     pub async fn job(&mut self, id: &str) -> anyhow::Result<pb::Job> {
-        Ok(self
-            .client
+        self.client
             .get_job(pb::GetJobRequest { id: id.into() })
             .await
             .map_err(|s| status(&self.server, s))?
-            .into_inner())
+            .into_inner()
+            .job
+            .ok_or_else(|| anyhow::anyhow!("server sent no job"))
     }
 
+    /// The newest `page_size` jobs (in `state`, when given).
     pub async fn list(
         &mut self,
-        state: Option<String>,
-        limit: i32,
+        state: Option<pb::JobState>,
+        page_size: i32,
     ) -> anyhow::Result<Vec<pb::Job>> {
         let req = pb::ListJobsRequest {
-            state: state.unwrap_or_default(),
-            limit,
+            state: state.unwrap_or(pb::JobState::Unspecified) as i32,
+            page_size,
             page_token: String::new(),
         };
         Ok(self
@@ -137,59 +175,64 @@ impl Remote {
     }
 
     pub async fn cancel(&mut self, id: &str) -> anyhow::Result<pb::Job> {
-        Ok(self
-            .client
+        self.client
             .cancel_job(pb::CancelJobRequest { id: id.into() })
             .await
             .map_err(|s| status(&self.server, s))?
-            .into_inner())
+            .into_inner()
+            .job
+            .ok_or_else(|| anyhow::anyhow!("server sent no job"))
     }
 
-    pub async fn result(&mut self, id: &str, format: &str) -> anyhow::Result<Vec<u8>> {
+    pub async fn result(&mut self, id: &str, format: pb::ResultFormat) -> anyhow::Result<Vec<u8>> {
         let r = self
             .client
             .get_result(pb::GetResultRequest {
                 id: id.into(),
-                format: format.into(),
+                format: format as i32,
             })
             .await
             .map_err(|s| status(&self.server, s))?;
         Ok(r.into_inner().body)
     }
 
-    pub async fn design(&mut self, json: String) -> anyhow::Result<String> {
+    pub async fn design(&mut self, spec_json: String) -> anyhow::Result<String> {
         Ok(self
             .client
-            .design(pb::JsonRequest { json })
+            .design(pb::DesignRequest { spec_json })
             .await
             .map_err(|s| status(&self.server, s))?
             .into_inner()
-            .json)
+            .result_json)
     }
 
-    pub async fn database(&mut self, json: String) -> anyhow::Result<String> {
+    pub async fn database(&mut self, spec_json: String) -> anyhow::Result<String> {
         Ok(self
             .client
-            .build_database(pb::JsonRequest { json })
+            .build_database(pb::BuildDatabaseRequest { spec_json })
             .await
             .map_err(|s| status(&self.server, s))?
             .into_inner()
-            .json)
+            .database_json)
     }
 
-    pub async fn linearize(&mut self, json: String) -> anyhow::Result<String> {
+    pub async fn linearize(&mut self, spec_json: String) -> anyhow::Result<String> {
         Ok(self
             .client
-            .linearize(pb::JsonRequest { json })
+            .linearize(pb::LinearizeRequest { spec_json })
             .await
             .map_err(|s| status(&self.server, s))?
             .into_inner()
-            .json)
+            .result_json)
     }
 
     /// Follows a job's WatchJob stream to its terminal event, moving `bar` along.
-    /// Returns (state, error message).
-    pub async fn watch(&mut self, id: &str, bar: &ProgressBar) -> anyhow::Result<(String, String)> {
+    /// Returns the final state and its error message ("" without one).
+    pub async fn watch(
+        &mut self,
+        id: &str,
+        bar: &ProgressBar,
+    ) -> anyhow::Result<(pb::JobState, String)> {
         let mut stream = self
             .client
             .watch_job(pb::WatchJobRequest { id: id.into() })
@@ -202,30 +245,33 @@ impl Remote {
             .map_err(|s| status(&self.server, s))?
         {
             match ev.event {
-                Some(Event::Snapshot(j)) => bar.set_message(format!("{} {}", j.state, j.name)),
+                Some(Event::Snapshot(j)) => {
+                    bar.set_message(format!("{} {}", j.state().name(), j.name))
+                }
                 Some(Event::Started(s)) => bar.set_message(format!("running on {}", s.worker)),
                 Some(Event::Progress(p)) => {
                     bar.set_position((p.fraction * 1000.0).round() as u64);
-                    let err = if p.segment >= 0 {
-                        format!("  error {:+.3} mm", p.tracking_error * 1e3)
-                    } else {
-                        String::new()
-                    };
+                    let err = p
+                        .tracking_error
+                        .map(|e| format!("  error {:+.3} mm", e * 1e3))
+                        .unwrap_or_default();
                     bar.set_message(format!(
                         "t = {:.2} s  {:.2e} steps/s{err}",
                         p.simulated_time, p.steps_per_second
                     ));
                 }
                 Some(Event::Finished(f)) => {
-                    if f.state == "succeeded" {
+                    let state = f.state();
+                    if state == pb::JobState::Succeeded {
                         bar.set_position(1000);
                     }
-                    bar.finish_with_message(if f.error.is_empty() {
-                        f.state.clone()
+                    let error = f.error.unwrap_or_default();
+                    bar.finish_with_message(if error.is_empty() {
+                        state.name().to_string()
                     } else {
-                        format!("{}: {}", f.state, f.error)
+                        format!("{}: {error}", state.name())
                     });
-                    return Ok((f.state, f.error));
+                    return Ok((state, error));
                 }
                 None => {}
             }

@@ -289,10 +289,10 @@ pub fn csv(
         let mut row: Vec<String> = p.values.iter().map(|v| csv_field(&v.to_string())).collect();
         match jobs.get(&i) {
             Some(j) => {
-                let s: Value = serde_json::from_str(&j.summary_json).unwrap_or(Value::Null);
+                let s = crate::summary_json(j);
                 let num = |v: &Value| v.as_f64().map(|x| x.to_string()).unwrap_or_default();
                 row.push(j.id.clone());
-                row.push(j.state.clone());
+                row.push(j.state().name().to_string());
                 row.push(num(&s["tracking"]["rms_error"]));
                 row.push(num(&s["tracking"]["max_abs_error"]));
                 row.push(num(&s["tracking"]["final_error"]));
@@ -306,7 +306,7 @@ pub fn csv(
                         .unwrap_or_default(),
                 );
                 row.push(wall_time(j));
-                row.push(csv_field(&j.error));
+                row.push(csv_field(j.error.as_deref().unwrap_or_default()));
             }
             None => row.extend([
                 "".into(),
@@ -329,16 +329,9 @@ pub fn csv(
 }
 
 fn wall_time(j: &capsubot_proto::v1::Job) -> String {
-    match (
-        humantime::parse_rfc3339_weak(&j.started_at),
-        humantime::parse_rfc3339_weak(&j.finished_at),
-    ) {
-        (Ok(s), Ok(f)) => f
-            .duration_since(s)
-            .map(|d| d.as_secs_f64().to_string())
-            .unwrap_or_default(),
-        _ => String::new(),
-    }
+    j.wall_time()
+        .map(|d| d.as_secs_f64().to_string())
+        .unwrap_or_default()
 }
 
 fn csv_field(s: &str) -> String {

@@ -448,3 +448,96 @@ async fn submit_of_several_specs_is_one_batch() {
     );
     s.shutdown().await.unwrap();
 }
+
+/// A TLS-terminating proxy in front of `backend`, as a reverse proxy stands in front of the
+/// server in production: a self-signed certificate for `localhost`, HTTP/2 by ALPN. Returns
+/// its port and the certificate (PEM).
+async fn tls_proxy(backend: std::net::SocketAddr) -> (u16, String) {
+    use std::sync::Arc;
+    use tokio_rustls::rustls;
+    use tokio_rustls::rustls::pki_types::{PrivateKeyDer, PrivatePkcs8KeyDer};
+
+    let certified = rcgen::generate_simple_self_signed(vec!["localhost".to_string()]).unwrap();
+    let key = PrivateKeyDer::Pkcs8(PrivatePkcs8KeyDer::from(
+        certified.signing_key.serialize_der(),
+    ));
+    // ring, the provider tonic's tls-ring feature uses too (aws-lc would need a C toolchain
+    // build of its own); rustls deprecates it only for lacking post-quantum key exchange.
+    #[allow(deprecated)]
+    let provider = rustls::crypto::ring::default_provider();
+    let mut config = rustls::ServerConfig::builder_with_provider(Arc::new(provider))
+        .with_safe_default_protocol_versions()
+        .unwrap()
+        .with_no_client_auth()
+        .with_single_cert(vec![certified.cert.der().clone()], key)
+        .unwrap();
+    config.alpn_protocols = vec![b"h2".to_vec()];
+    let acceptor = tokio_rustls::TlsAcceptor::from(Arc::new(config));
+    let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
+    let port = listener.local_addr().unwrap().port();
+    tokio::spawn(async move {
+        while let Ok((tcp, _)) = listener.accept().await {
+            let acceptor = acceptor.clone();
+            tokio::spawn(async move {
+                let Ok(mut tls) = acceptor.accept(tcp).await else {
+                    return;
+                };
+                let mut plain = tokio::net::TcpStream::connect(backend).await.unwrap();
+                let _ = tokio::io::copy_bidirectional(&mut tls, &mut plain).await;
+            });
+        }
+    });
+    (port, certified.cert.pem())
+}
+
+/// An https:// server is reached over TLS: trusted through --ca-cert (a private CA beside the
+/// system's roots), refused with a certificate error without it; --ca-cert with an http://
+/// server is bad input.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn an_https_server_is_reached_over_tls() {
+    let s = server("tls", |_| {}).await;
+    let (port, pem) = tls_proxy(s.addr).await;
+    let ca = tmp("tls").join("ca.pem");
+    std::fs::write(&ca, pem).unwrap();
+    let url = format!("https://localhost:{port}");
+    let ca_arg = ca.to_str().unwrap();
+    let o = cli(
+        &url,
+        &[
+            "--ca-cert",
+            ca_arg,
+            "submit",
+            "--watch",
+            "examples/utorque_forward_cycle.json",
+        ],
+    )
+    .await;
+    assert!(o.status.success(), "{}", err(&o));
+    let line = out(&o);
+    assert!(line.trim_end().ends_with("succeeded"), "{line}");
+    let id = line.split_whitespace().next().unwrap().to_string();
+    let o = cli(&url, &["--ca-cert", ca_arg, "result", &id]).await;
+    assert!(o.status.success(), "{}", err(&o));
+    assert!(
+        o.stdout.trim_ascii_end() == local_bytes("examples/utorque_forward_cycle.json").as_slice(),
+        "the result over TLS is not the local run's"
+    );
+
+    let o = cli(&url, &["list"]).await;
+    assert_eq!(o.status.code(), Some(1), "{}", err(&o));
+    assert!(err(&o).contains("cannot reach the server"), "{}", err(&o));
+    assert!(
+        err(&o).to_lowercase().contains("certificate"),
+        "names the certificate: {}",
+        err(&o)
+    );
+
+    let o = cli(
+        &format!("http://{}", s.addr),
+        &["--ca-cert", ca_arg, "list"],
+    )
+    .await;
+    assert_eq!(o.status.code(), Some(2), "{}", err(&o));
+    assert!(err(&o).contains("--ca-cert"), "{}", err(&o));
+    s.shutdown().await.unwrap();
+}

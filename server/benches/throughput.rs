@@ -22,7 +22,7 @@ use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
 use capsubot_proto::v1 as pb;
-use pb::simulation_client::SimulationClient;
+use pb::simulation_service_client::SimulationServiceClient as SimulationClient;
 use serde_json::{Value, json};
 
 const SEQUENTIAL: usize = 400;
@@ -135,10 +135,10 @@ async fn grpc_job(c: &mut SimulationClient<tonic::transport::Channel>, spec: &st
         .into_inner()
         .job
         .unwrap();
-    assert_eq!(job.state, "succeeded");
+    assert_eq!(job.state(), pb::JobState::Succeeded);
     c.get_result(pb::GetResultRequest {
         id: job.id,
-        format: String::new(),
+        format: pb::ResultFormat::Json as i32,
     })
     .await
     .unwrap()

@@ -152,9 +152,11 @@ impl IntoResponse for ApiError {
             ApiError::Unauthenticated => {
                 headers.insert(header::WWW_AUTHENTICATE, HeaderValue::from_static("Bearer"));
             }
-            // The queue drains (or the replica restarts) within seconds.
             ApiError::QueueFull { .. } | ApiError::Unavailable => {
-                headers.insert(header::RETRY_AFTER, HeaderValue::from_static("1"));
+                headers.insert(
+                    header::RETRY_AFTER,
+                    HeaderValue::from(RETRY_AFTER.as_secs()),
+                );
             }
             _ => {}
         }
@@ -320,10 +322,31 @@ impl Problem {
     }
 }
 
+/// The retry delay suggested with a full queue or a replica shutting down, over both APIs
+/// (HTTP `Retry-After`, gRPC `google.rpc.RetryInfo`): the queue drains, or the client's next
+/// connection reaches another replica, within about this long.
+pub const RETRY_AFTER: std::time::Duration = std::time::Duration::from_secs(1);
+
 impl From<ApiError> for tonic::Status {
+    /// The status with google.rpc details: `ErrorInfo` (domain `capsubot`, reason the problem
+    /// slug in upper snake case) always, `BadRequest` with the field's JSON path for bad
+    /// input, `RetryInfo` where a retry helps.
     fn from(e: ApiError) -> Self {
+        use tonic_types::{ErrorDetails, StatusExt};
         e.log();
-        tonic::Status::new(e.grpc_code(), e.public_message())
+        let mut details = ErrorDetails::new();
+        let reason = e.problem().slug().replace('-', "_").to_ascii_uppercase();
+        details.set_error_info(reason, "capsubot", std::collections::HashMap::new());
+        match &e {
+            ApiError::InvalidArgument { field, reason } => {
+                details.add_bad_request_violation(field.clone(), reason.clone());
+            }
+            ApiError::QueueFull { .. } | ApiError::Unavailable => {
+                details.set_retry_info(Some(RETRY_AFTER));
+            }
+            _ => {}
+        }
+        tonic::Status::with_error_details(e.grpc_code(), e.public_message(), details)
     }
 }
 

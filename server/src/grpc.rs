@@ -1,55 +1,102 @@
-//! The gRPC `Simulation` service: the same operations as HTTP, specs and results as JSON text.
+//! The gRPC `SimulationService`: the same operations as HTTP, typed. The job spec arrives as
+//! JSON text (the HTTP body); everything answered is a message of capsubot.v1, built here
+//! from the service's views.
 
 use std::pin::Pin;
 
+use capsubot_proto::convert::timestamp;
 use capsubot_proto::v1 as pb;
+use capsubot_sim::result::{Series, Summary};
 use futures::{Stream, StreamExt};
 use tonic::{Request, Response, Status};
 
 use crate::error::ApiError;
 use crate::hub::{self, JobEvent};
-use crate::service::{AppState, BatchItem, JobView, ResultBody, ResultFormat, SubmitOptions};
+use crate::job::{JobKind, JobState};
+use crate::service::{
+    AppState, BatchItem, JobView, ResultBody, ResultFormat, ResultParts, SubmitOptions,
+};
+
+/// Rows per `SeriesChunk` by default, and at most: 32768 rows of twelve columns are 3.1 MB,
+/// under the 4 MiB a gRPC client takes in one message by default.
+const CHUNK_ROWS: u32 = 4096;
+const MAX_CHUNK_ROWS: u32 = 32_768;
 
 #[derive(Debug, Clone)]
 pub struct GrpcService {
     pub state: AppState,
 }
 
+fn state_pb(s: JobState) -> pb::JobState {
+    match s {
+        JobState::Queued => pb::JobState::Queued,
+        JobState::Running => pb::JobState::Running,
+        JobState::Succeeded => pb::JobState::Succeeded,
+        JobState::Failed => pb::JobState::Failed,
+        JobState::Cancelled => pb::JobState::Cancelled,
+    }
+}
+
+/// A job's or a finished event's summary: a simulation's, or a database build's key and rows.
+enum SummaryPb {
+    Simulation(pb::Summary),
+    Database(pb::DatabaseSummary),
+}
+
+fn summary_pb(v: Option<serde_json::Value>) -> Option<SummaryPb> {
+    let v = v?;
+    if let Ok(s) = serde_json::from_value::<Summary>(v.clone()) {
+        return Some(SummaryPb::Simulation(pb::Summary::from(&s)));
+    }
+    Some(SummaryPb::Database(pb::DatabaseSummary {
+        key: v["key"].as_str()?.to_string(),
+        rows: v["rows"].as_u64()?,
+    }))
+}
+
 fn job_pb(j: JobView) -> pb::Job {
+    use pb::job::Summary as S;
     pb::Job {
         id: j.id,
-        state: j.state.to_string(),
+        state: state_pb(j.state) as i32,
         spec_hash: j.spec_hash,
         name: j.name,
         priority: j.priority as i32,
-        created_at: j.created_at,
-        started_at: j.started_at.unwrap_or_default(),
-        finished_at: j.finished_at.unwrap_or_default(),
-        worker: j.worker.unwrap_or_default(),
+        create_time: timestamp(&j.created_at),
+        start_time: j.started_at.as_deref().and_then(timestamp),
+        finish_time: j.finished_at.as_deref().and_then(timestamp),
+        worker: j.worker,
         attempts: j.attempts as i32,
-        error: j.error.unwrap_or_default(),
-        ground_friction: j.ground_friction,
-        inner_friction: j.inner_friction,
-        summary_json: j.summary.map(|s| s.to_string()).unwrap_or_default(),
         max_attempts: j.max_attempts as i32,
+        error: j.error,
         errors: j
             .errors
             .into_iter()
             .map(|e| pb::AttemptError {
                 attempt: e.attempt as i32,
-                at: e.at,
-                worker: e.worker.unwrap_or_default(),
+                time: timestamp(&e.at),
+                worker: e.worker,
                 error: e.error,
             })
             .collect(),
+        ground_friction: j.ground_friction,
+        inner_friction: j.inner_friction,
+        kind: match j.kind {
+            JobKind::Simulation => pb::JobKind::Simulation,
+            JobKind::Database => pb::JobKind::Database,
+        } as i32,
+        summary: summary_pb(j.summary).map(|s| match s {
+            SummaryPb::Simulation(s) => S::SimulationSummary(s),
+            SummaryPb::Database(d) => S::DatabaseSummary(d),
+        }),
     }
 }
 
 fn item_error_pb(e: &ApiError) -> pb::ItemError {
     e.log();
     let (field, reason) = match e {
-        ApiError::InvalidArgument { field, reason } => (field.clone(), reason.clone()),
-        _ => Default::default(),
+        ApiError::InvalidArgument { field, reason } => (Some(field.clone()), Some(reason.clone())),
+        _ => (None, None),
     };
     pb::ItemError {
         code: e.grpc_code() as i32,
@@ -59,8 +106,8 @@ fn item_error_pb(e: &ApiError) -> pb::ItemError {
     }
 }
 
-fn event_pb(ev: JobEvent) -> pb::JobEvent {
-    use pb::job_event::Event;
+fn event_pb(ev: JobEvent) -> pb::WatchJobResponse {
+    use pb::watch_job_response::Event;
     let event = match ev {
         JobEvent::Snapshot(j) => Event::Snapshot(job_pb(*j)),
         JobEvent::Started { worker, attempt } => Event::Started(pb::Started {
@@ -70,8 +117,8 @@ fn event_pb(ev: JobEvent) -> pb::JobEvent {
         JobEvent::Progress(p) => Event::Progress(pb::Progress {
             fraction: p.fraction,
             simulated_time: p.simulated_time,
-            segment: p.segment.map_or(-1, |s| s as i32),
-            tracking_error: p.tracking_error.unwrap_or(0.0),
+            segment: p.segment.map(|s| s as u32),
+            tracking_error: p.tracking_error,
             steps_per_second: p.steps_per_second,
             steps: p.steps,
         }),
@@ -81,12 +128,67 @@ fn event_pb(ev: JobEvent) -> pb::JobEvent {
             error,
             ..
         } => Event::Finished(pb::Finished {
-            state: state.to_string(),
-            summary_json: summary.map(|s| s.to_string()).unwrap_or_default(),
-            error: error.unwrap_or_default(),
+            state: state_pb(state) as i32,
+            error,
+            summary: summary_pb(summary).map(|s| match s {
+                SummaryPb::Simulation(s) => pb::finished::Summary::SimulationSummary(s),
+                SummaryPb::Database(d) => pb::finished::Summary::DatabaseSummary(d),
+            }),
         }),
     };
-    pb::JobEvent { event: Some(event) }
+    pb::WatchJobResponse { event: Some(event) }
+}
+
+/// The typed result: the header, then the series `chunk_rows` samples at a time.
+fn result_messages(
+    parts: ResultParts,
+    chunk_rows: usize,
+) -> impl Iterator<Item = pb::StreamResultResponse> {
+    use pb::stream_result_response::Part;
+    let ResultParts {
+        records: r,
+        columns,
+        rows,
+        blob,
+    } = parts;
+    let header = pb::ResultHeader {
+        spec_hash: r.spec_hash,
+        summary: Some(pb::Summary::from(&r.summary)),
+        cycles: r.cycles.iter().map(pb::Cycle::from).collect(),
+        segments: r.segments.iter().map(pb::Segment::from).collect(),
+        events: r.events.iter().map(pb::Event::from).collect(),
+        warnings: r.warnings,
+        columns: columns
+            .iter()
+            .map(|name| pb::Column {
+                name: name.clone(),
+                unit: Series::unit(name).unwrap_or_default().to_string(),
+            })
+            .collect(),
+        rows: rows as u64,
+    };
+    let n_columns = columns.len();
+    let chunks = (0..rows).step_by(chunk_rows).map(move |first| {
+        let last = (first + chunk_rows).min(rows);
+        let columns = (0..n_columns)
+            .map(|c| pb::ColumnValues {
+                values: blob[(c * rows + first) * 8..(c * rows + last) * 8]
+                    .chunks_exact(8)
+                    .map(|b| f64::from_le_bytes(b.try_into().expect("8 bytes")))
+                    .collect(),
+            })
+            .collect();
+        pb::StreamResultResponse {
+            part: Some(Part::Chunk(pb::SeriesChunk {
+                first_row: first as u64,
+                columns,
+            })),
+        }
+    });
+    std::iter::once(pb::StreamResultResponse {
+        part: Some(Part::Header(header)),
+    })
+    .chain(chunks)
 }
 
 impl GrpcService {
@@ -117,17 +219,21 @@ impl GrpcService {
     }
 }
 
-type EventStream = Pin<Box<dyn Stream<Item = Result<pb::JobEvent, Status>> + Send + 'static>>;
+type Streamed<T> = Pin<Box<dyn Stream<Item = Result<T, Status>> + Send + 'static>>;
+
+/// An absent or empty idempotency key is no key.
+fn key(k: Option<String>) -> Option<String> {
+    k.filter(|k| !k.is_empty())
+}
 
 #[tonic::async_trait]
-impl pb::simulation_server::Simulation for GrpcService {
+impl pb::simulation_service_server::SimulationService for GrpcService {
     async fn submit_job(
         &self,
         req: Request<pb::SubmitJobRequest>,
     ) -> Result<Response<pb::SubmitJobResponse>, Status> {
         self.authorize(&req)?;
         let r = req.into_inner();
-        let key = (!r.idempotency_key.is_empty()).then_some(r.idempotency_key);
         let wait = crate::service::check_wait(r.wait_seconds)?;
         let (job, existing) = self
             .state
@@ -135,7 +241,7 @@ impl pb::simulation_server::Simulation for GrpcService {
                 &r.spec_json,
                 SubmitOptions {
                     priority: i64::from(r.priority),
-                    idempotency_key: key,
+                    idempotency_key: key(r.idempotency_key),
                     dedupe: r.dedupe,
                 },
                 wait,
@@ -160,7 +266,7 @@ impl pb::simulation_server::Simulation for GrpcService {
                 spec: j.spec_json,
                 options: SubmitOptions {
                     priority: i64::from(j.priority),
-                    idempotency_key: (!j.idempotency_key.is_empty()).then_some(j.idempotency_key),
+                    idempotency_key: key(j.idempotency_key),
                     dedupe: j.dedupe,
                 },
             })
@@ -183,11 +289,15 @@ impl pb::simulation_server::Simulation for GrpcService {
         Ok(Response::new(pb::SubmitJobsResponse { results }))
     }
 
-    async fn get_job(&self, req: Request<pb::GetJobRequest>) -> Result<Response<pb::Job>, Status> {
+    async fn get_job(
+        &self,
+        req: Request<pb::GetJobRequest>,
+    ) -> Result<Response<pb::GetJobResponse>, Status> {
         self.authorize_read(&req)?;
-        Ok(Response::new(job_pb(
-            self.state.job_view(&req.into_inner().id).await?,
-        )))
+        let job = self.state.job_view(&req.into_inner().id).await?;
+        Ok(Response::new(pb::GetJobResponse {
+            job: Some(job_pb(job)),
+        }))
     }
 
     async fn list_jobs(
@@ -196,13 +306,28 @@ impl pb::simulation_server::Simulation for GrpcService {
     ) -> Result<Response<pb::ListJobsResponse>, Status> {
         self.authorize_read(&req)?;
         let r = req.into_inner();
-        let state = (!r.state.is_empty()).then_some(r.state);
-        let limit = (r.limit != 0).then_some(i64::from(r.limit));
+        let state = match pb::JobState::try_from(r.state) {
+            Ok(pb::JobState::Unspecified) => None,
+            Ok(s) => Some(s.name()),
+            Err(_) => {
+                return Err(
+                    ApiError::invalid("state", format!("unknown JobState {}", r.state)).into(),
+                );
+            }
+        };
+        if !(0..=500).contains(&r.page_size) {
+            return Err(ApiError::invalid(
+                "page_size",
+                format!(
+                    "must be within 0..=500 (0: the default, 50), got {}",
+                    r.page_size
+                ),
+            )
+            .into());
+        }
+        let limit = (r.page_size != 0).then_some(i64::from(r.page_size));
         let cursor = (!r.page_token.is_empty()).then_some(r.page_token);
-        let page = self
-            .state
-            .list(state.as_deref(), limit, cursor.as_deref())
-            .await?;
+        let page = self.state.list(state, limit, cursor.as_deref()).await?;
         Ok(Response::new(pb::ListJobsResponse {
             jobs: page.jobs.into_iter().map(job_pb).collect(),
             next_page_token: page.next_cursor.unwrap_or_default(),
@@ -212,14 +337,15 @@ impl pb::simulation_server::Simulation for GrpcService {
     async fn cancel_job(
         &self,
         req: Request<pb::CancelJobRequest>,
-    ) -> Result<Response<pb::Job>, Status> {
+    ) -> Result<Response<pb::CancelJobResponse>, Status> {
         self.authorize(&req)?;
-        Ok(Response::new(job_pb(
-            self.state.cancel(&req.into_inner().id).await?,
-        )))
+        let job = self.state.cancel(&req.into_inner().id).await?;
+        Ok(Response::new(pb::CancelJobResponse {
+            job: Some(job_pb(job)),
+        }))
     }
 
-    type WatchJobStream = EventStream;
+    type WatchJobStream = Streamed<pb::WatchJobResponse>;
 
     async fn watch_job(
         &self,
@@ -239,7 +365,17 @@ impl pb::simulation_server::Simulation for GrpcService {
     ) -> Result<Response<pb::GetResultResponse>, Status> {
         self.authorize_read(&req)?;
         let r = req.into_inner();
-        let format = ResultFormat::parse(Some(&r.format))?;
+        let format = match pb::ResultFormat::try_from(r.format) {
+            Ok(pb::ResultFormat::Unspecified | pb::ResultFormat::Json) => ResultFormat::Json,
+            Ok(pb::ResultFormat::Csv) => ResultFormat::Csv,
+            Err(_) => {
+                return Err(ApiError::invalid(
+                    "format",
+                    format!("unknown ResultFormat {}", r.format),
+                )
+                .into());
+            }
+        };
         let (content_type, body) = match self.state.result_body(&r.id, format).await? {
             ResultBody::Json(bytes) => ("application/json", bytes),
             ResultBody::Csv(chunks) => ("text/csv", chunks.flatten().collect()),
@@ -250,28 +386,55 @@ impl pb::simulation_server::Simulation for GrpcService {
         }))
     }
 
+    type StreamResultStream = Streamed<pb::StreamResultResponse>;
+
+    async fn stream_result(
+        &self,
+        req: Request<pb::StreamResultRequest>,
+    ) -> Result<Response<Self::StreamResultStream>, Status> {
+        self.authorize_read(&req)?;
+        let r = req.into_inner();
+        let chunk_rows = match r.chunk_rows {
+            0 => CHUNK_ROWS,
+            n if n <= MAX_CHUNK_ROWS => n,
+            n => {
+                return Err(ApiError::invalid(
+                    "chunk_rows",
+                    format!("must be within 0..={MAX_CHUNK_ROWS} (0: the default, {CHUNK_ROWS}), got {n}"),
+                )
+                .into());
+            }
+        };
+        let parts = self.state.result_parts(&r.id).await?;
+        let messages = result_messages(parts, chunk_rows as usize).map(Ok);
+        Ok(Response::new(Box::pin(futures::stream::iter(messages))))
+    }
+
     async fn design(
         &self,
-        req: Request<pb::JsonRequest>,
-    ) -> Result<Response<pb::JsonResponse>, Status> {
+        req: Request<pb::DesignRequest>,
+    ) -> Result<Response<pb::DesignResponse>, Status> {
         self.authorize_read(&req)?;
-        Ok(Response::new(pb::JsonResponse {
-            json: self.state.design(&req.into_inner().json).await?,
+        Ok(Response::new(pb::DesignResponse {
+            result_json: self.state.design(&req.into_inner().spec_json).await?,
         }))
     }
 
     async fn build_database(
         &self,
-        req: Request<pb::JsonRequest>,
-    ) -> Result<Response<pb::JsonResponse>, Status> {
+        req: Request<pb::BuildDatabaseRequest>,
+    ) -> Result<Response<pb::BuildDatabaseResponse>, Status> {
         self.authorize(&req)?;
         let answer = self
             .state
-            .database(&req.into_inner().json, std::time::Duration::from_secs(30))
+            .database(
+                &req.into_inner().spec_json,
+                std::time::Duration::from_secs(30),
+            )
             .await?;
         match answer {
-            crate::service::DatabaseAnswer::Ready(json) => {
-                Ok(Response::new(pb::JsonResponse { json }))
+            crate::service::DatabaseAnswer::Ready(database_json) => {
+                Ok(Response::new(pb::BuildDatabaseResponse { database_json }))
             }
             crate::service::DatabaseAnswer::Pending(job) => {
                 Err(Status::deadline_exceeded(format!(
@@ -284,11 +447,11 @@ impl pb::simulation_server::Simulation for GrpcService {
 
     async fn linearize(
         &self,
-        req: Request<pb::JsonRequest>,
-    ) -> Result<Response<pb::JsonResponse>, Status> {
+        req: Request<pb::LinearizeRequest>,
+    ) -> Result<Response<pb::LinearizeResponse>, Status> {
         self.authorize_read(&req)?;
-        Ok(Response::new(pb::JsonResponse {
-            json: self.state.linearize(&req.into_inner().json).await?,
+        Ok(Response::new(pb::LinearizeResponse {
+            result_json: self.state.linearize(&req.into_inner().spec_json).await?,
         }))
     }
 }

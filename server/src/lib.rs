@@ -74,7 +74,7 @@ pub fn app(state: AppState) -> Router {
     let (health, health_svc) = tonic_health::server::health_reporter();
     tokio::spawn(async move {
         health
-            .set_serving::<pb::simulation_server::SimulationServer<grpc::GrpcService>>()
+            .set_serving::<pb::simulation_service_server::SimulationServiceServer<grpc::GrpcService>>()
             .await;
     });
     let reflection_v1 = tonic_reflection::server::Builder::configure()
@@ -86,7 +86,7 @@ pub fn app(state: AppState) -> Router {
         .build_v1alpha()
         .expect("valid descriptor set");
     let limit = state.config.body_limit;
-    let sim = pb::simulation_server::SimulationServer::new(grpc::GrpcService {
+    let sim = pb::simulation_service_server::SimulationServiceServer::new(grpc::GrpcService {
         state: state.clone(),
     })
     .max_decoding_message_size(limit)

@@ -51,7 +51,7 @@ struct HttpRouteLabels {
 
 #[derive(Clone, Debug, Hash, PartialEq, Eq, EncodeLabelSet)]
 struct GrpcLabels {
-    /// The full method, `/capsubot.v1.Simulation/SubmitJob`.
+    /// The full method, `/capsubot.v1.SimulationService/SubmitJob`.
     method: String,
     /// The gRPC status code name (`OK`, `INVALID_ARGUMENT`, ...).
     code: &'static str,

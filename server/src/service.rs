@@ -12,7 +12,7 @@ use capsubot_sim::footprint;
 use capsubot_sim::linearize::{self, LinearizeSpec};
 use capsubot_sim::profile::DesignSpec;
 use capsubot_sim::simulate::estimate_min_steps;
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 use tokio::sync::Notify;
 
 use crate::config::Config;
@@ -184,6 +184,27 @@ impl std::fmt::Debug for ResultBody {
             ResultBody::Csv(_) => f.write_str("Csv(..)"),
         }
     }
+}
+
+/// A result without its series: what the stored document holds besides (serde skips the
+/// series while reading).
+#[derive(Debug, Deserialize)]
+pub struct ResultRecords {
+    pub spec_hash: String,
+    pub summary: capsubot_sim::result::Summary,
+    pub cycles: Vec<capsubot_sim::result::CycleRecord>,
+    pub segments: Vec<capsubot_sim::result::SegmentRecord>,
+    pub events: Vec<capsubot_sim::result::EventRecord>,
+    pub warnings: Vec<String>,
+}
+
+/// A result as records and stored series columns (little-endian f64, column after column).
+#[derive(Debug)]
+pub struct ResultParts {
+    pub records: ResultRecords,
+    pub columns: Vec<String>,
+    pub rows: usize,
+    pub blob: Vec<u8>,
 }
 
 /// One job of a batch submission: its spec (JSON text) and options.
@@ -507,6 +528,38 @@ impl Shared {
                 Ok(ResultBody::Csv(Box::new(chunks)))
             }
         }
+    }
+
+    /// A simulation job's result in the parts the typed gRPC stream sends: the records (the
+    /// stored document read without its series) and the series' stored columns.
+    pub async fn result_parts(&self, id: &str) -> ApiResult<ResultParts> {
+        let stored = self.stored_result(id, ResultFormat::Json, true).await?;
+        if stored.kind == JobKind::Database {
+            return Err(ApiError::Conflict(format!(
+                "job {id} is a database build: its result is the database JSON (GetResult)"
+            )));
+        }
+        let missing = || ApiError::Internal(format!("result of succeeded job {id} is missing"));
+        let records: ResultRecords = serde_json::from_slice(&stored.document.ok_or_else(missing)?)?;
+        let (columns, rows, blob) = self.store.series_columns(id).await?.ok_or_else(missing)?;
+        let columns: Vec<String> = columns
+            .split(',')
+            .filter(|c| !c.is_empty())
+            .map(String::from)
+            .collect();
+        if blob.len() != columns.len() * rows * 8 {
+            return Err(ApiError::Internal(format!(
+                "series of job {id}: {} bytes for {} columns of {rows}",
+                blob.len(),
+                columns.len()
+            )));
+        }
+        Ok(ResultParts {
+            records,
+            columns,
+            rows,
+            blob,
+        })
     }
 
     pub async fn design(&self, text: &str) -> ApiResult<String> {

@@ -197,6 +197,23 @@ impl Series {
         cols
     }
 
+    /// The SI unit of a column of [`Series::columns`], by name (`None` for an unknown name).
+    pub fn unit(name: &str) -> Option<&'static str> {
+        Some(match name {
+            "t" => "s",
+            "capsule_position"
+            | "inner_position"
+            | "capsule_position_desired"
+            | "inner_position_desired"
+            | "ground_bristle"
+            | "inner_bristle" => "m",
+            "capsule_velocity" | "inner_velocity" => "m/s",
+            "capsule_acceleration" | "inner_acceleration" => "m/s^2",
+            "force" => "N",
+            _ => return None,
+        })
+    }
+
     /// Rebuilds a series from named columns (the inverse of [`Series::columns`]).
     pub fn from_columns(cols: Vec<(String, Vec<f64>)>) -> Result<Series, String> {
         let mut s = Series::default();

@@ -1,7 +1,7 @@
 //! Batch submission (`POST /v1/jobs:batch`, gRPC `SubmitJobs`) and synchronous submission.
 
 use capsubot_proto::v1 as pb;
-use pb::simulation_client::SimulationClient;
+use pb::simulation_service_client::SimulationServiceClient as SimulationClient;
 use serde_json::{Value, json};
 
 use crate::common::*;
@@ -154,7 +154,7 @@ async fn submit_jobs_over_grpc() {
             panic!("{:?}", r.results[i]);
         };
         assert_eq!(e.code, tonic::Code::InvalidArgument as i32);
-        assert_eq!(e.field, field, "{e:?}");
+        assert_eq!(e.field.as_deref(), Some(field), "{e:?}");
     }
     let base = format!("http://{}", s.addr);
     assert_eq!(
@@ -197,6 +197,6 @@ async fn a_waited_submission_returns_the_finished_job() {
         .await
         .unwrap()
         .into_inner();
-    assert_eq!(r.job.unwrap().state, "succeeded");
+    assert_eq!(r.job.unwrap().state(), pb::JobState::Succeeded);
     s.shutdown().await.unwrap();
 }

@@ -247,7 +247,7 @@ async fn grpc_refuses_undecodable_messages_and_trailing_data_as_invalid_argument
         .build()
         .unwrap();
     let r = client
-        .post(format!("{base}/capsubot.v1.Simulation/SubmitJob"))
+        .post(format!("{base}/capsubot.v1.SimulationService/SubmitJob"))
         .header("content-type", "application/grpc")
         .header("te", "trailers")
         .body(frame)
@@ -265,7 +265,7 @@ async fn grpc_refuses_undecodable_messages_and_trailing_data_as_invalid_argument
         r.headers()
     );
 
-    let mut c = pb::simulation_client::SimulationClient::connect(base.clone())
+    let mut c = pb::simulation_service_client::SimulationServiceClient::connect(base.clone())
         .await
         .unwrap();
     let spec = example("utorque_forward_cycle.json");
@@ -377,7 +377,7 @@ async fn read_authentication_guards_specs_results_and_the_dashboard() {
         .unwrap();
     assert_eq!(r.status(), 401);
     // gRPC reads need the token too.
-    let mut c = pb::simulation_client::SimulationClient::connect(base.clone())
+    let mut c = pb::simulation_service_client::SimulationServiceClient::connect(base.clone())
         .await
         .unwrap();
     let e = c
@@ -532,7 +532,7 @@ async fn synchronous_submission_returns_the_finished_job_or_the_queued_one() {
     let e: Value = r.json().await.unwrap();
     assert_eq!(e["field"], "wait");
     // gRPC: the same with wait_seconds.
-    let mut c = pb::simulation_client::SimulationClient::connect(base.clone())
+    let mut c = pb::simulation_service_client::SimulationServiceClient::connect(base.clone())
         .await
         .unwrap();
     let mut v: Value = serde_json::from_str(&example("utorque_backward_cycle.json")).unwrap();
@@ -546,6 +546,6 @@ async fn synchronous_submission_returns_the_finished_job_or_the_queued_one() {
         .await
         .unwrap()
         .into_inner();
-    assert_eq!(r.job.unwrap().state, "succeeded");
+    assert_eq!(r.job.unwrap().state(), pb::JobState::Succeeded);
     s.shutdown().await.unwrap();
 }

@@ -4,7 +4,7 @@
 use std::time::Duration;
 
 use capsubot_proto::v1 as pb;
-use pb::simulation_client::SimulationClient;
+use pb::simulation_service_client::SimulationServiceClient as SimulationClient;
 use serde_json::Value;
 
 use crate::common::*;
@@ -38,7 +38,7 @@ async fn metrics_count_requests_by_route_and_method_and_jobs_by_outcome() {
         // The route as declared: ids make no new series.
         "capsubot_http_requests_total{route=\"/v1/jobs/{id}\",method=\"GET\",status=\"404\"} 1",
         "capsubot_http_requests_total{route=\"/v1/jobs\",method=\"POST\",status=\"202\"} 1",
-        "capsubot_grpc_requests_total{method=\"/capsubot.v1.Simulation/SubmitJob\",code=\"INVALID_ARGUMENT\"} 1",
+        "capsubot_grpc_requests_total{method=\"/capsubot.v1.SimulationService/SubmitJob\",code=\"INVALID_ARGUMENT\"} 1",
         "capsubot_job_duration_seconds_count{outcome=\"succeeded\"} 1",
         "capsubot_jobs{state=\"succeeded\"} 1",
         "capsubot_jobs_submitted_total 1",
