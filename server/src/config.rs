@@ -9,7 +9,14 @@ use clap::Parser;
 
 /// capsubot-server: HTTP/JSON and gRPC on one port, jobs queued in SQLite.
 #[derive(Debug, Clone, Parser)]
-#[command(name = "capsubot-server", version, about, args_override_self = true)]
+#[command(
+    name = "capsubot-server",
+    version,
+    about,
+    args_override_self = true,
+    after_help = "`capsubot-server healthcheck [--listen ADDR]` probes a running server's /healthz \
+                  (exit 0 when healthy): the container's HEALTHCHECK."
+)]
 pub struct Config {
     /// Address to listen on (HTTP/1.1, h2c and gRPC on the same port). Port 0 picks a free one.
     #[arg(long, env = "CAPSUBOT_LISTEN", default_value = "127.0.0.1:8080")]

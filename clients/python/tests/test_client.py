@@ -1,0 +1,174 @@
+"""The package against a real capsubot-server (started per test module on a free port with a
+fresh database). Expected values come from the server's raw HTTP answers, read here with
+urllib, not through the client."""
+
+import builtins
+import json
+import os
+import subprocess
+import tempfile
+import time
+import urllib.request
+
+import pytest
+
+import capsubot
+
+ROOT = os.environ.get("CAPSUBOT_ROOT", os.path.join(os.path.dirname(__file__), "..", "..", ".."))
+EXAMPLES = os.path.join(ROOT, "examples")
+
+
+def start(*args):
+    tmp = tempfile.mkdtemp(prefix="capsubot-py-")
+    addr = os.path.join(tmp, "addr")
+    p = subprocess.Popen(
+        [os.environ["CAPSUBOT_SERVER_BIN"], "--listen", "127.0.0.1:0", "--database",
+         f"sqlite://{tmp}/t.db", "--workers", "2", "--addr-file", addr, *args],
+        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    for _ in range(500):
+        if os.path.exists(addr) and open(addr).read():
+            return p, "http://" + open(addr).read().strip()
+        time.sleep(0.02)
+    p.kill()
+    raise RuntimeError("the server did not start")
+
+
+@pytest.fixture(scope="module")
+def server():
+    p, url = start()
+    yield url
+    p.terminate()
+    p.wait(timeout=30)
+
+
+def raw(url):
+    with urllib.request.urlopen(url) as r:
+        return json.loads(r.read())
+
+
+def example(name):
+    with open(os.path.join(EXAMPLES, name)) as f:
+        return json.load(f)
+
+
+def slow_spec(name):
+    spec = example("thesis_triangle_coulomb.json")
+    spec["name"] = name
+    spec["integrator"] = {"method": "rk4", "dt": 1e-6, "output_dt": 1e-3}
+    return spec
+
+
+def test_submit_wait_and_read_the_result(server):
+    client = capsubot.Client(server)
+    job = client.submit(os.path.join(EXAMPLES, "utorque_forward_cycle.json"))
+    assert job.state in ("queued", "running", "succeeded")
+    seen = []
+    job.wait(timeout=60, progress=seen.append)
+    assert job.state == "succeeded" and job.done, job
+    result = job.result()
+    document = raw(f"{server}/v1/jobs/{job.id}/result")
+    assert result.summary == document["summary"]
+    assert job.summary == document["summary"], "the job's summary is the result's"
+    assert list(result.series.columns) == list(document["series"].keys())
+    assert result.series["capsule_position"].tolist() == document["series"]["capsule_position"]
+    assert len(result.series) == len(document["series"]["t"])
+    assert result.cycles == document["cycles"] and result.events == document["events"]
+
+
+def test_progress_streams_from_snapshot_to_finished(server):
+    client = capsubot.Client(server)
+    job = client.submit(slow_spec("python progress"))
+    names = [name for name, _ in job.events(timeout=60)]
+    assert names[0] == "snapshot" and names[-1] == "finished", names
+    assert "progress" in names, names
+    assert job.refresh().state == "succeeded"
+    assert job.result().summary["tracking"]["rms_error"] < 1e-3
+
+
+def test_a_bad_spec_names_its_field(server):
+    client = capsubot.Client(server)
+    spec = example("utorque_forward_cycle.json")
+    spec["plant"]["capsule_mass"] = -1
+    with pytest.raises(capsubot.InvalidSpec) as e:
+        client.submit(spec)
+    assert e.value.status == 400
+    assert e.value.field == "plant.capsule_mass"
+    assert e.value.reason and e.value.type == "/problems/invalid-argument"
+    with pytest.raises(capsubot.NotFound):
+        client.job("no-such-job")
+
+
+def test_batches_lists_waits_and_cancels(server):
+    client = capsubot.Client(server)
+    bad = example("utorque_forward_cycle.json")
+    bad["integrator"] = {"method": "rk4", "dt": -1}
+    answers = client.submit_many([example("utorque_backward_cycle.json"), bad])
+    assert isinstance(answers[0], capsubot.Job)
+    assert isinstance(answers[1], capsubot.InvalidSpec)
+    assert answers[1].field.startswith("jobs[1].spec.integrator"), answers[1].field
+    waited = client.submit(example("contrarium_forward_cycle.json"), wait=30)
+    assert waited.state == "succeeded", waited
+    slow = client.submit(slow_spec("python cancel"))
+    # A queued job is cancelled at once; a running one stops at its next progress check.
+    assert slow.cancel().wait(timeout=30).state == "cancelled"
+    cancelled = {j.id for j in client.jobs(state="cancelled")}
+    assert slow.id in cancelled
+    listed = client.jobs(limit=3, page_size=2)
+    expected = [j["id"] for j in raw(f"{server}/v1/jobs?limit=3")["jobs"]]
+    assert [j.id for j in listed] == expected, "pages joined newest first"
+    with pytest.raises(capsubot.Conflict):
+        slow.result()
+
+
+def test_wait_times_out(server):
+    job = capsubot.Client(server).submit(slow_spec("python timeout"))
+    with pytest.raises(TimeoutError):
+        job.wait(timeout=0.2)
+    job.cancel()
+
+
+def test_without_pandas_the_series_is_a_dict_of_lists(server, monkeypatch):
+    real_import = builtins.__import__
+
+    def no_pandas(name, *args, **kwargs):
+        if name == "pandas":
+            raise ImportError("no pandas here")
+        return real_import(name, *args, **kwargs)
+
+    monkeypatch.setattr(builtins, "__import__", no_pandas)
+    job = capsubot.Client(server).submit(example("utorque_forward_cycle.json"), wait=30)
+    series = job.result().series
+    assert isinstance(series, dict)
+    assert series["t"] == raw(f"{server}/v1/jobs/{job.id}/result")["series"]["t"]
+
+
+def test_the_token_is_sent():
+    p, url = start("--auth-token", "s3cret")
+    try:
+        with pytest.raises(capsubot.Unauthenticated):
+            capsubot.Client(url).submit(example("utorque_forward_cycle.json"))
+        job = capsubot.Client(url, token="s3cret").submit(example("utorque_forward_cycle.json"), wait=30)
+        assert job.state == "succeeded"
+    finally:
+        p.terminate()
+        p.wait(timeout=30)
+
+
+def test_the_readme_example_runs_as_written(server):
+    with open(os.path.join(ROOT, "README.md")) as f:
+        readme = f.read()
+    block = readme.split("<!-- python-example -->")[1].split("<!-- /python-example -->")[0]
+    code = block.split("```python\n")[1].split("```")[0]
+    env = {"CAPSUBOT_URL": server}
+    cwd = os.getcwd()
+    os.chdir(ROOT)
+    try:
+        old = os.environ.get("CAPSUBOT_URL")
+        os.environ.update(env)
+        namespace = {}
+        exec(compile(code, "README.md", "exec"), namespace)
+    finally:
+        os.chdir(cwd)
+        if old is None:
+            os.environ.pop("CAPSUBOT_URL", None)
+    assert namespace["result"].summary["tracking"]["rms_error"] < 1e-3
