@@ -92,9 +92,78 @@ pub fn csv_chunks(
     Ok(std::iter::once(header).chain(rows))
 }
 
+/// The samples a plot of `[t0, t1]` needs, at most about `points` of them: every sample in the
+/// window (and one beyond each edge, so lines reach the edges) when there are few enough;
+/// else the window cut into buckets, each sending its first and last sample and, for every
+/// column, the sample of its minimum and of its maximum: the envelope a plot draws, however
+/// narrow a peak. Indices ascending. `t` is sorted ascending.
+pub fn window(t: &[f64], columns: &[&[f64]], t0: f64, t1: f64, points: usize) -> Vec<usize> {
+    let lo = t.partition_point(|&x| x < t0).saturating_sub(1);
+    let hi = (t.partition_point(|&x| x <= t1) + 1).min(t.len());
+    if hi <= lo {
+        return Vec::new();
+    }
+    if hi - lo <= points {
+        return (lo..hi).collect();
+    }
+    let per_bucket = 2 + 2 * columns.len();
+    let buckets = (points / per_bucket).max(1);
+    let mut out = Vec::with_capacity(buckets * per_bucket);
+    for b in 0..buckets {
+        let a = lo + (hi - lo) * b / buckets;
+        let z = lo + (hi - lo) * (b + 1) / buckets;
+        if z <= a {
+            continue;
+        }
+        out.push(a);
+        for c in columns {
+            let (mut min, mut max) = (a, a);
+            for i in a..z {
+                if c[i] < c[min] {
+                    min = i;
+                }
+                if c[i] > c[max] {
+                    max = i;
+                }
+            }
+            out.push(min);
+            out.push(max);
+        }
+        out.push(z - 1);
+    }
+    out.sort_unstable();
+    out.dedup();
+    out
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// A narrow window is sent whole (with one sample beyond each edge); a wide one is cut to
+    /// the asked size yet keeps every column's extremes, here a one-sample spike.
+    #[test]
+    fn a_window_keeps_every_sample_or_the_envelope() {
+        let t: Vec<f64> = (0..100_000).map(|i| i as f64 * 1e-3).collect();
+        let mut x: Vec<f64> = t.iter().map(|t| (t * 7.0).sin()).collect();
+        x[54_321] = 5.0;
+        let y: Vec<f64> = t.iter().map(|t| -t).collect();
+        let cols = [x.as_slice(), y.as_slice()];
+        let narrow = window(&t, &cols, 10.0, 10.5, 2000);
+        assert_eq!(narrow, (9_999..=10_501).collect::<Vec<_>>());
+        let wide = window(&t, &cols, 0.0, 100.0, 2000);
+        assert!(wide.len() <= 2000 && wide.len() > 1000, "{}", wide.len());
+        assert!(wide.windows(2).all(|w| w[0] < w[1]));
+        assert!(wide.contains(&54_321), "the spike is kept");
+        assert_eq!((wide[0], *wide.last().unwrap()), (0, 99_999));
+        let (xmin, xmax) = x
+            .iter()
+            .fold((f64::MAX, f64::MIN), |(a, b), &v| (a.min(v), b.max(v)));
+        let kept: Vec<f64> = wide.iter().map(|&i| x[i]).collect();
+        assert_eq!(kept.iter().cloned().fold(f64::MAX, f64::min), xmin);
+        assert_eq!(kept.iter().cloned().fold(f64::MIN, f64::max), xmax);
+        assert!(window(&t, &cols, 200.0, 300.0, 2000).len() <= 1);
+    }
 
     fn series() -> Series {
         let spec = capsubot_sim::JobSpec::from_json(include_str!(

@@ -25,6 +25,54 @@ pub fn router() -> Router<AppState> {
         .route("/compare", get(compare))
         .route("/databases", get(databases))
         .route("/databases/{key}", get(database_page))
+        .route("/assets/{file}", get(asset))
+}
+
+/// The dashboard's static files, compiled in: uPlot (vendored from the npm registry, see
+/// server/assets/uplot/README.md) and the plots that use it. Immutable per server version.
+const ASSETS: [(&str, &str, &str); 3] = [
+    (
+        "uplot.iife.min.js",
+        "text/javascript",
+        include_str!("../assets/uplot/uPlot.iife.min.js"),
+    ),
+    (
+        "uplot.min.css",
+        "text/css",
+        include_str!("../assets/uplot/uPlot.min.css"),
+    ),
+    (
+        "plots.js",
+        "text/javascript",
+        include_str!("../assets/plots.js"),
+    ),
+];
+
+async fn asset(Path(file): Path<String>) -> Response {
+    match ASSETS.iter().find(|(name, _, _)| *name == file) {
+        Some((_, content_type, body)) => (
+            [
+                (axum::http::header::CONTENT_TYPE, *content_type),
+                (axum::http::header::CACHE_CONTROL, "public, max-age=3600"),
+            ],
+            *body,
+        )
+            .into_response(),
+        None => (StatusCode::NOT_FOUND, "no such asset\n").into_response(),
+    }
+}
+
+/// The interactive plots of `ids` (labelled), over the server-rendered SVG `figure`, which
+/// stays the figure without JavaScript (and is hidden once the charts are drawn).
+fn interactive(ids: &[&str], labels: &[&str], figure: &str) -> String {
+    format!(
+        "<div id=\"plots\" class=\"plots\" data-jobs=\"{}\" data-labels=\"{}\"></div>\
+         <div id=\"plots-svg\">{figure}</div>\
+         <link rel=\"stylesheet\" href=\"/assets/uplot.min.css\">\
+         <script src=\"/assets/uplot.iife.min.js\"></script><script src=\"/assets/plots.js\"></script>",
+        esc(&ids.join(",")),
+        esc(&serde_json::to_string(labels).unwrap_or_default()),
+    )
 }
 
 fn esc(s: &str) -> String {
@@ -49,13 +97,14 @@ form.filters label { display: flex; flex-direction: column; font-size: 0.85rem; 
 progress { width: 8rem; } pre { background: #f6f8fa; padding: 0.6rem; overflow: auto; max-height: 30rem; font-size: 0.8rem; }
 .warn { background: #fff6dd; border-left: 4px solid #c78a00; padding: 0.3rem 0.6rem; margin: 0.2rem 0; }
 figure { margin: 1rem 0; } figure svg { max-width: 100%; height: auto; }
+.plots .chart { margin: 0.4rem 0; } .plots button { margin: 0.3rem 0; }
 .metrics td:first-child { font-weight: 600; }
 "#;
 
 fn page(title: &str, body: &str, extra_head: &str) -> Html<String> {
     Html(format!(
         "<!DOCTYPE html>\n<html lang=\"en\"><head><meta charset=\"utf-8\"><meta name=\"viewport\" content=\"width=device-width, initial-scale=1\">\
-         <title>{} - capsubot</title><style>{STYLE}</style>{extra_head}</head><body>\
+         <title>{} - capsubot</title><link rel=\"icon\" href=\"data:,\"><style>{STYLE}</style>{extra_head}</head><body>\
          <header><h1><a href=\"/\">capsubot</a></h1><nav><a href=\"/\">jobs</a> &middot; <a href=\"/databases\">databases</a> &middot; <a href=\"/v1/schemas/job.json\">job spec schema</a> &middot; <a href=\"/openapi.json\">API</a></nav></header>\
          <main>{body}</main></body></html>",
         esc(title)
@@ -91,17 +140,21 @@ fn state_cell(j: &JobView) -> String {
     )
 }
 
-/// Live updates: every `progress[data-job]` follows its job's event stream.
+/// Live updates: every `progress[data-job]` of the page follows its job on one multiplexed
+/// stream (`/v1/events?ids=...`): a browser allows six connections per host over HTTP/1.1,
+/// and a stream per row would leave none for the page's links.
 pub const LIVE_SCRIPT: &str = r#"
-for (const bar of document.querySelectorAll('progress[data-job]')) {
-  const id = bar.dataset.job;
-  const es = new EventSource('/v1/jobs/' + id + '/events');
-  const cell = bar.parentElement.querySelector('[data-state]');
-  es.addEventListener('started', () => { if (cell) { cell.textContent = 'running'; cell.className = 'state running'; cell.dataset.state = 'running'; } });
-  es.addEventListener('progress', (e) => { const p = JSON.parse(e.data); bar.value = p.fraction; bar.dataset.live = 'progress'; });
+const bars = new Map();
+for (const bar of document.querySelectorAll('progress[data-job]')) { bars.set(bar.dataset.job, bar); }
+if (bars.size) {
+  const es = new EventSource('/v1/events?ids=' + [...bars.keys()].map(encodeURIComponent).join(','));
+  const show = (bar, s) => { const cell = bar.parentElement.querySelector('[data-state]'); if (cell) { cell.textContent = s; cell.className = 'state ' + s; cell.dataset.state = s; } };
+  es.addEventListener('started', (e) => { const d = JSON.parse(e.data); const bar = bars.get(d.id); if (bar) { show(bar, 'running'); } });
+  es.addEventListener('progress', (e) => { const d = JSON.parse(e.data); const bar = bars.get(d.id); if (bar) { bar.value = d.fraction; bar.dataset.live = 'progress'; } });
   es.addEventListener('finished', (e) => {
-    const f = JSON.parse(e.data); es.close(); bar.value = 1;
-    if (cell) { cell.textContent = f.state; cell.className = 'state ' + f.state; cell.dataset.state = f.state; }
+    const d = JSON.parse(e.data); const bar = bars.get(d.id); if (!bar) { return; }
+    bar.value = 1; show(bar, d.state); bars.delete(d.id);
+    if (bars.size === 0) { es.close(); }
     if (document.body.dataset.reloadOnFinish) { location.reload(); }
   });
 }
@@ -415,10 +468,11 @@ async fn job_page(
                 spec: Some(&spec),
             }],
         );
+        let svg = fig.to_svg();
         let _ = write!(
             b,
-            "<h3>Plots</h3><figure>{}<figcaption>Positions, velocities and accelerations (thesis Figs 5.1-5.6), tracking error, relative position against the stroke and end stops, actuator force against its limit{}.</figcaption></figure>",
-            fig.to_svg(),
+            "<h3>Plots</h3><figure>{}<figcaption>Positions, velocities and accelerations (thesis Figs 5.1-5.6), tracking error, relative position against the stroke and end stops, actuator force against its limit{}. Drag across a chart to zoom (all panels follow), hover to read values, double-click to reset.</figcaption></figure>",
+            interactive(&[&job.id], &[&title], &svg),
             if r.series.ground_bristle.is_some() || r.series.inner_bristle.is_some() {
                 ", LuGre bristle deflections"
             } else {
@@ -567,10 +621,12 @@ async fn compare(
         })
         .collect();
     let fig = job_figure("Comparison", &labelled);
+    let id_refs: Vec<&str> = ids.iter().map(String::as_str).collect();
+    let label_refs: Vec<&str> = labels.iter().map(String::as_str).collect();
     let _ = write!(
         b,
-        "<figure>{}<figcaption>{} overlaid.</figcaption></figure>",
-        fig.to_svg(),
+        "<figure>{}<figcaption>{} overlaid. Drag across a chart to zoom (all panels follow), hover to read values, double-click to reset.</figcaption></figure>",
+        interactive(&id_refs, &label_refs, &fig.to_svg()),
         esc(&labels.join(", "))
     );
     Ok(page("Comparison", &b, ""))

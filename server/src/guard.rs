@@ -100,11 +100,12 @@ pub fn csp_hash(text: &str) -> String {
     )
 }
 
-/// The dashboard's one inline script and one inline style are allowed by their hashes;
-/// nothing else runs or loads, and no other site may frame the pages.
+/// The dashboard's one inline script and one inline style are allowed by their hashes, its
+/// own files (/assets: uPlot and the plots) by origin; nothing else runs or loads, and no
+/// other site may frame the pages.
 static CSP: LazyLock<HeaderValue> = LazyLock::new(|| {
     let value = format!(
-        "default-src 'none'; script-src {}; style-src {}; img-src 'self' data:; connect-src 'self'; \
+        "default-src 'none'; script-src 'self' {}; style-src 'self' {}; img-src 'self' data:; connect-src 'self'; \
          form-action 'self'; frame-ancestors 'none'; base-uri 'none'",
         csp_hash(crate::dashboard::LIVE_SCRIPT),
         csp_hash(crate::dashboard::STYLE),

@@ -22,7 +22,7 @@ use crate::hub;
 use crate::service::{
     AppState, BatchItem, DatabaseAnswer, ResultBody, ResultFormat, SubmitOptions,
 };
-use crate::service::{JobPage, JobView};
+use crate::service::{JobPage, JobView, SeriesQuery, SeriesWindow};
 
 // The deprecated alias is routed on purpose (for one more version).
 #[allow(deprecated)]
@@ -34,6 +34,8 @@ pub fn router(state: AppState) -> Router {
         .route("/v1/jobs/{id}", get(get_job))
         .route("/v1/jobs/{id}/result", get(result))
         .route("/v1/jobs/{id}/events", get(events))
+        .route("/v1/jobs/{id}/series", get(series))
+        .route("/v1/events", get(events_of_many))
         .route("/v1/jobs/{id}/cancel", post(cancel))
         .route("/v1/design", post(design))
         .route("/v1/databases", post(database).get(list_databases))
@@ -478,6 +480,71 @@ pub(crate) async fn events(
             .unwrap_or_default())
     });
     Ok(Sse::new(stream).keep_alive(KeepAlive::new().interval(Duration::from_secs(15))))
+}
+
+/// Jobs one stream may follow (a dashboard page lists 50).
+pub const MAX_WATCHED_JOBS: usize = 100;
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub(crate) struct EventsQuery {
+    ids: String,
+}
+
+/// Follow several jobs on one stream: for each, its snapshot, live events and terminal event
+/// (as on `/v1/jobs/{id}/events`), interleaved; every event's data carries the job's `id`.
+/// The stream ends when every job has ended. One connection for a whole page of live jobs
+/// (a browser allows six per host over HTTP/1.1).
+#[utoipa::path(get, path = "/v1/events", tag = "jobs",
+    params(("ids" = String, Query, description = "Comma-separated job ids, 1 to 100")),
+    responses((status = 200, description = "Server-sent events: snapshot, started, progress, finished, each with `id`", content_type = "text/event-stream"),
+              (status = 400, description = "No ids or too many", body = ErrorBody, content_type = "application/problem+json"),
+              (status = 404, description = "An unknown id", body = ErrorBody, content_type = "application/problem+json")))]
+pub(crate) async fn events_of_many(
+    State(state): State<AppState>,
+    q: Result<Query<EventsQuery>, QueryRejection>,
+) -> ApiResult<Sse<impl Stream<Item = Result<Event, Infallible>>>> {
+    let Query(q) = q.map_err(query_error)?;
+    let ids: Vec<&str> = q.ids.split(',').filter(|s| !s.is_empty()).collect();
+    if ids.is_empty() || ids.len() > MAX_WATCHED_JOBS {
+        return Err(ApiError::invalid(
+            "ids",
+            format!("give 1 to {MAX_WATCHED_JOBS} job ids, got {}", ids.len()),
+        ));
+    }
+    let mut streams = Vec::with_capacity(ids.len());
+    for id in ids {
+        let id = id.to_string();
+        let events = hub::watch(state.clone(), id.clone()).await?;
+        streams.push(events.map(move |ev| (id.clone(), ev)).boxed());
+    }
+    let stream = futures::stream::select_all(streams).map(|(id, ev)| {
+        let mut data = ev.data();
+        data["id"] = serde_json::Value::from(id);
+        Ok(Event::default()
+            .event(ev.name())
+            .json_data(data)
+            .unwrap_or_default())
+    });
+    Ok(Sse::new(stream).keep_alive(KeepAlive::new().interval(Duration::from_secs(15))))
+}
+
+/// A window of a succeeded simulation's series, for plots: every sample of `[t0, t1]`, or
+/// when there are more than about `points`, each bucket's first, last and per-column
+/// minimum and maximum (so no peak is lost). Values as stored (SI units).
+#[utoipa::path(get, path = "/v1/jobs/{id}/series", tag = "jobs",
+    params(("id" = String, Path, description = "Job id"), SeriesQuery),
+    responses((status = 200, description = "The window", body = SeriesWindow),
+              (status = 400, description = "Unknown column, bad window or points", body = ErrorBody, content_type = "application/problem+json"),
+              (status = 404, description = "Unknown id", body = ErrorBody, content_type = "application/problem+json"),
+              (status = 409, description = "Not a succeeded simulation", body = ErrorBody, content_type = "application/problem+json")))]
+pub(crate) async fn series(
+    State(state): State<AppState>,
+    Path(id): Path<String>,
+    q: Result<Query<SeriesQuery>, QueryRejection>,
+) -> ApiResult<Response> {
+    let Query(q) = q.map_err(query_error)?;
+    Ok(Json(state.series_window(&id, &q).await?).into_response())
 }
 
 /// Cancel a queued or running job (a finished job is returned unchanged).

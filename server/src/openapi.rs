@@ -8,7 +8,7 @@ use utoipa::openapi::security::{HttpAuthScheme, HttpBuilder, SecurityScheme};
 
 use crate::error::ErrorBody;
 use crate::http;
-use crate::service::{JobPage, JobView};
+use crate::service::{JobPage, JobView, SeriesWindow};
 
 // The document lists the deprecated alias, marked as such.
 #[allow(deprecated)]
@@ -16,11 +16,11 @@ use crate::service::{JobPage, JobView};
 #[openapi(
     info(title = "capsubot", description = "Capsule-robot simulation jobs. SI units. Specs: sim/src/spec.rs and README.md."),
     paths(
-        http::submit, http::submit_batch, http::list, http::get_job, http::result, http::events, http::cancel, http::design,
+        http::submit, http::submit_batch, http::list, http::get_job, http::result, http::events, http::events_of_many, http::series, http::cancel, http::design,
         http::database, http::database_alias, http::list_databases, http::get_database, http::linearize, http::healthz, http::readyz,
         http::metrics, http::openapi, http::spec_schema
     ),
-    components(schemas(JobView, JobPage, ErrorBody, http::BatchRequest, http::BatchJob)),
+    components(schemas(JobView, JobPage, SeriesWindow, ErrorBody, http::BatchRequest, http::BatchJob)),
     modifiers(&Bearer)
 )]
 pub struct ApiDoc;

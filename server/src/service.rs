@@ -207,6 +207,55 @@ pub struct ResultParts {
     pub blob: Vec<u8>,
 }
 
+/// Bounds of a series window request: samples sent, columns asked.
+pub const MIN_POINTS: usize = 10;
+pub const MAX_POINTS: usize = 20_000;
+pub const MAX_COLUMNS: usize = 16;
+
+/// `GET /v1/jobs/{id}/series`: which columns, over which window [s], at about how many
+/// samples.
+#[derive(Debug, Clone, Deserialize, utoipa::IntoParams)]
+#[serde(deny_unknown_fields)]
+pub struct SeriesQuery {
+    /// Comma-separated column names (`capsule_position,force`); `t` is always sent.
+    #[serde(default)]
+    pub columns: String,
+    /// Window start [s]; default: the start.
+    #[serde(default = "neg_inf")]
+    pub t0: f64,
+    /// Window end [s]; default: the end.
+    #[serde(default = "pos_inf")]
+    pub t1: f64,
+    /// About how many samples to send (10..=20000, default 2000).
+    #[serde(default = "default_points")]
+    pub points: usize,
+}
+
+fn neg_inf() -> f64 {
+    f64::NEG_INFINITY
+}
+
+fn pos_inf() -> f64 {
+    f64::INFINITY
+}
+
+fn default_points() -> usize {
+    2000
+}
+
+/// A window of a stored series: every sample in it, or its envelope (`decimated`).
+#[derive(Debug, Clone, Serialize, utoipa::ToSchema)]
+pub struct SeriesWindow {
+    /// Samples of the whole series.
+    pub rows: usize,
+    /// True when samples inside the window were left out (each bucket's first, last and
+    /// per-column extremes sent).
+    pub decimated: bool,
+    /// `t` [s] and the asked columns (SI units), the same samples each.
+    #[schema(value_type = Object)]
+    pub columns: std::collections::BTreeMap<String, Vec<f64>>,
+}
+
 /// One job of a batch submission: its spec (JSON text) and options.
 #[derive(Debug, Clone)]
 pub struct BatchItem {
@@ -559,6 +608,83 @@ impl Shared {
             columns,
             rows,
             blob,
+        })
+    }
+
+    /// The stored series of a succeeded simulation, for a plot of `[t0, t1]` [s]: `columns`
+    /// (besides `t`, always sent) at about `points` samples (see [`crate::columns::window`]).
+    pub async fn series_window(&self, id: &str, q: &SeriesQuery) -> ApiResult<SeriesWindow> {
+        if !(MIN_POINTS..=MAX_POINTS).contains(&q.points) {
+            return Err(ApiError::invalid(
+                "points",
+                format!(
+                    "must be within {MIN_POINTS}..={MAX_POINTS}, got {}",
+                    q.points
+                ),
+            ));
+        }
+        if q.t0.is_nan() || q.t1.is_nan() || q.t0 > q.t1 {
+            return Err(ApiError::invalid(
+                "t1",
+                format!("the window must have t0 <= t1, got {} .. {}", q.t0, q.t1),
+            ));
+        }
+        let stored = self.stored_result(id, ResultFormat::Json, false).await?;
+        if stored.kind == JobKind::Database {
+            return Err(ApiError::Conflict(format!(
+                "job {id} is a database build: it has no series"
+            )));
+        }
+        let missing = || ApiError::Internal(format!("series of succeeded job {id} is missing"));
+        let (names, rows, blob) = self.store.series_columns(id).await?.ok_or_else(missing)?;
+        let names: Vec<&str> = names.split(',').filter(|n| !n.is_empty()).collect();
+        if blob.len() != names.len() * rows * 8 {
+            return Err(missing());
+        }
+        let column = |name: &str| -> ApiResult<Vec<f64>> {
+            let i = names.iter().position(|n| *n == name).ok_or_else(|| {
+                ApiError::invalid(
+                    "columns",
+                    format!(
+                        "this result has no column {name:?}; it has {}",
+                        names.join(", ")
+                    ),
+                )
+            })?;
+            Ok(blob[i * rows * 8..(i + 1) * rows * 8]
+                .chunks_exact(8)
+                .map(|b| f64::from_le_bytes(b.try_into().expect("8 bytes")))
+                .collect())
+        };
+        let mut wanted: Vec<&str> = vec!["t"];
+        for c in q
+            .columns
+            .split(',')
+            .map(str::trim)
+            .filter(|c| !c.is_empty())
+        {
+            if !wanted.contains(&c) {
+                wanted.push(c);
+            }
+        }
+        if wanted.len() > MAX_COLUMNS + 1 {
+            return Err(ApiError::invalid(
+                "columns",
+                format!("at most {MAX_COLUMNS} columns, got {}", wanted.len() - 1),
+            ));
+        }
+        let values: Vec<Vec<f64>> = wanted.iter().map(|c| column(c)).collect::<ApiResult<_>>()?;
+        let refs: Vec<&[f64]> = values[1..].iter().map(Vec::as_slice).collect();
+        let keep = crate::columns::window(&values[0], &refs, q.t0, q.t1, q.points);
+        let decimated = keep.windows(2).any(|w| w[1] != w[0] + 1);
+        Ok(SeriesWindow {
+            rows,
+            decimated,
+            columns: wanted
+                .iter()
+                .zip(&values)
+                .map(|(n, v)| (n.to_string(), keep.iter().map(|&i| v[i]).collect()))
+                .collect(),
         })
     }
 

@@ -7,6 +7,12 @@ use crate::common::*;
 
 /// Reads an SSE stream into (event, data) pairs until the `finished` event.
 async fn sse(url: &str) -> Vec<(String, Value)> {
+    sse_until(url, 1).await
+}
+
+/// Reads an SSE stream into (event, data) pairs until `finishes` `finished` events.
+async fn sse_until(url: &str, finishes: usize) -> Vec<(String, Value)> {
+    let mut left = finishes;
     let resp = get(url).await;
     assert_eq!(resp.status(), 200);
     assert!(
@@ -34,9 +40,11 @@ async fn sse(url: &str) -> Vec<(String, Value)> {
             if event.is_empty() {
                 continue;
             }
-            let done = event == "finished";
+            if event == "finished" {
+                left -= 1;
+            }
             out.push((event, serde_json::from_str(&data).unwrap()));
-            if done {
+            if left == 0 {
                 return out;
             }
         }
@@ -533,5 +541,109 @@ async fn listing_pages_through_every_job_once() {
     assert_eq!(pages, 3);
     submitted.reverse();
     assert_eq!(seen, submitted, "newest first, every job exactly once");
+    s.shutdown().await.unwrap();
+}
+
+/// One stream follows several jobs: each job's snapshot, progress and finished events, each
+/// carrying its id; the stream's ids are checked before anything is watched.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn one_event_stream_follows_several_jobs() {
+    let s = start().await;
+    let base = format!("http://{}", s.addr);
+    let ids: Vec<String> = futures::future::join_all((0..3).map(|i| {
+        submit_id(
+            &base,
+            Box::leak(slow_spec(&format!("many {i}")).into_boxed_str()),
+        )
+    }))
+    .await;
+    let events = sse_until(&format!("{base}/v1/events?ids={}", ids.join(",")), 3).await;
+    for id in &ids {
+        let mine: Vec<&str> = events
+            .iter()
+            .filter(|(_, d)| d["id"] == id.as_str())
+            .map(|(e, _)| e.as_str())
+            .collect();
+        assert_eq!(mine.first(), Some(&"snapshot"), "{id}: {mine:?}");
+        assert_eq!(mine.last(), Some(&"finished"), "{id}: {mine:?}");
+        assert!(mine.contains(&"progress"), "{id}: {mine:?}");
+    }
+    assert!(events.iter().all(|(_, d)| d["id"].is_string()));
+    let finished: Vec<&Value> = events
+        .iter()
+        .filter(|(e, _)| e == "finished")
+        .map(|(_, d)| d)
+        .collect();
+    assert!(
+        finished.iter().all(|d| d["state"] == "succeeded"),
+        "{finished:?}"
+    );
+    for (query, status, field) in [
+        ("ids=".to_string(), 400, Some("ids")),
+        (
+            format!("ids={}", vec!["x"; 101].join(",")),
+            400,
+            Some("ids"),
+        ),
+        (format!("ids={},no-such-job", ids[0]), 404, None),
+    ] {
+        let r = get(format!("{base}/v1/events?{query}")).await;
+        assert_eq!(r.status(), status, "{query}");
+        let body: Value = r.json().await.unwrap();
+        assert_eq!(body["field"].as_str(), field, "{body}");
+    }
+    s.shutdown().await.unwrap();
+}
+
+/// The plots' series windows: a narrow window is every stored sample of it, bit for bit; a
+/// wide one its envelope within the asked size; bad columns, windows and sizes are 400s
+/// naming the parameter.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn series_windows_are_the_stored_samples_or_their_envelope() {
+    let s = start().await;
+    let base = format!("http://{}", s.addr);
+    let id = submit_id(&base, &example("thesis_triangle_coulomb.json")).await;
+    assert_eq!(
+        wait_for(&base, &id, 60.0, terminal).await["state"],
+        "succeeded"
+    );
+    let stored: Value = serde_json::from_slice(&result_bytes(&base, &id).await).unwrap();
+    let t: Vec<f64> = serde_json::from_value(stored["series"]["t"].clone()).unwrap();
+    let x: Vec<f64> = serde_json::from_value(stored["series"]["capsule_position"].clone()).unwrap();
+    let url = |q: &str| format!("{base}/v1/jobs/{id}/series?{q}");
+    let w = get_json(url("columns=capsule_position,force&t0=2.0&t1=2.2")).await;
+    assert_eq!(w["decimated"], false);
+    assert_eq!(w["rows"].as_u64().unwrap() as usize, t.len());
+    let wt: Vec<f64> = serde_json::from_value(w["columns"]["t"].clone()).unwrap();
+    let wx: Vec<f64> = serde_json::from_value(w["columns"]["capsule_position"].clone()).unwrap();
+    let first = t.iter().position(|&v| v == wt[0]).unwrap();
+    assert!(
+        t[first] < 2.0 && *wt.last().unwrap() > 2.2,
+        "one sample beyond each edge"
+    );
+    assert_eq!(wt, t[first..first + wt.len()]);
+    assert_eq!(wx, x[first..first + wx.len()]);
+    let all = get_json(url("columns=capsule_position&points=500")).await;
+    assert_eq!(all["decimated"], true);
+    let ax: Vec<f64> = serde_json::from_value(all["columns"]["capsule_position"].clone()).unwrap();
+    assert!(ax.len() <= 500, "{}", ax.len());
+    let max = x.iter().cloned().fold(f64::MIN, f64::max);
+    let min = x.iter().cloned().fold(f64::MAX, f64::min);
+    assert_eq!(
+        ax.iter().cloned().fold(f64::MIN, f64::max),
+        max,
+        "the envelope keeps the maximum"
+    );
+    assert_eq!(ax.iter().cloned().fold(f64::MAX, f64::min), min);
+    for (q, field) in [
+        ("columns=nonsense", "columns"),
+        ("columns=force&points=5", "points"),
+        ("columns=force&t0=3&t1=1", "t1"),
+    ] {
+        let r = get(url(q)).await;
+        assert_eq!(r.status(), 400, "{q}");
+        let body: Value = r.json().await.unwrap();
+        assert_eq!(body["field"], field, "{q}: {body}");
+    }
     s.shutdown().await.unwrap();
 }
