@@ -76,5 +76,6 @@ pub async fn render(
         fig.to_svg().into_bytes()
     } else {
         fig.to_png()
+            .map_err(|e| anyhow::anyhow!("rendering {}: {e}", output.display()))?
     })
 }

@@ -1,12 +1,15 @@
 //! Plots of capsubot results as SVG (text as `<text>`, rendered by the viewer's fonts) or PNG
-//! (rasterized here, text from an embedded 8x8 bitmap font): no font library, no system fonts,
-//! deterministic output. One module for the CLI's `plot` command and the dashboard.
+//! (the same SVG rendered by resvg with an embedded DejaVu Sans: no system fonts, deterministic
+//! output). One module for the CLI's `plot` command and the dashboard.
 //!
-//! plotters was the first choice; its text layout needs a font backend (font-kit and the
-//! system's fontconfig, or an embedded TrueType file), which this project avoids.
+//! PNG was first rasterized here with an 8x8 bitmap font (font8x8). resvg + tiny-skia were
+//! chosen by measurement (docs/plots.md): +3.1 MB of stripped binary (the font is 0.74 MB of
+//! it), about the same time (60 ms for the thesis figure), and a figure that reads like the
+//! SVG: proportional antialiased text, dashed reference lines (the bitmap path drew them
+//! solid).
 
 pub mod figures;
-mod png_backend;
+mod raster;
 mod scene;
 
 pub use figures::{Labelled, database_figure, job_figure, thesis_figure};

@@ -325,10 +325,9 @@ impl Figure {
         s
     }
 
-    /// The figure as a PNG image.
-    pub fn to_png(&self) -> Vec<u8> {
-        let (w, h) = self.size();
-        crate::png_backend::render(&self.layout(), w.ceil() as u32, h.ceil() as u32)
+    /// The figure as a PNG image: its SVG, rendered.
+    pub fn to_png(&self) -> Result<Vec<u8>, String> {
+        crate::raster::svg_to_png(&self.to_svg())
     }
 }
 
