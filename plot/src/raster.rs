@@ -11,9 +11,7 @@ static FONT: &[u8] = include_bytes!("../fonts/DejaVuSans.ttf");
 static OPTIONS: LazyLock<usvg::Options<'static>> = LazyLock::new(|| {
     let mut fonts = usvg::fontdb::Database::new();
     fonts.load_font_data(FONT.to_vec());
-    for family in ["DejaVu Sans"] {
-        fonts.set_sans_serif_family(family);
-    }
+    fonts.set_sans_serif_family("DejaVu Sans");
     usvg::Options {
         fontdb: Arc::new(fonts),
         font_family: "DejaVu Sans".into(),
