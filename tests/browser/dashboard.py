@@ -13,15 +13,15 @@
 """
 import json
 import os
-import subprocess
 import sys
-import tempfile
 import time
 import urllib.request
 
 from playwright.sync_api import sync_playwright
 
 ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+sys.path.insert(0, os.path.join(ROOT, "tests", "support"))
+import capsubot_server  # noqa: E402
 CHROMIUM = os.environ.get("CHROMIUM", "/usr/bin/chromium")
 
 
@@ -154,17 +154,8 @@ def check_compare(page, base, ids):
 
 def main():
     server_bin = sys.argv[1]
-    tmp = tempfile.mkdtemp(prefix="capsubot-browser-")
-    addr_file = os.path.join(tmp, "addr")
-    server = subprocess.Popen([server_bin, "--listen", "127.0.0.1:0", "--database",
-                               f"sqlite://{tmp}/b.db", "--workers", "2", "--addr-file", addr_file],
-                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    try:
-        for _ in range(500):
-            if os.path.exists(addr_file) and open(addr_file).read():
-                break
-            time.sleep(0.02)
-        base = "http://" + open(addr_file).read().strip()
+    with capsubot_server.running(server_bin) as addr:
+        base = "http://" + addr
         with sync_playwright() as p:
             browser = p.chromium.launch(executable_path=CHROMIUM, args=["--no-sandbox"])
             page = browser.new_page(viewport={"width": 1200, "height": 1400})
@@ -179,9 +170,6 @@ def main():
             browser.close()
         print(f"browser: live list of 10, hover read t = {legend['t']} s, x_M = {legend['x']} m")
         print("browser: 1 passed, 0 failed")
-    finally:
-        server.terminate()
-        server.wait(timeout=30)
 
 
 if __name__ == "__main__":

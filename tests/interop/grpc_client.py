@@ -23,6 +23,8 @@ import grpc
 from grpc_tools import protoc
 
 ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+sys.path.insert(0, os.path.join(ROOT, "tests", "support"))
+import capsubot_server  # noqa: E402
 
 
 def generate(out):
@@ -110,16 +112,7 @@ def main():
     generate(tmp)
     from capsubot.v1 import capsubot_pb2 as pb, capsubot_pb2_grpc as rpc
 
-    addr_file = os.path.join(tmp, "addr")
-    server = subprocess.Popen([server_bin, "--listen", "127.0.0.1:0", "--database",
-                               f"sqlite://{tmp}/interop.db", "--workers", "2", "--addr-file", addr_file],
-                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    try:
-        for _ in range(500):
-            if os.path.exists(addr_file) and open(addr_file).read():
-                break
-            time.sleep(0.02)
-        addr = open(addr_file).read()
+    with capsubot_server.running(server_bin) as addr:
         channel = grpc.insecure_channel(addr)
         grpc.channel_ready_future(channel).result(timeout=10)
 
@@ -201,9 +194,6 @@ def main():
             assert e.code() == grpc.StatusCode.NOT_FOUND, e
         print(f"interop details: {len(kinds)} events, {len(result)} result bytes, services {services}")
         print("interop: 1 passed, 0 failed")
-    finally:
-        server.terminate()
-        server.wait(timeout=30)
 
 
 if __name__ == "__main__":

@@ -5,9 +5,7 @@ urllib, not through the client."""
 import builtins
 import json
 import os
-import subprocess
-import tempfile
-import time
+import sys
 import urllib.request
 
 import pytest
@@ -16,29 +14,14 @@ import capsubot
 
 ROOT = os.environ.get("CAPSUBOT_ROOT", os.path.join(os.path.dirname(__file__), "..", "..", ".."))
 EXAMPLES = os.path.join(ROOT, "examples")
-
-
-def start(*args):
-    tmp = tempfile.mkdtemp(prefix="capsubot-py-")
-    addr = os.path.join(tmp, "addr")
-    p = subprocess.Popen(
-        [os.environ["CAPSUBOT_SERVER_BIN"], "--listen", "127.0.0.1:0", "--database",
-         f"sqlite://{tmp}/t.db", "--workers", "2", "--addr-file", addr, *args],
-        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    for _ in range(500):
-        if os.path.exists(addr) and open(addr).read():
-            return p, "http://" + open(addr).read().strip()
-        time.sleep(0.02)
-    p.kill()
-    raise RuntimeError("the server did not start")
+sys.path.insert(0, os.path.join(ROOT, "tests", "support"))
+import capsubot_server  # noqa: E402
 
 
 @pytest.fixture(scope="module")
 def server():
-    p, url = start()
-    yield url
-    p.terminate()
-    p.wait(timeout=30)
+    with capsubot_server.running(os.environ["CAPSUBOT_SERVER_BIN"]) as addr:
+        yield "http://" + addr
 
 
 def raw(url):
@@ -143,15 +126,12 @@ def test_without_pandas_the_series_is_a_dict_of_lists(server, monkeypatch):
 
 
 def test_the_token_is_sent():
-    p, url = start("--auth-token", "s3cret")
-    try:
+    with capsubot_server.running(os.environ["CAPSUBOT_SERVER_BIN"], "--auth-token", "s3cret") as addr:
+        url = "http://" + addr
         with pytest.raises(capsubot.Unauthenticated):
             capsubot.Client(url).submit(example("utorque_forward_cycle.json"))
         job = capsubot.Client(url, token="s3cret").submit(example("utorque_forward_cycle.json"), wait=30)
         assert job.state == "succeeded"
-    finally:
-        p.terminate()
-        p.wait(timeout=30)
 
 
 def test_the_readme_example_runs_as_written(server):
