@@ -154,7 +154,11 @@ mod tests {
         let wide = window(&t, &cols, 0.0, 100.0, 2000);
         // 333 buckets of 6 samples at most (first, last, two extremes of each column), at
         // least the first and last of each.
-        assert!(wide.len() <= 2000 && wide.len() >= 2 * 333, "{}", wide.len());
+        assert!(
+            wide.len() <= 2000 && wide.len() >= 2 * 333,
+            "{}",
+            wide.len()
+        );
         assert!(wide.windows(2).all(|w| w[0] < w[1]));
         assert!(wide.contains(&54_321), "the spike is kept");
         assert_eq!((wide[0], *wide.last().unwrap()), (0, 99_999));

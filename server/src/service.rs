@@ -835,6 +835,8 @@ impl Shared {
                 "integrator.output_dt"
             } else if spec.path.is_some() {
                 "path.waypoints"
+            } else if spec.input.is_some() {
+                "input"
             } else {
                 "motion"
             };

@@ -235,6 +235,7 @@ fn simulated_row(
             cycles: 1,
             design: Some(spec.design),
         }]),
+        input: None,
         duration: None,
         planner: PlannerSpec {
             design: spec.design,

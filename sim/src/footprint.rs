@@ -8,7 +8,9 @@
 
 use crate::profile;
 use crate::runner::nominal_duration;
-use crate::spec::{FrictionSpec, GridSpec, JobSpec, ProfileKind, grid_count, grid_value};
+use crate::spec::{
+    FrictionSpec, GridSpec, InputKind, JobSpec, ProfileKind, grid_count, grid_value,
+};
 
 /// Bytes of one series value in the served JSON document (upper bound).
 pub const BYTES_PER_VALUE: u64 = 25;
@@ -49,6 +51,15 @@ pub fn estimate(spec: &JobSpec) -> Footprint {
     let duration = nominal_duration(spec);
     let samples = to_count(duration / spec.integrator.output_dt) + 1;
     let records = match (&spec.path, &spec.motion) {
+        // A replayed input has no cycles or segments; its events are bounded like a cycle's
+        // per input segment (each may switch every contact a few times).
+        _ if spec.input.is_some() => {
+            let segments = spec.input.as_ref().map_or(0, |i| {
+                let (InputKind::InnerAcceleration(rows) | InputKind::Force(rows)) = i.kind();
+                rows.len() as u64
+            });
+            segments.saturating_add(1).saturating_mul(EVENTS_PER_CYCLE)
+        }
         (Some(_), _) => {
             let shortest = shortest_cycle(spec, &spec.planner.utorque_grid, true)
                 .min(shortest_cycle(spec, &spec.planner.contrarium_grid, false));

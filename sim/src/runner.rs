@@ -15,7 +15,7 @@ use crate::result::{
     CycleRecord, EventRecord, FinalState, InnerTracking, SegmentRecord, Series, SimResult, Summary,
     Tracking,
 };
-use crate::spec::{ControlLaw, DesignKind, FrictionSpec, JobSpec, Method, ProfileKind};
+use crate::spec::{ControlLaw, DesignKind, FrictionSpec, InputKind, JobSpec, Method, ProfileKind};
 
 /// Progress of a running job, reported at every output sample.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -50,6 +50,25 @@ impl Observer for () {}
 /// `duration` when it is given.
 pub(crate) fn run_motion(spec: &JobSpec, observer: &mut dyn Observer) -> Result<SimResult> {
     let mut r = Runner::new(spec, observer);
+    if let Some(input) = &spec.input {
+        // Each segment is one interval of constant desired inner-mass acceleration: the
+        // ideal drive follows it; the open-loop force drive (no compensation) delivers
+        // F = m a_d, so a force segment is a_d = F / m.
+        let (rows, per_value) = match input.kind() {
+            InputKind::InnerAcceleration(rows) => (rows, 1.0),
+            InputKind::Force(rows) => (rows, 1.0 / spec.plant.inner_mass),
+        };
+        for &[t0, t1, value] in rows {
+            if r.done() {
+                break;
+            }
+            r.run_interval(t1 - t0, value * per_value, 0.0)?;
+        }
+        let t_end = r.t_end;
+        r.run_hold(t_end)?;
+        r.sample_due()?;
+        return Ok(r.finish());
+    }
     if let Some(blocks) = &spec.motion {
         for b in blocks {
             for _ in 0..b.cycles {
@@ -77,6 +96,9 @@ pub(crate) fn run_motion(spec: &JobSpec, observer: &mut dyn Observer) -> Result<
 /// Simulated time [s] a normalized job is expected to cover: the last waypoint, the
 /// `duration`, or the sum of the motion blocks' nominal cycle times.
 pub fn nominal_duration(spec: &JobSpec) -> f64 {
+    if let Some(input) = &spec.input {
+        return spec.duration.unwrap_or_else(|| input.end_time());
+    }
     match (&spec.path, &spec.motion) {
         (Some(p), _) => p.end_time(),
         (None, Some(blocks)) => spec.duration.unwrap_or_else(|| {
@@ -244,6 +266,10 @@ impl<'a> Runner<'a> {
             profile::design_plant(&spec.plant, &spec.friction.ground, Some(&spec.actuator));
         let k = spec.plant.half_stroke;
         let (side, (t_end, t_nominal)) = match (&spec.path, &spec.motion) {
+            _ if spec.input.is_some() => {
+                let end = nominal_duration(spec);
+                (-1.0, (end, end))
+            }
             (Some(p), _) => {
                 let first =
                     p.position(spec.planner.segment_time.min(p.end_time())) - p.position(0.0);
@@ -264,7 +290,10 @@ impl<'a> Runner<'a> {
             }
         };
         let mut y = [0.0; model::N];
-        y[model::XI] = side * k;
+        y[model::XI] = match &spec.input {
+            Some(input) => input.relative_position.unwrap_or(-k),
+            None => side * k,
+        };
         y[model::ZG] = z0(&spec.friction.ground);
         y[model::ZI] = z0(&spec.friction.inner);
         let integ = Integrator::new(

@@ -25,13 +25,18 @@ pub struct JobSpec {
     pub friction: FrictionPair,
     #[serde(default)]
     pub actuator: ActuatorSpec,
-    /// Desired capsule path (two-stage control). Exactly one of `path` and `motion`.
+    /// Desired capsule path (two-stage control). Exactly one of `path`, `motion`, `input`.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub path: Option<PathSpec>,
-    /// Explicit motion blocks, run in order. Exactly one of `path` and `motion`.
+    /// Explicit motion blocks, run in order. Exactly one of `path`, `motion`, `input`.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub motion: Option<Vec<MotionBlock>>,
-    /// Total simulated time [s] of a motion job. Default: the end of the last cycle.
+    /// A fixed input replayed as given (a measured or externally designed command).
+    /// Exactly one of `path`, `motion`, `input`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub input: Option<InputSpec>,
+    /// Total simulated time [s] of a motion or input job. Default: the end of the last cycle
+    /// (motion) or of the last input segment (input; after it the input is zero).
     /// Path jobs end at the last waypoint and reject this field.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub duration: Option<f64>,
@@ -41,6 +46,132 @@ pub struct JobSpec {
     pub controller: ControllerSpec,
     #[serde(default)]
     pub integrator: IntegratorSpec,
+}
+
+/// A replayed input: exactly one of `inner_acceleration` and `force`, each a list of
+/// piecewise-constant segments `[t0 [s], t1 [s], value]`, ordered and contiguous from t = 0.
+/// The shell starts at rest at 0, the inner mass at rest at `relative_position`. The input
+/// sets the drive, and normalization writes it into `controller`: `inner_acceleration` is the
+/// ideal drive (law `ideal`), `force` the open-loop force drive without compensation (law
+/// `open_loop`, compensation `none`); the actuator's force limit applies to a force input.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
+#[serde(deny_unknown_fields)]
+pub struct InputSpec {
+    /// Absolute inner-mass acceleration segments `[t0 [s], t1 [s], a [m/s^2]]`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub inner_acceleration: Option<Vec<[f64; 3]>>,
+    /// Actuator force segments `[t0 [s], t1 [s], F [N]]` (F > 0 pushes the inner mass
+    /// forward and the shell back).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub force: Option<Vec<[f64; 3]>>,
+    /// Initial relative inner-mass position x_m - x_M [m], at rest. Default: -half_stroke.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub relative_position: Option<f64>,
+}
+
+/// What an input replays, with its segments.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum InputKind<'a> {
+    /// Absolute inner-mass acceleration [m/s^2] per segment.
+    InnerAcceleration(&'a [[f64; 3]]),
+    /// Actuator force [N] per segment.
+    Force(&'a [[f64; 3]]),
+}
+
+/// Most segments of one input (a 4 MiB request holds about 100 000).
+pub const MAX_INPUT_SEGMENTS: usize = 1_000_000;
+
+impl InputSpec {
+    /// The input's kind and segments (of a normalized spec: exactly one is given).
+    pub fn kind(&self) -> InputKind<'_> {
+        match (&self.inner_acceleration, &self.force) {
+            (Some(a), _) => InputKind::InnerAcceleration(a),
+            (None, Some(f)) => InputKind::Force(f),
+            (None, None) => InputKind::InnerAcceleration(&[]),
+        }
+    }
+
+    /// The end of the last segment [s].
+    pub fn end_time(&self) -> f64 {
+        let (InputKind::InnerAcceleration(rows) | InputKind::Force(rows)) = self.kind();
+        rows.last().map_or(0.0, |r| r[1])
+    }
+
+    fn normalize(&mut self, path: &str, plant: &PlantSpec) -> Result<()> {
+        let (name, rows, bound) = match (&self.inner_acceleration, &self.force) {
+            (Some(_), Some(_)) => {
+                return Err(SimError::invalid(
+                    format!("{path}.force"),
+                    "give either inner_acceleration or force, not both",
+                ));
+            }
+            (None, None) => {
+                return Err(SimError::invalid(
+                    format!("{path}.inner_acceleration"),
+                    "an input needs inner_acceleration or force segments",
+                ));
+            }
+            (Some(a), None) => ("inner_acceleration", a, bounds::ACCELERATION),
+            (None, Some(f)) => ("force", f, bounds::FORCE),
+        };
+        let at = |i: usize, j: usize| format!("{path}.{name}[{i}][{j}]");
+        if rows.is_empty() || rows.len() > MAX_INPUT_SEGMENTS {
+            return Err(SimError::invalid(
+                format!("{path}.{name}"),
+                format!(
+                    "needs 1 to {MAX_INPUT_SEGMENTS} segments, got {}",
+                    rows.len()
+                ),
+            ));
+        }
+        for (i, &[t0, t1, v]) in rows.iter().enumerate() {
+            check_finite(&at(i, 0), t0)?;
+            check_finite(&at(i, 1), t1)?;
+            check_finite(&at(i, 2), v)?;
+            let expected = if i == 0 { 0.0 } else { rows[i - 1][1] };
+            if t0 != expected {
+                return Err(SimError::invalid(
+                    at(i, 0),
+                    if i == 0 {
+                        format!("the input must start at t = 0, got {t0}")
+                    } else {
+                        format!(
+                            "segments must be ordered and contiguous: starts at {t0}, the previous ends at {expected}"
+                        )
+                    },
+                ));
+            }
+            if t1 <= t0 {
+                return Err(SimError::invalid(
+                    at(i, 1),
+                    format!("a segment must end after it starts, got {t0} .. {t1}"),
+                ));
+            }
+            if v.abs() > bound.hi {
+                return Err(SimError::invalid(
+                    at(i, 2),
+                    format!(
+                        "|value| must be at most {} {}, got {v}",
+                        bound.hi, bound.unit
+                    ),
+                ));
+            }
+        }
+        bounds::check(
+            &at(rows.len() - 1, 1),
+            rows[rows.len() - 1][1],
+            bounds::DURATION,
+        )?;
+        let x0 = *self.relative_position.get_or_insert(-plant.half_stroke);
+        let stop = plant.end_stop();
+        if !x0.is_finite() || x0.abs() > stop {
+            return Err(SimError::invalid(
+                format!("{path}.relative_position"),
+                format!("must be within the end stops, |x| <= {stop} m, got {x0}"),
+            ));
+        }
+        Ok(())
+    }
 }
 
 /// Masses, stroke and load convention.
@@ -832,15 +963,48 @@ impl JobSpec {
         bounds::check("controller.k1", self.controller.k1, bounds::GAIN_VELOCITY)?;
         bounds::check("controller.k2", self.controller.k2, bounds::GAIN_POSITION)?;
         self.integrator.normalize("integrator")?;
-        match (&self.path, &mut self.motion) {
-            (Some(_), Some(_)) => {
-                return Err(SimError::invalid(
-                    "motion",
-                    "give either path or motion, not both",
-                ));
+        let given = [
+            self.path.is_some(),
+            self.motion.is_some(),
+            self.input.is_some(),
+        ];
+        if given.iter().filter(|g| **g).count() > 1 {
+            let names: Vec<&str> = ["path", "motion", "input"]
+                .into_iter()
+                .zip(given)
+                .filter_map(|(n, g)| g.then_some(n))
+                .collect();
+            return Err(SimError::invalid(
+                names[1],
+                if names.len() == 2 {
+                    format!(
+                        "give one of path, motion and input, not both {} and {}",
+                        names[0], names[1]
+                    )
+                } else {
+                    "give one of path, motion and input, not all three".to_string()
+                },
+            ));
+        }
+        if let Some(input) = &mut self.input {
+            input.normalize("input", &self.plant)?;
+            self.controller.law = match input.kind() {
+                InputKind::InnerAcceleration(_) => ControlLaw::Ideal,
+                InputKind::Force(_) => ControlLaw::OpenLoop,
+            };
+            self.controller.compensation = Compensation::None;
+            if let Some(d) = self.duration {
+                bounds::check("duration", d, bounds::DURATION)?;
             }
+            return Ok(self);
+        }
+        match (&self.path, &mut self.motion) {
+            (Some(_), Some(_)) => unreachable!("refused above"),
             (None, None) => {
-                return Err(SimError::invalid("path", "a job needs a path or a motion"));
+                return Err(SimError::invalid(
+                    "path",
+                    "a job needs a path, a motion or an input",
+                ));
             }
             (Some(path), None) => {
                 let w = &path.waypoints;

@@ -33,6 +33,7 @@ pub fn motion_job(
         actuator: ActuatorSpec::default(),
         path: None,
         motion: Some(blocks),
+        input: None,
         duration: None,
         planner: PlannerSpec::default(),
         controller: ControllerSpec {

@@ -7,6 +7,7 @@ mod admission;
 mod common;
 mod determinism;
 mod friction;
+mod input;
 mod integrator;
 mod layers;
 mod linearization;

@@ -369,7 +369,11 @@ fn motion_fields_are_validated() {
         "motion",
         "not both",
     );
-    check(remove("", "path"), "path", "needs a path or a motion");
+    check(
+        remove("", "path"),
+        "path",
+        "needs a path, a motion or an input",
+    );
 }
 
 #[test]
