@@ -647,3 +647,29 @@ async fn series_windows_are_the_stored_samples_or_their_envelope() {
     }
     s.shutdown().await.unwrap();
 }
+
+/// A replayed-input job runs on the server as locally: the same result bytes over HTTP, and
+/// a bad segment is a 400 naming it (with its index), stored nowhere.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_replayed_input_job_runs_on_the_server_as_locally() {
+    let s = start().await;
+    let base = format!("http://{}", s.addr);
+    let spec = example("replay_force.json");
+    let r = post_body(format!("{base}/v1/jobs?wait=30"), spec.clone()).await;
+    assert_eq!(r.status(), 200, "finished within the wait");
+    let job: Value = r.json().await.unwrap();
+    assert_eq!(job["state"], "succeeded", "{job}");
+    let id = job["id"].as_str().unwrap();
+    assert!(
+        result_bytes(&base, id).await == local_result_bytes(&spec),
+        "the server's result differs from the local run"
+    );
+    let mut bad: Value = serde_json::from_str(&spec).unwrap();
+    bad["input"]["force"][2][0] = serde_json::json!(0.09);
+    let r = post_body(format!("{base}/v1/jobs"), bad.to_string()).await;
+    assert_eq!(r.status(), 400);
+    let e: Value = r.json().await.unwrap();
+    assert_eq!(e["field"], "input.force[2][0]", "{e}");
+    assert_eq!(job_count(&base).await, 1);
+    s.shutdown().await.unwrap();
+}
