@@ -2,6 +2,7 @@
 //! cancel, fetch results), run batch sweeps, and plot results.
 
 mod error;
+mod fit;
 mod local;
 mod plot;
 mod remote;
@@ -124,6 +125,15 @@ enum Command {
         /// Build (or fetch the stored one) on the server.
         #[arg(long)]
         remote: bool,
+    },
+    /// Estimate friction parameters from a measured trajectory (docs/fit.md).
+    Fit {
+        /// Fit file: the experiment (a job), the data (inline or a CSV file name), the
+        /// parameters to estimate with their bounds.
+        spec: String,
+        /// Write here instead of standard output.
+        #[arg(short = 'o', long = "out", value_parser = out_file)]
+        output: Option<PathBuf>,
     },
     /// Linearize the smooth-sign model at an operating point.
     Linearize {
@@ -379,6 +389,10 @@ async fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             } else {
                 local::database(spec)?
             };
+            local::write_out(output.as_ref(), out.as_bytes())?;
+        }
+        Command::Fit { spec, output } => {
+            let out = fit::run(spec)?;
             local::write_out(output.as_ref(), out.as_bytes())?;
         }
         Command::Linearize { spec, remote: r } => {

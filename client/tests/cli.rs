@@ -223,3 +223,62 @@ fn an_output_format_given_as_the_file_and_unknown_states_exit_2() {
         stderr(&o)
     );
 }
+
+/// `capsubot fit examples/fit_friction.json` (the README's command): the shipped CSV holds
+/// a push-pull experiment simulated with mu = 0.1 and viscous = 0.3 N s/m plus 10 um of
+/// noise; the fit, started at 0.05 and 1.0, finds both within three standard errors and is
+/// the core's own result, byte for byte. A bad CSV line and a bad bound exit 2 naming them.
+#[test]
+fn fit_recovers_the_shipped_experiment() {
+    let o = capsubot(&["fit", "examples/fit_friction.json"], None);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let r: Value = serde_json::from_slice(&o.stdout).unwrap();
+    assert_eq!(r["converged"], true, "{r}");
+    for (name, want) in [
+        ("friction.ground.mu", 0.1),
+        ("friction.ground.viscous", 0.3),
+    ] {
+        let got = r["parameters"][name].as_f64().unwrap();
+        let se = r["standard_errors"][name].as_f64().unwrap();
+        assert!((got - want).abs() < 3.0 * se, "{name}: {got} +- {se}");
+    }
+    let rms = r["residual_rms"].as_f64().unwrap();
+    assert!((0.8e-5..1.2e-5).contains(&rms), "{rms}");
+
+    let dir = std::env::temp_dir().join(format!("capsubot-fit-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let mut fit: Value = serde_json::from_str(
+        &std::fs::read_to_string(format!("{}/examples/fit_friction.json", root())).unwrap(),
+    )
+    .unwrap();
+    std::fs::write(
+        dir.join("bad.csv"),
+        "t,capsule_position\n0.0,0.0\n0.002,oops\n",
+    )
+    .unwrap();
+    fit["data"] = "bad.csv".into();
+    let file = dir.join("fit.json");
+    std::fs::write(&file, fit.to_string()).unwrap();
+    let o = capsubot(&["fit", file.to_str().unwrap()], None);
+    assert_eq!(o.status.code(), Some(2));
+    assert!(
+        stderr(&o).contains("data: bad.csv: line 3: capsule_position is not a number"),
+        "{}",
+        stderr(&o)
+    );
+    fit["data"] = "fit_friction.csv".into();
+    std::fs::copy(
+        format!("{}/examples/fit_friction.csv", root()),
+        dir.join("fit_friction.csv"),
+    )
+    .unwrap();
+    fit["parameters"]["friction.ground.mu"]["min"] = 0.5.into();
+    std::fs::write(&file, fit.to_string()).unwrap();
+    let o = capsubot(&["fit", file.to_str().unwrap()], None);
+    assert_eq!(o.status.code(), Some(2));
+    assert!(
+        stderr(&o).contains("parameters.friction.ground.mu.max"),
+        "{}",
+        stderr(&o)
+    );
+}

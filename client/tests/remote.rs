@@ -541,3 +541,43 @@ async fn an_https_server_is_reached_over_tls() {
     assert!(err(&o).contains("--ca-cert"), "{}", err(&o));
     s.shutdown().await.unwrap();
 }
+
+/// The shipped sample-time sweep (examples/sweeps/sample_time.json) runs as the README says:
+/// one row per sample time, the continuous controller first (`null`); the tracking holds up
+/// to 2 ms and breaks down beyond the inner loop's discrete-time stability limit (2.34 ms,
+/// docs/sampled.md).
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_sample_time_sweep_shows_the_stability_limit() {
+    let s = server("sample-time", |c| c.workers = Some(2)).await;
+    let addr = format!("http://{}", s.addr);
+    let csv = tmp("sample-time").join("sample_time.csv");
+    let sweep = concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/../examples/sweeps/sample_time.json"
+    );
+    let o = cli(&addr, &["sweep", sweep, "-o", csv.to_str().unwrap()]).await;
+    assert!(o.status.success(), "{}", err(&o));
+    let text = std::fs::read_to_string(&csv).unwrap();
+    let mut lines = text.lines();
+    let header: Vec<&str> = lines.next().unwrap().split(',').collect();
+    let col = |name: &str| header.iter().position(|h| *h == name).unwrap();
+    let rows: Vec<Vec<String>> = lines
+        .map(|l| l.split(',').map(String::from).collect())
+        .collect();
+    assert_eq!(rows.len(), 7);
+    let rms: Vec<f64> = rows
+        .iter()
+        .map(|r| r[col("rms_error")].parse().unwrap())
+        .collect();
+    assert_eq!(rows[0][col("controller.sample_time")], "null");
+    assert!(rows.iter().all(|r| r[col("state")] == "succeeded"));
+    // Continuous, 0.5, 1 and 2 ms: within 0.2 mm of one another (thesis: 0.39 mm RMS).
+    for r in &rms[1..4] {
+        assert!((r - rms[0]).abs() < 2e-4, "{rms:?}");
+    }
+    // 3, 4, 5 ms: the inner loop is unstable and the capsule wanders.
+    for r in &rms[4..] {
+        assert!(*r > 10.0 * rms[0], "{rms:?}");
+    }
+    s.shutdown().await.unwrap();
+}

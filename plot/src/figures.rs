@@ -33,7 +33,9 @@ fn series(
     }
 }
 
-/// One panel with one column of every run; `desired` adds a dashed reference from the first.
+/// One panel with one column of every run, and dashed the run's linear model of that
+/// column when it has one (`linear_comparison`); `desired` adds a dashed reference from the
+/// first run.
 fn panel(
     runs: &[Labelled<'_>],
     title: &str,
@@ -53,6 +55,12 @@ fn panel(
         if let Some(col) = s.columns().into_iter().find(|(n, _)| *n == key) {
             p.series
                 .push(series(r.label, key, &s.t, col.1, scale, i, false));
+        }
+        let linear = format!("{key}_linear");
+        if let Some(col) = s.columns().into_iter().find(|(n, _)| *n == linear) {
+            let label = format!("{} (linear model)", r.label);
+            p.series
+                .push(series(&label, &linear, &s.t, col.1, scale, i + 1, true));
         }
     }
     if let (Some((dkey, dlabel)), Some(r)) = (desired, runs.first()) {

@@ -100,6 +100,18 @@ impl From<&result::Summary> for v1::Summary {
                 rms_error: t.rms_error,
                 max_abs_error: t.max_abs_error,
             }),
+            linear_comparison: s.linear_comparison.as_ref().map(|l| v1::LinearComparison {
+                max_abs_difference: l.max_abs_difference,
+                rms_difference: l.rms_difference,
+                threshold: l.threshold,
+                exceeds_threshold_at: l.exceeds_threshold_at,
+                final_capsule_position: l.final_capsule_position,
+                eigenvalues: l
+                    .eigenvalues
+                    .iter()
+                    .map(|&[re, im]| v1::Complex { re, im })
+                    .collect(),
+            }),
         }
     }
 }
@@ -136,6 +148,17 @@ impl From<&v1::Summary> for result::Summary {
                 rms_error: t.rms_error,
                 max_abs_error: t.max_abs_error,
             }),
+            linear_comparison: s
+                .linear_comparison
+                .as_ref()
+                .map(|l| result::LinearComparison {
+                    max_abs_difference: l.max_abs_difference,
+                    rms_difference: l.rms_difference,
+                    threshold: l.threshold,
+                    exceeds_threshold_at: l.exceeds_threshold_at,
+                    final_capsule_position: l.final_capsule_position,
+                    eigenvalues: l.eigenvalues.iter().map(|c| [c.re, c.im]).collect(),
+                }),
         }
     }
 }
@@ -216,6 +239,14 @@ mod tests {
                 final_error: -2e-5,
             }),
             inner_tracking: None,
+            linear_comparison: Some(result::LinearComparison {
+                max_abs_difference: 2e-3,
+                rms_difference: 1e-3,
+                threshold: 1.8e-3,
+                exceeds_threshold_at: Some(0.25),
+                final_capsule_position: 0.01,
+                eigenvalues: vec![[-5.0, 0.0], [0.0, 0.0]],
+            }),
         };
         let back = result::Summary::from(&v1::Summary::from(&s));
         assert_eq!(back, s);

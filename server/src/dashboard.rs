@@ -64,14 +64,16 @@ async fn asset(Path(file): Path<String>) -> Response {
 
 /// The interactive plots of `ids` (labelled), over the server-rendered SVG `figure`, which
 /// stays the figure without JavaScript (and is hidden once the charts are drawn).
-fn interactive(ids: &[&str], labels: &[&str], figure: &str) -> String {
+/// `linear`: every job has the linear model's columns, which the charts then overlay.
+fn interactive(ids: &[&str], labels: &[&str], linear: bool, figure: &str) -> String {
     format!(
-        "<div id=\"plots\" class=\"plots\" data-jobs=\"{}\" data-labels=\"{}\"></div>\
+        "<div id=\"plots\" class=\"plots\" data-jobs=\"{}\" data-labels=\"{}\" data-linear=\"{}\"></div>\
          <div id=\"plots-svg\">{figure}</div>\
          <link rel=\"stylesheet\" href=\"/assets/uplot.min.css\">\
          <script src=\"/assets/uplot.iife.min.js\"></script><script src=\"/assets/plots.js\"></script>",
         esc(&ids.join(",")),
         esc(&serde_json::to_string(labels).unwrap_or_default()),
+        u8::from(linear),
     )
 }
 
@@ -288,6 +290,25 @@ fn metrics_rows(r: &SimResult) -> Vec<(&'static str, String)> {
             format!("{:.4}", t.rms_error * 1e6),
         ));
     }
+    if let Some(l) = &s.linear_comparison {
+        rows.push((
+            "linear model: max / RMS |x_M difference| [mm]",
+            format!(
+                "{:.4} / {:.4}",
+                l.max_abs_difference * 1e3,
+                l.rms_difference * 1e3
+            ),
+        ));
+        rows.push((
+            "linear model: difference first above a tenth of the stroke [s]",
+            l.exceeds_threshold_at
+                .map_or("never".to_string(), |t| format!("{t}")),
+        ));
+        rows.push((
+            "linear model: final capsule position [mm]",
+            format!("{:.4}", l.final_capsule_position * 1e3),
+        ));
+    }
     rows.extend([
         ("simulated time [s]", format!("{}", s.duration)),
         (
@@ -472,7 +493,12 @@ async fn job_page(
         let _ = write!(
             b,
             "<h3>Plots</h3><figure>{}<figcaption>Positions, velocities and accelerations (thesis Figs 5.1-5.6), tracking error, relative position against the stroke and end stops, actuator force against its limit{}. Drag across a chart to zoom (all panels follow), hover to read values, double-click to reset.</figcaption></figure>",
-            interactive(&[&job.id], &[&title], &svg),
+            interactive(
+                &[&job.id],
+                &[&title],
+                r.series.capsule_position_linear.is_some(),
+                &svg
+            ),
             if r.series.ground_bristle.is_some() || r.series.inner_bristle.is_some() {
                 ", LuGre bristle deflections"
             } else {
@@ -626,7 +652,13 @@ async fn compare(
     let _ = write!(
         b,
         "<figure>{}<figcaption>{} overlaid. Drag across a chart to zoom (all panels follow), hover to read values, double-click to reset.</figcaption></figure>",
-        interactive(&id_refs, &label_refs, &fig.to_svg()),
+        interactive(
+            &id_refs,
+            &label_refs,
+            runs.iter()
+                .all(|(_, _, r)| r.series.capsule_position_linear.is_some()),
+            &fig.to_svg()
+        ),
         esc(&labels.join(", "))
     );
     Ok(page("Comparison", &b, ""))

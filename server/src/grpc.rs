@@ -39,14 +39,14 @@ fn state_pb(s: JobState) -> pb::JobState {
 
 /// A job's or a finished event's summary: a simulation's, or a database build's key and rows.
 enum SummaryPb {
-    Simulation(pb::Summary),
+    Simulation(Box<pb::Summary>),
     Database(pb::DatabaseSummary),
 }
 
 fn summary_pb(v: Option<serde_json::Value>) -> Option<SummaryPb> {
     let v = v?;
     if let Ok(s) = serde_json::from_value::<Summary>(v.clone()) {
-        return Some(SummaryPb::Simulation(pb::Summary::from(&s)));
+        return Some(SummaryPb::Simulation(Box::new(pb::Summary::from(&s))));
     }
     Some(SummaryPb::Database(pb::DatabaseSummary {
         key: v["key"].as_str()?.to_string(),
@@ -86,7 +86,7 @@ fn job_pb(j: JobView) -> pb::Job {
             JobKind::Database => pb::JobKind::Database,
         } as i32,
         summary: summary_pb(j.summary).map(|s| match s {
-            SummaryPb::Simulation(s) => S::SimulationSummary(s),
+            SummaryPb::Simulation(s) => S::SimulationSummary(*s),
             SummaryPb::Database(d) => S::DatabaseSummary(d),
         }),
     }
@@ -131,7 +131,7 @@ fn event_pb(ev: JobEvent) -> pb::WatchJobResponse {
             state: state_pb(state) as i32,
             error,
             summary: summary_pb(summary).map(|s| match s {
-                SummaryPb::Simulation(s) => pb::finished::Summary::SimulationSummary(s),
+                SummaryPb::Simulation(s) => pb::finished::Summary::SimulationSummary(*s),
                 SummaryPb::Database(d) => pb::finished::Summary::DatabaseSummary(d),
             }),
         }),

@@ -47,6 +47,9 @@ pub const TIME_STEP: Bound = b(1e-9, 1e3, "s");
 pub const RTOL: Bound = b(1e-15, 1.0, "-");
 pub const ATOL: Bound = b(1e-20, 1.0, "state units");
 pub const SHARPNESS: Bound = b(1e-6, 1e9, "s/m");
+pub const SAMPLE_TIME: Bound = b(1e-6, 1.0, "s");
+pub const DELAY: Bound = b(0.0, 1.0, "s");
+pub const SENSOR_NOISE: Bound = b(0.0, 1.0, "m");
 
 /// Every bound with the spec fields it applies to, for the documentation table.
 pub const TABLE: &[(&str, Bound)] = &[
@@ -82,7 +85,10 @@ pub const TABLE: &[(&str, Bound)] = &[
     ),
     ("integrator.rtol", RTOL),
     ("integrator.atol", ATOL),
-    ("sharpness", SHARPNESS),
+    ("sharpness, linear_comparison.sharpness", SHARPNESS),
+    ("controller.sample_time", SAMPLE_TIME),
+    ("controller.delay", DELAY),
+    ("sensors.*.noise_sd, sensors.*.quantization", SENSOR_NOISE),
 ];
 
 /// Checks that `v` is finite and within `bound`, naming `path` otherwise.

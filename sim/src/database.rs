@@ -249,6 +249,8 @@ fn simulated_row(
             output_dt: row.cycle_time,
             ..spec.integrator.clone()
         },
+        linear_comparison: None,
+        sensors: None,
     }
     .normalize()?;
     let r = runner::run_motion(&job, &mut ()).map_err(|e| match e {

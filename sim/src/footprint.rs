@@ -40,10 +40,20 @@ impl Footprint {
     }
 }
 
-/// Series columns of a job: ten, plus one per LuGre contact.
+/// Series columns of a job: ten, plus one per LuGre contact, four for a linear comparison
+/// and one for a measured inner position.
 pub fn columns(spec: &JobSpec) -> u64 {
     let lugre = |f: &FrictionSpec| u64::from(matches!(f, FrictionSpec::Lugre { .. }));
-    10 + lugre(&spec.friction.ground) + lugre(&spec.friction.inner)
+    let linear = if spec.linear_comparison.is_some() {
+        4
+    } else {
+        0
+    };
+    let measured = spec
+        .sensors
+        .as_ref()
+        .map_or(0, |s| u64::from(s.inner_position.is_some()));
+    10 + lugre(&spec.friction.ground) + lugre(&spec.friction.inner) + linear + measured
 }
 
 /// Footprint of a normalized job, before it runs.

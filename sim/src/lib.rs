@@ -11,9 +11,11 @@
 pub mod bounds;
 pub mod database;
 pub mod error;
+pub mod fit;
 pub mod footprint;
 pub mod friction;
 pub mod integrate;
+mod linear;
 pub mod linearize;
 pub mod model;
 pub mod planner;
@@ -22,6 +24,7 @@ pub mod result;
 mod runner;
 pub mod scalar;
 pub mod schema;
+mod sensors;
 pub mod simulate;
 pub mod spec;
 

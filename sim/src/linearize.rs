@@ -13,7 +13,8 @@ use crate::bounds;
 use crate::error::Result;
 use crate::friction::Law;
 use crate::scalar::{Dual, Scalar};
-use crate::spec::{self, FrictionPair, FrictionSpec, PlantSpec};
+pub use crate::spec::OperatingPoint;
+use crate::spec::{self, FrictionPair, PlantSpec, default_sharpness};
 
 /// What to linearize, and where.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
@@ -28,37 +29,6 @@ pub struct LinearizeSpec {
     pub operating_point: OperatingPoint,
 }
 
-fn default_sharpness() -> f64 {
-    30.0
-}
-
-/// Operating point; every field defaults to 0 (rest, F = 0).
-#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize, schemars::JsonSchema)]
-#[serde(deny_unknown_fields)]
-pub struct OperatingPoint {
-    /// [m]
-    #[serde(default)]
-    pub capsule_position: f64,
-    /// [m/s]
-    #[serde(default)]
-    pub capsule_velocity: f64,
-    /// [m] (only with LuGre ground friction)
-    #[serde(default)]
-    pub ground_bristle: f64,
-    /// [m]
-    #[serde(default)]
-    pub inner_position: f64,
-    /// [m/s]
-    #[serde(default)]
-    pub inner_velocity: f64,
-    /// [m] (only with LuGre inner friction)
-    #[serde(default)]
-    pub inner_bristle: f64,
-    /// Actuator force [N].
-    #[serde(default)]
-    pub force: f64,
-}
-
 impl LinearizeSpec {
     pub fn from_json(text: &str) -> Result<LinearizeSpec> {
         spec::parse_json(text)
@@ -68,37 +38,8 @@ impl LinearizeSpec {
         self.plant.normalize("plant")?;
         self.friction.normalize("friction")?;
         bounds::check("sharpness", self.sharpness, bounds::SHARPNESS)?;
-        let o = &self.operating_point;
-        for (name, v, bound) in [
-            ("capsule_position", o.capsule_position, bounds::POSITION),
-            ("capsule_velocity", o.capsule_velocity, bounds::VELOCITY),
-            (
-                "ground_bristle",
-                o.ground_bristle,
-                bounds::BRISTLE_DEFLECTION,
-            ),
-            ("inner_position", o.inner_position, bounds::POSITION),
-            ("inner_velocity", o.inner_velocity, bounds::VELOCITY),
-            ("inner_bristle", o.inner_bristle, bounds::BRISTLE_DEFLECTION),
-            ("force", o.force, bounds::OPERATING_FORCE),
-        ] {
-            bounds::check(&format!("operating_point.{name}"), v, bound)?;
-        }
-        for (name, f) in [
-            ("ground", &self.friction.ground),
-            ("inner", &self.friction.inner),
-        ] {
-            if let FrictionSpec::Stribeck { delta, .. } = f
-                && *delta < 1.0
-            {
-                return Err(crate::error::SimError::invalid(
-                    format!("friction.{name}.delta"),
-                    format!(
-                        "must be >= 1 to linearize (the Stribeck term has an infinite slope at rest), got {delta}"
-                    ),
-                ));
-            }
-        }
+        self.operating_point.check("operating_point")?;
+        spec::check_linearizable(&self.friction, "friction")?;
         Ok(self)
     }
 }

@@ -115,6 +115,9 @@ pub struct Input {
     pub shell_a: f64,
     /// Sign of the desired relative velocity over the interval (feed-forward compensation).
     pub ff_dir: f64,
+    /// The force [N] a sampled controller holds over this piece (before saturation);
+    /// `None`: a force drive evaluates its law continuously.
+    pub held: Option<f64>,
 }
 
 impl Input {
@@ -231,8 +234,24 @@ impl Plant {
         (fg, zg, fi, zi)
     }
 
-    /// Unsaturated control force [N] of a force drive.
+    /// Unsaturated control force [N] of a force drive: the held command, or the law.
     fn control_force(&self, t: f64, y: &State, input: &Input, f_inner_model: f64) -> f64 {
+        match input.held {
+            Some(f) => f,
+            None => self.law(t, y[XI], y[VI], input, f_inner_model),
+        }
+    }
+
+    /// The command [N] a sampled controller computes at t from its measured IM position
+    /// `x` [m] and velocity `v` [m/s]; the model compensation reads the plant's state `y`
+    /// (it is the model's own friction, in every case).
+    pub fn command(&self, t: f64, y: &State, modes: &Modes, input: &Input, x: f64, v: f64) -> f64 {
+        let (_, _, fi, _) = self.state_frictions(y, modes);
+        self.law(t, x, v, input, fi)
+    }
+
+    /// The control law (4.21) at IM position `x` [m] and velocity `v` [m/s].
+    fn law(&self, t: f64, x: f64, v: f64, input: &Input, f_inner_model: f64) -> f64 {
         let Drive::Force {
             feedback,
             k1,
@@ -252,7 +271,7 @@ impl Plant {
             Compensation::Model => f_inner_model,
         };
         let tau = if feedback {
-            ad - k1 * (y[VI] - vd) - k2 * (y[XI] - xd)
+            ad - k1 * (v - vd) - k2 * (x - xd)
         } else {
             ad
         };
@@ -465,6 +484,13 @@ impl Plant {
         let mut ground_zero = false;
         if self.ground.has_stick() {
             if trigger == Some(G_GROUND) && matches!(old.ground, Contact::Slide(_)) {
+                // Coupled bodies (locked against a stop, or a stuck inner contact under a
+                // force drive) share one velocity: both come to rest, or the inner contact
+                // would look like it slides and no candidate below could hold the stop.
+                let coupled = old.stop != 0 || (force_drive && old.inner == Contact::Stick);
+                if coupled {
+                    y[VI] = 0.0;
+                }
                 y[VM] = 0.0;
             }
             if y[VM] == 0.0 {

@@ -55,6 +55,27 @@ pub struct Summary {
     /// IM against its desired trajectory (controlled drives), over the output samples.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub inner_tracking: Option<InnerTracking>,
+    /// The linearized model against this run (jobs with `linear_comparison`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub linear_comparison: Option<LinearComparison>,
+}
+
+/// The linear model's capsule position against the nonlinear run's, over the output samples.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct LinearComparison {
+    /// Largest |x_M - x_M,linear| [m].
+    pub max_abs_difference: f64,
+    /// RMS of x_M - x_M,linear [m].
+    pub rms_difference: f64,
+    /// A tenth of the stroke (0.2 half_stroke) [m].
+    pub threshold: f64,
+    /// First sample time [s] where |x_M - x_M,linear| exceeds `threshold`; absent when it never does.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub exceeds_threshold_at: Option<f64>,
+    /// The linear model's capsule position at the end [m].
+    pub final_capsule_position: f64,
+    /// Eigenvalues of the linear model's A as [re, im] [1/s], sorted.
+    pub eigenvalues: Vec<[f64; 2]>,
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
@@ -171,6 +192,19 @@ pub struct Series {
     pub ground_bristle: Option<Vec<f64>>,
     #[serde(skip_serializing_if = "Option::is_none")]
     pub inner_bristle: Option<Vec<f64>>,
+    /// What the sampled controller read of the IM position, held between samples [m]
+    /// (jobs with `sensors.inner_position`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub inner_position_measured: Option<Vec<f64>>,
+    /// The linear model under the same force (jobs with `linear_comparison`) [m], [m/s].
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub capsule_position_linear: Option<Vec<f64>>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub capsule_velocity_linear: Option<Vec<f64>>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub inner_position_linear: Option<Vec<f64>>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub inner_velocity_linear: Option<Vec<f64>>,
 }
 
 impl Series {
@@ -194,6 +228,17 @@ impl Series {
         if let Some(z) = &self.inner_bristle {
             cols.push(("inner_bristle", z));
         }
+        for (name, col) in [
+            ("inner_position_measured", &self.inner_position_measured),
+            ("capsule_position_linear", &self.capsule_position_linear),
+            ("capsule_velocity_linear", &self.capsule_velocity_linear),
+            ("inner_position_linear", &self.inner_position_linear),
+            ("inner_velocity_linear", &self.inner_velocity_linear),
+        ] {
+            if let Some(c) = col {
+                cols.push((name, c));
+            }
+        }
         cols
     }
 
@@ -206,8 +251,14 @@ impl Series {
             | "capsule_position_desired"
             | "inner_position_desired"
             | "ground_bristle"
-            | "inner_bristle" => "m",
-            "capsule_velocity" | "inner_velocity" => "m/s",
+            | "inner_bristle"
+            | "inner_position_measured"
+            | "capsule_position_linear"
+            | "inner_position_linear" => "m",
+            "capsule_velocity"
+            | "inner_velocity"
+            | "capsule_velocity_linear"
+            | "inner_velocity_linear" => "m/s",
             "capsule_acceleration" | "inner_acceleration" => "m/s^2",
             "force" => "N",
             _ => return None,
@@ -231,6 +282,11 @@ impl Series {
                 "force" => &mut s.force,
                 "ground_bristle" => s.ground_bristle.get_or_insert_with(Vec::new),
                 "inner_bristle" => s.inner_bristle.get_or_insert_with(Vec::new),
+                "inner_position_measured" => s.inner_position_measured.get_or_insert_with(Vec::new),
+                "capsule_position_linear" => s.capsule_position_linear.get_or_insert_with(Vec::new),
+                "capsule_velocity_linear" => s.capsule_velocity_linear.get_or_insert_with(Vec::new),
+                "inner_position_linear" => s.inner_position_linear.get_or_insert_with(Vec::new),
+                "inner_velocity_linear" => s.inner_velocity_linear.get_or_insert_with(Vec::new),
                 other => return Err(format!("unknown series column {other}")),
             };
             *slot = col;

@@ -9,12 +9,14 @@ use std::ops::ControlFlow;
 use crate::error::{Result, SimError};
 use crate::friction::Law;
 use crate::integrate::{Advance, Grid, Integrator, Method as IntegratorMethod, Ode};
+use crate::linear::{self, ForceTrace};
 use crate::model::{self, Contact, Drive, Guards, Input, Modes, Plant, State};
 use crate::profile::{self, DesignPlant};
 use crate::result::{
     CycleRecord, EventRecord, FinalState, InnerTracking, SegmentRecord, Series, SimResult, Summary,
     Tracking,
 };
+use crate::sensors::{self, Due, Sampler, Sensor};
 use crate::spec::{ControlLaw, DesignKind, FrictionSpec, InputKind, JobSpec, Method, ProfileKind};
 
 /// Progress of a running job, reported at every output sample.
@@ -119,7 +121,8 @@ pub fn nominal_duration(spec: &JobSpec) -> f64 {
 
 /// A lower bound of the integration steps a normalized job takes: RK4 stops at every output
 /// sample and takes at least one step per dt; the adaptive methods at least one per max_step
-/// (they fill the samples from their continuous extensions). Events and step-size control
+/// (they fill the samples from their continuous extensions); all at least one per sample of a
+/// sampled controller. Events and step-size control
 /// only add steps. The server rejects jobs whose bound exceeds its limit.
 pub fn estimate_min_steps(spec: &JobSpec) -> u64 {
     let i = &spec.integrator;
@@ -127,6 +130,11 @@ pub fn estimate_min_steps(spec: &JobSpec) -> u64 {
         Method::Rk4 => i.dt.min(i.output_dt),
         Method::Dopri5 | Method::Rodas4 | Method::Auto => i.max_step,
     };
+    // A sampled controller stops the integrator at every sample as well.
+    let per_step = spec
+        .controller
+        .sample_time
+        .map_or(per_step, |t| per_step.min(t));
     let n = (nominal_duration(spec) / per_step).ceil();
     if n.is_finite() {
         n.clamp(0.0, u64::MAX as f64) as u64
@@ -217,6 +225,9 @@ pub(crate) struct Runner<'a> {
     pub(crate) side: f64,
     /// (time [s], count) of the mode switches at one instant, against chattering.
     switches_here: (f64, u32),
+    /// The sampled controller (`controller.sample_time`), and the planner's capsule sensor.
+    sampler: Option<Sampler>,
+    capsule_sensor: Option<Sensor>,
     pub(crate) rec: Recorder,
     observer: &'a mut dyn Observer,
 }
@@ -254,6 +265,10 @@ pub(crate) struct Recorder {
     /// Mode decisions that balanced only approximately, and the worst imbalance [N].
     inconsistent: u32,
     worst_violation: f64,
+    /// The state at t = 0 and the actuator force history, kept for the linear model
+    /// (jobs with `linear_comparison`).
+    initial: State,
+    trace: Option<ForceTrace>,
 }
 
 /// Most mode switches allowed at one instant before the run is declared chattering.
@@ -325,9 +340,34 @@ impl<'a> Runner<'a> {
             inner_bristle: lugre(&spec.friction.inner).then(Vec::new),
             ..Series::default()
         };
+        let seed = spec.sensors.as_ref().map_or(0, |s| s.seed);
+        let sensor = |pick: fn(&crate::spec::SensorsSpec) -> Option<&crate::spec::SensorSpec>,
+                      stream: u64| {
+            spec.sensors
+                .as_ref()
+                .and_then(pick)
+                .map(|s| Sensor::new(s, seed, stream))
+        };
+        let inner_sensor = sensor(|s| s.inner_position.as_ref(), sensors::INNER_STREAM);
+        let measured = inner_sensor.is_some();
+        let sampler = spec.controller.sample_time.map(|period| {
+            Sampler::new(
+                period,
+                spec.controller.delay.unwrap_or(0.0),
+                inner_sensor,
+                y[model::XI],
+            )
+        });
+        let capsule_sensor = sensor(|s| s.capsule_position.as_ref(), sensors::CAPSULE_STREAM);
+        let series = Series {
+            inner_position_measured: measured.then(Vec::new),
+            ..series
+        };
         let mut r = Runner {
             spec,
             dplant,
+            sampler,
+            capsule_sensor,
             integ,
             grid: Grid::default(),
             t: 0.0,
@@ -359,6 +399,11 @@ impl<'a> Runner<'a> {
                 first_infeasible: None,
                 inconsistent: 0,
                 worst_violation: 0.0,
+                initial: y,
+                trace: spec
+                    .linear_comparison
+                    .as_ref()
+                    .map(|_| ForceTrace::default()),
             },
             observer,
             modes: Modes {
@@ -372,6 +417,7 @@ impl<'a> Runner<'a> {
         };
         let input = r.input(0.0, 0.0, 0.0);
         r.modes = r.plant.initial_modes(0.0, &mut r.y, &input);
+        r.rec.initial = r.y;
         r.plausibility_warnings();
         r
     }
@@ -408,6 +454,7 @@ impl<'a> Runner<'a> {
             shell_v: self.reference.shell_v,
             shell_a,
             ff_dir: ff.signum() * f64::from(ff != 0.0),
+            held: self.sampler.as_ref().map(|s| s.held),
         }
     }
 
@@ -503,14 +550,30 @@ impl<'a> Runner<'a> {
     }
 
     fn integrate_to(&mut self, t_stop: f64, input: &Input) -> Result<()> {
+        let mut input = *input;
         let old = self.modes;
-        let r = self.plant.resolve(self.t, &mut self.y, old, input, None);
+        let r = self.plant.resolve(self.t, &mut self.y, old, &input, None);
         self.switch(old, r);
+        self.trace_force(&input);
         loop {
+            if self.t < t_stop && self.sample_control(&mut input) {
+                let old = self.modes;
+                let r = self.plant.resolve(self.t, &mut self.y, old, &input, None);
+                self.switch(old, r);
+                self.track_boundary(&input);
+            }
             let dt_out = self.spec.integrator.output_dt;
             let t_out = self.rec.next_sample as f64 * dt_out;
-            if t_out <= self.t && t_out <= self.t_end {
-                self.sample_with(input)?;
+            // A controller instant at the end of this piece belongs to the next one (it reads
+            // the next reference); a sample at that time waits for it, so that a sample shows
+            // what the controller did at its time.
+            let control_next = self.t >= t_stop
+                && self
+                    .sampler
+                    .as_ref()
+                    .is_some_and(|s| s.next_instant() <= self.t);
+            if t_out <= self.t && t_out <= self.t_end && !control_next {
+                self.sample_with(&input)?;
                 continue;
             }
             if self.t >= t_stop {
@@ -519,11 +582,14 @@ impl<'a> Runner<'a> {
             let phase = Phase {
                 plant: &self.plant,
                 modes: self.modes,
-                input: *input,
+                input,
             };
             // The adaptive methods fill the output grid from their dense output; RK4 stops on it.
             let dense = self.integ.dense();
-            let target = if dense { t_stop } else { t_stop.min(t_out) };
+            let mut target = if dense { t_stop } else { t_stop.min(t_out) };
+            if let Some(s) = &self.sampler {
+                target = target.min(s.next_instant());
+            }
             self.grid.dt = dt_out;
             self.grid.next = self.rec.next_sample;
             self.grid.until = self.t_end;
@@ -536,7 +602,7 @@ impl<'a> Runner<'a> {
             )?;
             let mut taken = std::mem::take(&mut self.grid.taken);
             for (ts, ys) in taken.drain(..) {
-                self.sample_at(ts, &ys, input)?;
+                self.sample_at(ts, &ys, &input)?;
             }
             self.grid.taken = taken;
             for (_, ye) in self.integ.extrema.drain(..) {
@@ -544,7 +610,7 @@ impl<'a> Runner<'a> {
                 self.rec.xr_min = self.rec.xr_min.min(xr);
                 self.rec.xr_max = self.rec.xr_max.max(xr);
             }
-            self.track_boundary(input);
+            self.track_boundary(&input);
             if let Advance::Guard(j) = adv {
                 if self.switches_here.0 == self.t {
                     self.switches_here.1 += 1;
@@ -559,12 +625,48 @@ impl<'a> Runner<'a> {
                     self.switches_here = (self.t, 1);
                 }
                 let old = self.modes;
-                let r = self.plant.resolve(self.t, &mut self.y, old, input, Some(j));
+                let r = self
+                    .plant
+                    .resolve(self.t, &mut self.y, old, &input, Some(j));
                 self.switch(old, r);
-                self.track_boundary(input);
+                self.track_boundary(&input);
             }
         }
         Ok(())
+    }
+
+    /// Runs the sampled controller's instants due now: reads the IM and computes the
+    /// command at a sample, applies a command that arrived. True when the held force
+    /// changed (the modes must be re-decided).
+    fn sample_control(&mut self, input: &mut Input) -> bool {
+        let Some(s) = &mut self.sampler else {
+            return false;
+        };
+        let mut changed = false;
+        while let Some(due) = s.due(self.t) {
+            match due {
+                Due::Apply => {
+                    input.held = Some(s.held);
+                    changed = true;
+                }
+                Due::Measure => {
+                    let (x, v) = s.measure(self.y[model::XI]);
+                    let f = self
+                        .plant
+                        .command(self.t, &self.y, &self.modes, input, x, v);
+                    s.command(f);
+                }
+            }
+        }
+        changed
+    }
+
+    /// The capsule position [m] as the planner reads it (through its sensor, if any).
+    pub(crate) fn capsule_reading(&mut self) -> f64 {
+        match &mut self.capsule_sensor {
+            Some(s) => s.read(self.y[model::XM]),
+            None => self.y[model::XM],
+        }
     }
 
     fn track_boundary(&mut self, input: &Input) {
@@ -573,6 +675,18 @@ impl<'a> Runner<'a> {
         self.rec.xr_max = self.rec.xr_max.max(xr);
         let ev = self.plant.evaluate(self.t, &self.y, &self.modes, input);
         self.rec.peak_force = self.rec.peak_force.max(ev.force.abs());
+        if let Some(trace) = &mut self.rec.trace {
+            trace.push(self.t, ev.force, false);
+        }
+    }
+
+    /// Traces the force at the current time in the current modes (the right limit at the
+    /// start of an interval).
+    fn trace_force(&mut self, input: &Input) {
+        if let Some(trace) = &mut self.rec.trace {
+            let ev = self.plant.evaluate(self.t, &self.y, &self.modes, input);
+            trace.push(self.t, ev.force, false);
+        }
     }
 
     fn switch(&mut self, old: Modes, r: model::Resolution) {
@@ -678,6 +792,12 @@ impl<'a> Runner<'a> {
         s.capsule_position_desired.push(desired);
         s.inner_position_desired.push(xd);
         s.force.push(ev.force);
+        if let Some(trace) = &mut self.rec.trace {
+            trace.push(t, ev.force, true);
+        }
+        if let (Some(m), Some(sampler)) = (&mut s.inner_position_measured, &self.sampler) {
+            m.push(sampler.reading);
+        }
         if let Some(z) = &mut s.ground_bristle {
             z.push(y[model::ZG]);
         }
@@ -777,6 +897,16 @@ impl<'a> Runner<'a> {
                 max_abs_error: max,
             }
         });
+        let linear_comparison = match (&self.spec.linear_comparison, &self.rec.trace) {
+            (Some(lc), Some(trace)) => Some(linear::compare(
+                self.spec,
+                lc,
+                &self.rec.initial,
+                trace,
+                &mut self.rec.series,
+            )),
+            _ => None,
+        };
         let st = self.integ.stats;
         let summary = Summary {
             duration: self.t,
@@ -800,6 +930,7 @@ impl<'a> Runner<'a> {
             method_switches: st.switches,
             tracking,
             inner_tracking,
+            linear_comparison,
         };
         SimResult {
             spec_hash: self.spec.hash(),

@@ -68,7 +68,7 @@ fn run_path(r: &mut Runner<'_>, path: &PathSpec, db: &Database) -> Result<()> {
         let t_seg_start = (i as f64) * big_t;
         let desired = match r.spec.planner.feedback {
             Feedback::OpenLoop => path.position(seg_end) - path.position(t_seg_start),
-            Feedback::ClosedLoop => path.position(seg_end) - x_start,
+            Feedback::ClosedLoop => path.position(seg_end) - r.capsule_reading(),
         };
         let time = seg_end - r.t;
         let plan = planner::plan_segment(db, r.spec.planner.selection, desired, time, r.side);

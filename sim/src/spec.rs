@@ -46,6 +46,42 @@ pub struct JobSpec {
     pub controller: ControllerSpec,
     #[serde(default)]
     pub integrator: IntegratorSpec,
+    /// Also simulate the linearized model under the same actuator force and compare
+    /// (docs/linear.md). Default: absent (no linear run).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub linear_comparison: Option<LinearComparisonSpec>,
+    /// Sensors of the sampled controller and of the planner: noise and quantization of what
+    /// they measure (docs/sampled.md). Default: absent (exact measurements).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub sensors: Option<SensorsSpec>,
+}
+
+/// What the controllers measure, and how badly.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
+#[serde(deny_unknown_fields)]
+pub struct SensorsSpec {
+    /// The inner mass's absolute position, read by a sampled feedback controller at every
+    /// sample (its velocity is the backward difference of two readings).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub inner_position: Option<SensorSpec>,
+    /// The capsule's position, read by the closed-loop planner at every segment start.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub capsule_position: Option<SensorSpec>,
+    /// Seed of the noise (each sensor draws from its own stream). Default 0.
+    #[serde(default)]
+    pub seed: u64,
+}
+
+/// One position sensor: reading = q round((x + n) / q), n ~ N(0, noise_sd^2).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
+#[serde(deny_unknown_fields)]
+pub struct SensorSpec {
+    /// Standard deviation of the additive Gaussian noise [m]. Default 0.
+    #[serde(default)]
+    pub noise_sd: f64,
+    /// Quantization step q [m] (0: none). Default 0.
+    #[serde(default)]
+    pub quantization: f64,
 }
 
 /// A replayed input: exactly one of `inner_acceleration` and `force`, each a list of
@@ -723,6 +759,16 @@ pub struct ControllerSpec {
     /// Default `feedforward`.
     #[serde(default)]
     pub compensation: Compensation,
+    /// Sampling period of a digital controller [s] (force drives): the law is evaluated at
+    /// t_k = k sample_time from the measured values and its force held (zero-order hold)
+    /// until the next command. Default: absent (the continuous law). docs/sampled.md.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub sample_time: Option<f64>,
+    /// Measurement-to-actuation delay [s] of the sampled controller: the command computed
+    /// at t_k acts from t_k + delay; before the first one the force is 0. Needs
+    /// `sample_time`. Default: absent (0).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub delay: Option<f64>,
 }
 
 fn default_k1() -> f64 {
@@ -739,6 +785,8 @@ impl Default for ControllerSpec {
             k1: default_k1(),
             k2: default_k2(),
             compensation: Compensation::default(),
+            sample_time: None,
+            delay: None,
         }
     }
 }
@@ -938,6 +986,108 @@ pub(crate) fn check_accelerations(path: &str, profile: ProfileKind, acc: &[f64])
     Ok(())
 }
 
+/// Smooth-sign sharpness k [s/m] of a linearization by default: the thesis's k = 30.
+pub(crate) fn default_sharpness() -> f64 {
+    30.0
+}
+
+/// Operating point of a linearization; every field defaults to 0 (rest, F = 0).
+#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize, schemars::JsonSchema)]
+#[serde(deny_unknown_fields)]
+pub struct OperatingPoint {
+    /// [m]
+    #[serde(default)]
+    pub capsule_position: f64,
+    /// [m/s]
+    #[serde(default)]
+    pub capsule_velocity: f64,
+    /// [m] (only with LuGre ground friction)
+    #[serde(default)]
+    pub ground_bristle: f64,
+    /// [m]
+    #[serde(default)]
+    pub inner_position: f64,
+    /// [m/s]
+    #[serde(default)]
+    pub inner_velocity: f64,
+    /// [m] (only with LuGre inner friction)
+    #[serde(default)]
+    pub inner_bristle: f64,
+    /// Actuator force [N].
+    #[serde(default)]
+    pub force: f64,
+}
+
+impl OperatingPoint {
+    /// Checks every field against its plausible range; `path` is the block's JSON path.
+    pub(crate) fn check(&self, path: &str) -> Result<()> {
+        for (name, v, bound) in [
+            ("capsule_position", self.capsule_position, bounds::POSITION),
+            ("capsule_velocity", self.capsule_velocity, bounds::VELOCITY),
+            (
+                "ground_bristle",
+                self.ground_bristle,
+                bounds::BRISTLE_DEFLECTION,
+            ),
+            ("inner_position", self.inner_position, bounds::POSITION),
+            ("inner_velocity", self.inner_velocity, bounds::VELOCITY),
+            (
+                "inner_bristle",
+                self.inner_bristle,
+                bounds::BRISTLE_DEFLECTION,
+            ),
+            ("force", self.force, bounds::OPERATING_FORCE),
+        ] {
+            bounds::check(&format!("{path}.{name}"), v, bound)?;
+        }
+        Ok(())
+    }
+}
+
+/// Refuses friction laws the smooth model cannot linearize: a Stribeck curve with
+/// delta < 1 has an infinite slope at rest.
+pub(crate) fn check_linearizable(friction: &FrictionPair, path: &str) -> Result<()> {
+    for (name, f) in [("ground", &friction.ground), ("inner", &friction.inner)] {
+        if let FrictionSpec::Stribeck { delta, .. } = f
+            && *delta < 1.0
+        {
+            return Err(SimError::invalid(
+                format!("{path}.{name}.delta"),
+                format!(
+                    "must be >= 1 to linearize (the Stribeck term has an infinite slope at rest), got {delta}"
+                ),
+            ));
+        }
+    }
+    Ok(())
+}
+
+/// The linearized model run beside the nonlinear one (docs/linear.md): the linear model
+/// (A, B of `linearize` at `operating_point`) driven by the nonlinear run's actuator force.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
+#[serde(deny_unknown_fields)]
+pub struct LinearComparisonSpec {
+    /// Smooth-sign sharpness k [s/m] of the linearization. Default 30 (the thesis's).
+    #[serde(default = "default_sharpness")]
+    pub sharpness: f64,
+    /// Where the model is linearized. Default: rest (every state 0, F = 0).
+    #[serde(default)]
+    pub operating_point: OperatingPoint,
+}
+
+impl LinearComparisonSpec {
+    fn normalize(&self, path: &str, friction: &FrictionPair) -> Result<()> {
+        bounds::check(
+            &format!("{path}.sharpness"),
+            self.sharpness,
+            bounds::SHARPNESS,
+        )?;
+        self.operating_point
+            .check(&format!("{path}.operating_point"))?;
+        check_linearizable(friction, "friction")
+    }
+}
+
 impl JobSpec {
     /// Parses a JSON document, naming the JSON path of the first bad field.
     pub fn from_json(text: &str) -> Result<JobSpec> {
@@ -945,7 +1095,74 @@ impl JobSpec {
     }
 
     /// Fills every default and validates every field. Idempotent.
-    pub fn normalize(mut self) -> Result<JobSpec> {
+    pub fn normalize(self) -> Result<JobSpec> {
+        let spec = self.normalize_blocks()?;
+        spec.check_sampling()?;
+        Ok(spec)
+    }
+
+    /// The sampled controller and the sensors, once the drive is known: each setting must
+    /// have something that reads it.
+    fn check_sampling(&self) -> Result<()> {
+        let c = &self.controller;
+        if let Some(t) = c.sample_time {
+            bounds::check("controller.sample_time", t, bounds::SAMPLE_TIME)?;
+            if c.law == ControlLaw::Ideal {
+                return Err(SimError::invalid(
+                    "controller.sample_time",
+                    "the ideal drive has no controller to sample; use law open_loop or feedback_linearization",
+                ));
+            }
+        }
+        if let Some(d) = c.delay {
+            bounds::check("controller.delay", d, bounds::DELAY)?;
+            if c.sample_time.is_none() {
+                return Err(SimError::invalid(
+                    "controller.delay",
+                    "a delay needs a sampled controller: set controller.sample_time",
+                ));
+            }
+        }
+        let Some(sensors) = &self.sensors else {
+            return Ok(());
+        };
+        for (name, sensor) in [
+            ("inner_position", &sensors.inner_position),
+            ("capsule_position", &sensors.capsule_position),
+        ] {
+            if let Some(sn) = sensor {
+                bounds::check(
+                    &format!("sensors.{name}.noise_sd"),
+                    sn.noise_sd,
+                    bounds::SENSOR_NOISE,
+                )?;
+                bounds::check(
+                    &format!("sensors.{name}.quantization"),
+                    sn.quantization,
+                    bounds::SENSOR_NOISE,
+                )?;
+            }
+        }
+        if sensors.inner_position.is_some()
+            && (c.sample_time.is_none() || c.law != ControlLaw::FeedbackLinearization)
+        {
+            return Err(SimError::invalid(
+                "sensors.inner_position",
+                "only a sampled feedback controller reads the inner position: set controller.sample_time and law feedback_linearization",
+            ));
+        }
+        if sensors.capsule_position.is_some()
+            && (self.path.is_none() || self.planner.feedback != Feedback::ClosedLoop)
+        {
+            return Err(SimError::invalid(
+                "sensors.capsule_position",
+                "only the closed-loop planner of a path job reads the capsule position",
+            ));
+        }
+        Ok(())
+    }
+
+    fn normalize_blocks(mut self) -> Result<JobSpec> {
         let name_chars = self.name.chars().count();
         if name_chars > MAX_NAME_CHARS {
             return Err(SimError::invalid(
@@ -963,6 +1180,9 @@ impl JobSpec {
         bounds::check("controller.k1", self.controller.k1, bounds::GAIN_VELOCITY)?;
         bounds::check("controller.k2", self.controller.k2, bounds::GAIN_POSITION)?;
         self.integrator.normalize("integrator")?;
+        if let Some(lc) = &self.linear_comparison {
+            lc.normalize("linear_comparison", &self.friction)?;
+        }
         let given = [
             self.path.is_some(),
             self.motion.is_some(),

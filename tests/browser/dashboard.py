@@ -152,6 +152,21 @@ def check_compare(page, base, ids):
     assert n_series == 1 + 2 * 3, f"{n_series} series in the position panel"
 
 
+def check_linear_overlay(page, base):
+    """A linear_comparison job: the position panel overlays the linear model's columns,
+    drawn from the stored samples."""
+    job = post(f"{base}/v1/jobs?wait=30", example("linear_comparison.json"))
+    assert job["state"] == "succeeded", job
+    page.goto(f"{base}/jobs/{job['id']}")
+    wait(page, "() => document.getElementById('plots').dataset.ready === '1'", timeout=15_000)
+    got = page.evaluate("""() => { const c = window.capsubotPlots.charts[0];
+        const i = c.series.findIndex(s => s.label === 'capsule_position_linear');
+        return {i, n: c.data[0].length, y: i < 0 ? null : Array.from(c.data[i])}; }""")
+    assert got["i"] > 0, f"no linear series in the position panel: {got['i']}"
+    stored = get(f"{base}/v1/jobs/{job['id']}/result")["series"]["capsule_position_linear"]
+    assert got["y"] == stored, "the overlaid linear column is not the stored one"
+
+
 def main():
     server_bin = sys.argv[1]
     with capsubot_server.running(server_bin) as addr:
@@ -166,6 +181,7 @@ def main():
             ids = check_live_list(page, base)
             legend = check_job_page(page, base, ids[0])
             check_compare(page, base, ids)
+            check_linear_overlay(page, base)
             assert not errors, f"browser errors: {errors}"
             browser.close()
         print(f"browser: live list of 10, hover read t = {legend['t']} s, x_M = {legend['x']} m")

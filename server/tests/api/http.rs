@@ -673,3 +673,45 @@ async fn a_replayed_input_job_runs_on_the_server_as_locally() {
     assert_eq!(job_count(&base).await, 1);
     s.shutdown().await.unwrap();
 }
+
+/// A job with `linear_comparison` runs on the server as locally; its linear columns are in
+/// the stored series (the plot endpoint serves them) and the job page overlays them and
+/// shows the comparison.
+#[tokio::test]
+async fn a_linear_comparison_job_serves_its_linear_columns() {
+    let s = start().await;
+    let base = format!("http://{}", s.addr);
+    let spec = example("linear_comparison.json");
+    let r = post_body(format!("{base}/v1/jobs?wait=30"), spec.clone()).await;
+    assert_eq!(r.status(), 200);
+    let job: Value = r.json().await.unwrap();
+    let id = job["id"].as_str().unwrap();
+    let bytes = result_bytes(&base, id).await;
+    assert!(bytes == local_result_bytes(&spec));
+    let result: Value = serde_json::from_slice(&bytes).unwrap();
+    let lc = &result["summary"]["linear_comparison"];
+    assert!(lc["max_abs_difference"].as_f64().unwrap() > 0.0, "{lc}");
+    let w = get_json(format!(
+        "{base}/v1/jobs/{id}/series?columns=capsule_position_linear,inner_velocity_linear&points=20000"
+    ))
+    .await;
+    assert_eq!(
+        w["columns"]["capsule_position_linear"], result["series"]["capsule_position_linear"],
+        "every stored sample of the linear column"
+    );
+    let page = get(format!("{base}/jobs/{id}")).await.text().await.unwrap();
+    assert!(page.contains("data-linear=\"1\""));
+    assert!(page.contains("linear model: max / RMS"));
+    let csv = get(format!("{base}/v1/jobs/{id}/result?format=csv"))
+        .await
+        .text()
+        .await
+        .unwrap();
+    assert!(
+        csv.lines()
+            .next()
+            .unwrap()
+            .ends_with("capsule_position_linear,capsule_velocity_linear,inner_position_linear,inner_velocity_linear")
+    );
+    s.shutdown().await.unwrap();
+}

@@ -41,6 +41,8 @@ pub fn motion_job(
             ..ControllerSpec::default()
         },
         integrator: IntegratorSpec::default(),
+        linear_comparison: None,
+        sensors: None,
     }
 }
 

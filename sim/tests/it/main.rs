@@ -6,13 +6,16 @@
 mod admission;
 mod common;
 mod determinism;
+mod fit;
 mod friction;
 mod input;
 mod integrator;
 mod layers;
+mod linear;
 mod linearization;
 mod planning;
 mod profiles;
 mod rigs;
+mod sampled;
 mod schema;
 mod validation;

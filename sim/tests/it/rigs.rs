@@ -43,6 +43,7 @@ fn pull(plant: &Plant, t_end: f64, method: M) -> Vec<RigSample> {
         shell_v: 0.0,
         shell_a: 0.0,
         ff_dir: 0.0,
+        held: None,
     };
     run_rig(plant, [0.0; 8], &input, t_end, method, 1e-3).unwrap()
 }
@@ -243,6 +244,7 @@ fn controlled(comp: Compensation) -> JobSpec {
         k1: 600.0,
         k2: 9e4,
         compensation: comp,
+        ..ControllerSpec::default()
     };
     job
 }
