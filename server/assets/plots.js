@@ -10,11 +10,14 @@
   if (!root || !window.uPlot) return;
   const ids = root.dataset.jobs.split(",").filter(Boolean);
   const labels = JSON.parse(root.dataset.labels || "[]");
-  // data-linear="1": every job has the linear model's columns (linear_comparison).
+  // data-linear="1": every job has the linear model's columns (linear_comparison);
+  // data-measured="1": every job has the sampled controller's readings (sensors).
   const linear = root.dataset.linear === "1";
+  const measured = root.dataset.measured === "1";
   const PANELS = [
     { title: "Positions [m]", cols: ["capsule_position", "capsule_position_desired", "inner_position"]
-      .concat(linear ? ["capsule_position_linear", "inner_position_linear"] : []) },
+      .concat(linear ? ["capsule_position_linear", "inner_position_linear"] : [])
+      .concat(measured ? ["inner_position_measured"] : []) },
     { title: "Velocities [m/s]", cols: ["capsule_velocity", "inner_velocity"]
       .concat(linear ? ["capsule_velocity_linear", "inner_velocity_linear"] : []) },
     { title: "Accelerations [m/s^2]", cols: ["capsule_acceleration", "inner_acceleration"] },
@@ -53,7 +56,8 @@
     ids.forEach((id, j) => panel.cols.forEach((c, k) => series.push({
       label: (ids.length > 1 ? (labels[j] || id) + ": " : "") + c,
       stroke: COLORS[(ids.length > 1 ? j : k) % COLORS.length],
-      dash: ids.length > 1 ? DASH[k % DASH.length] : (c.endsWith("_linear") ? DASH[1] : []),
+      dash: ids.length > 1 ? DASH[k % DASH.length]
+        : (c.endsWith("_linear") ? DASH[1] : (c.endsWith("_measured") ? DASH[2] : [])),
       width: 1.5, spanGaps: true, value: fmt,
     })));
     const div = document.createElement("div");

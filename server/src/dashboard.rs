@@ -64,16 +64,39 @@ async fn asset(Path(file): Path<String>) -> Response {
 
 /// The interactive plots of `ids` (labelled), over the server-rendered SVG `figure`, which
 /// stays the figure without JavaScript (and is hidden once the charts are drawn).
-/// `linear`: every job has the linear model's columns, which the charts then overlay.
-fn interactive(ids: &[&str], labels: &[&str], linear: bool, figure: &str) -> String {
+/// Columns beyond the usual ones that every plotted job has, which the charts then overlay.
+#[derive(Debug, Clone, Copy)]
+struct Extra {
+    /// The linear model's (`linear_comparison`).
+    linear: bool,
+    /// The sampled controller's readings (`sensors.inner_position`).
+    measured: bool,
+}
+
+impl Extra {
+    fn of<'a>(results: impl IntoIterator<Item = &'a SimResult>) -> Extra {
+        let mut e = Extra {
+            linear: true,
+            measured: true,
+        };
+        for r in results {
+            e.linear &= r.series.capsule_position_linear.is_some();
+            e.measured &= r.series.inner_position_measured.is_some();
+        }
+        e
+    }
+}
+
+fn interactive(ids: &[&str], labels: &[&str], extra: Extra, figure: &str) -> String {
     format!(
-        "<div id=\"plots\" class=\"plots\" data-jobs=\"{}\" data-labels=\"{}\" data-linear=\"{}\"></div>\
+        "<div id=\"plots\" class=\"plots\" data-jobs=\"{}\" data-labels=\"{}\" data-linear=\"{}\" data-measured=\"{}\"></div>\
          <div id=\"plots-svg\">{figure}</div>\
          <link rel=\"stylesheet\" href=\"/assets/uplot.min.css\">\
          <script src=\"/assets/uplot.iife.min.js\"></script><script src=\"/assets/plots.js\"></script>",
         esc(&ids.join(",")),
         esc(&serde_json::to_string(labels).unwrap_or_default()),
-        u8::from(linear),
+        u8::from(extra.linear),
+        u8::from(extra.measured),
     )
 }
 
@@ -493,12 +516,7 @@ async fn job_page(
         let _ = write!(
             b,
             "<h3>Plots</h3><figure>{}<figcaption>Positions, velocities and accelerations (thesis Figs 5.1-5.6), tracking error, relative position against the stroke and end stops, actuator force against its limit{}. Drag across a chart to zoom (all panels follow), hover to read values, double-click to reset.</figcaption></figure>",
-            interactive(
-                &[&job.id],
-                &[&title],
-                r.series.capsule_position_linear.is_some(),
-                &svg
-            ),
+            interactive(&[&job.id], &[&title], Extra::of([r]), &svg),
             if r.series.ground_bristle.is_some() || r.series.inner_bristle.is_some() {
                 ", LuGre bristle deflections"
             } else {
@@ -655,8 +673,7 @@ async fn compare(
         interactive(
             &id_refs,
             &label_refs,
-            runs.iter()
-                .all(|(_, _, r)| r.series.capsule_position_linear.is_some()),
+            Extra::of(runs.iter().map(|(_, _, r)| r)),
             &fig.to_svg()
         ),
         esc(&labels.join(", "))

@@ -1,5 +1,5 @@
-//! The JSON Schemas (draft 2020-12) of the specs users write: job, design, database and
-//! linearization. Generated from the Rust types that parse them (schemars, the deserialize
+//! The JSON Schemas (draft 2020-12) of the specs users write: job, design, database,
+//! linearization and fit. Generated from the Rust types that parse them (schemars, the deserialize
 //! side), so the published schema and the parser agree on every name, type, required field,
 //! closed set and default; doc comments, units included, become the descriptions. The
 //! plausible ranges that `normalize` checks (bounds.rs) are added as `minimum`/`maximum`.
@@ -10,6 +10,7 @@ use serde_json::{Map, Value, json};
 use crate::bounds::{self, Bound};
 
 use crate::database::DatabaseSpec;
+use crate::fit::FitSpec;
 use crate::linearize::LinearizeSpec;
 use crate::profile::DesignSpec;
 use crate::spec::JobSpec;
@@ -21,14 +22,16 @@ pub enum SpecKind {
     Design,
     Database,
     Linearize,
+    Fit,
 }
 
 impl SpecKind {
-    pub const ALL: [SpecKind; 4] = [
+    pub const ALL: [SpecKind; 5] = [
         SpecKind::Job,
         SpecKind::Design,
         SpecKind::Database,
         SpecKind::Linearize,
+        SpecKind::Fit,
     ];
 
     /// The schema's name: its file is `{name}.json`.
@@ -38,6 +41,7 @@ impl SpecKind {
             SpecKind::Design => "design",
             SpecKind::Database => "database",
             SpecKind::Linearize => "linearize",
+            SpecKind::Fit => "fit",
         }
     }
 
@@ -52,6 +56,7 @@ impl SpecKind {
             SpecKind::Design => "DesignSpec",
             SpecKind::Database => "DatabaseSpec",
             SpecKind::Linearize => "LinearizeSpec",
+            SpecKind::Fit => "FitSpec",
         }
     }
 }
@@ -64,6 +69,7 @@ pub fn json_schema(kind: SpecKind) -> Value {
         SpecKind::Design => g.into_root_schema_for::<DesignSpec>(),
         SpecKind::Database => g.into_root_schema_for::<DatabaseSpec>(),
         SpecKind::Linearize => g.into_root_schema_for::<LinearizeSpec>(),
+        SpecKind::Fit => g.into_root_schema_for::<FitSpec>(),
     };
     let mut v = schema.to_value();
     if let Some(defs) = v.get_mut("$defs").and_then(Value::as_object_mut) {
@@ -192,6 +198,7 @@ fn components() -> (Map<String, Value>, Vec<String>) {
     let _ = g.subschema_for::<DesignSpec>();
     let _ = g.subschema_for::<DatabaseSpec>();
     let _ = g.subschema_for::<LinearizeSpec>();
+    let _ = g.subschema_for::<FitSpec>();
     let mut defs = g.take_definitions(true);
     let mut missing = add_ranges(&mut defs);
     missing.extend(

@@ -715,3 +715,44 @@ async fn a_linear_comparison_job_serves_its_linear_columns() {
     );
     s.shutdown().await.unwrap();
 }
+
+/// A sampled controller with a noisy inner sensor runs on the server as locally; the
+/// readings are a stored column and the job page overlays them.
+#[tokio::test]
+async fn a_sampled_job_with_sensors_serves_its_readings() {
+    let s = start().await;
+    let base = format!("http://{}", s.addr);
+    let mut spec: Value = serde_json::from_str(&example("utorque_forward_cycle.json")).unwrap();
+    spec["controller"] =
+        serde_json::json!({"law": "feedback_linearization", "sample_time": 1e-3, "delay": 2e-4});
+    spec["sensors"] =
+        serde_json::json!({"inner_position": {"noise_sd": 1e-5, "quantization": 1e-6}, "seed": 3});
+    let spec = spec.to_string();
+    let r = post_body(format!("{base}/v1/jobs?wait=30"), spec.clone()).await;
+    assert_eq!(r.status(), 200);
+    let job: Value = r.json().await.unwrap();
+    let id = job["id"].as_str().unwrap();
+    let bytes = result_bytes(&base, id).await;
+    assert!(
+        bytes == local_result_bytes(&spec),
+        "the server's result differs from the local run"
+    );
+    let result: Value = serde_json::from_slice(&bytes).unwrap();
+    let w = get_json(format!(
+        "{base}/v1/jobs/{id}/series?columns=inner_position_measured&points=20000"
+    ))
+    .await;
+    assert_eq!(
+        w["columns"]["inner_position_measured"],
+        result["series"]["inner_position_measured"]
+    );
+    let page = get(format!("{base}/jobs/{id}")).await.text().await.unwrap();
+    assert!(page.contains("data-measured=\"1\""));
+    let mut bad: Value = serde_json::from_str(&spec).unwrap();
+    bad["controller"]["delay"] = serde_json::json!(2.0);
+    let r = post_body(format!("{base}/v1/jobs"), bad.to_string()).await;
+    assert_eq!(r.status(), 400);
+    let e: Value = r.json().await.unwrap();
+    assert_eq!(e["field"], "controller.delay", "{e}");
+    s.shutdown().await.unwrap();
+}

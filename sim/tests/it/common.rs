@@ -67,3 +67,12 @@ pub fn assert_close(what: &str, got: f64, want: f64, abs: f64, rel: f64) {
         (got - want).abs()
     );
 }
+
+/// Largest |a_i - b_i| of two equally long columns.
+pub fn max_diff(a: &[f64], b: &[f64]) -> f64 {
+    assert_eq!(a.len(), b.len());
+    a.iter()
+        .zip(b)
+        .map(|(x, y)| (x - y).abs())
+        .fold(0.0, f64::max)
+}

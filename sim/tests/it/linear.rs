@@ -6,7 +6,7 @@ use capsubot_sim::footprint;
 use capsubot_sim::{JobSpec, SimError, SimResult, simulate};
 use serde_json::{Value, json};
 
-use crate::common::example;
+use crate::common::{example, max_diff};
 
 /// The one-cycle example with `edit` applied, dopri5 at tight tolerances and a linear run.
 fn job(edit: impl FnOnce(&mut Value)) -> JobSpec {
@@ -29,14 +29,6 @@ fn linear(r: &SimResult) -> (&[f64], &[f64], &[f64], &[f64]) {
         s.inner_position_linear.as_deref().unwrap(),
         s.inner_velocity_linear.as_deref().unwrap(),
     )
-}
-
-fn max_diff(a: &[f64], b: &[f64]) -> f64 {
-    assert_eq!(a.len(), b.len());
-    a.iter()
-        .zip(b)
-        .map(|(x, y)| (x - y).abs())
-        .fold(0.0, f64::max)
 }
 
 /// Without friction the plant is linear: under the ideal drive replaying a bang-bang inner

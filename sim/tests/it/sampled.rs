@@ -5,7 +5,7 @@
 use capsubot_sim::{JobSpec, SimError, SimResult, simulate};
 use serde_json::{Value, json};
 
-use crate::common::example;
+use crate::common::{example, max_diff};
 
 /// The one-cycle example under feedback linearization with `edit` applied.
 fn job(edit: impl FnOnce(&mut Value)) -> JobSpec {
@@ -18,14 +18,6 @@ fn job(edit: impl FnOnce(&mut Value)) -> JobSpec {
 
 fn run(edit: impl FnOnce(&mut Value)) -> SimResult {
     simulate(&job(edit)).unwrap()
-}
-
-fn max_diff(a: &[f64], b: &[f64]) -> f64 {
-    assert_eq!(a.len(), b.len());
-    a.iter()
-        .zip(b)
-        .map(|(x, y)| (x - y).abs())
-        .fold(0.0, f64::max)
 }
 
 /// Without inner friction the inner mass's acceleration is F / m, so the series show the held

@@ -19,6 +19,8 @@ fn kind_of(file: &str) -> SpecKind {
         SpecKind::Database
     } else if file.starts_with("linearize_") {
         SpecKind::Linearize
+    } else if file.starts_with("fit_") {
+        SpecKind::Fit
     } else {
         SpecKind::Job
     }
@@ -32,6 +34,7 @@ fn parses(kind: SpecKind, v: &Value) -> bool {
         SpecKind::Design => capsubot_sim::profile::DesignSpec::from_json(&text).is_ok(),
         SpecKind::Database => capsubot_sim::database::DatabaseSpec::from_json(&text).is_ok(),
         SpecKind::Linearize => capsubot_sim::linearize::LinearizeSpec::from_json(&text).is_ok(),
+        SpecKind::Fit => capsubot_sim::fit::FitSpec::from_json(&text).is_ok(),
     }
 }
 
