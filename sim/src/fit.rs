@@ -394,6 +394,7 @@ pub fn fit_with(spec: &FitSpec, observer: &mut dyn FitObserver) -> Result<FitRes
     // model's positions have kinks in the parameters, where a narrow difference can point
     // the wrong way).
     let mut diff_step = DIFF_STEP;
+    let mut trial_error: Option<String> = None;
     'outer: while iterations < spec.max_iterations {
         iterations += 1;
         jac = jacobian(&p, &u, diff_step, &mut evaluations)?;
@@ -430,8 +431,10 @@ pub fn fit_with(spec: &FitSpec, observer: &mut dyn FitObserver) -> Result<FitRes
             evaluations += 1;
             let (r_new, f_new) = match p.residuals(&trial) {
                 Ok(x) => x,
-                // A simulation that fails there is a step too far.
-                Err(_) => {
+                // A simulation that fails there is a step too far (and said so if the fit
+                // ends on it).
+                Err(e) => {
+                    trial_error = Some(e.to_string());
                     lambda *= 4.0;
                     continue;
                 }
@@ -469,7 +472,12 @@ pub fn fit_with(spec: &FitSpec, observer: &mut dyn FitObserver) -> Result<FitRes
             continue;
         }
         converged = true;
-        message = "no step within the bounds decreases the cost further".into();
+        message = match &trial_error {
+            Some(e) => format!(
+                "no step within the bounds decreases the cost further (a trial's simulation failed: {e})"
+            ),
+            None => "no step within the bounds decreases the cost further".into(),
+        };
         break;
     }
     if iterations == 0 {
