@@ -134,6 +134,10 @@ enum Command {
         /// Write here instead of standard output.
         #[arg(short = 'o', long = "out", value_parser = out_file)]
         output: Option<PathBuf>,
+        /// Run on the server as a fit job (progress shown per iteration) instead of locally;
+        /// a CSV named by `data` is read here and sent inline.
+        #[arg(long)]
+        remote: bool,
     },
     /// Linearize the smooth-sign model at an operating point.
     Linearize {
@@ -346,6 +350,12 @@ fn summary_json(j: &pb::Job) -> serde_json::Value {
         Some(pb::job::Summary::DatabaseSummary(d)) => {
             serde_json::json!({"key": d.key, "rows": d.rows})
         }
+        Some(pb::job::Summary::FitSummary(f)) => serde_json::json!({
+            "parameters": f.estimates.iter().map(|e| (e.path.clone(), serde_json::json!(e.value))).collect::<serde_json::Map<_, _>>(),
+            "standard_errors": f.estimates.iter().map(|e| (e.path.clone(), serde_json::json!(e.standard_error))).collect::<serde_json::Map<_, _>>(),
+            "residual_rms": f.residual_rms, "evaluations": f.evaluations, "iterations": f.iterations,
+            "converged": f.converged, "message": f.message, "warnings": f.warnings,
+        }),
         None => serde_json::Value::Null,
     }
 }
@@ -391,8 +401,28 @@ async fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             };
             local::write_out(output.as_ref(), out.as_bytes())?;
         }
-        Command::Fit { spec, output } => {
-            let out = fit::run(spec)?;
+        Command::Fit {
+            spec,
+            output,
+            remote: r,
+        } => {
+            let out = if *r {
+                let fit_json = serde_json::to_string(&fit::load(spec)?)?;
+                let mut remote = remote(&cli).await?;
+                let job = remote.submit_fit(fit_json).await?;
+                let bar = remote::bar(&multi(), &job.id);
+                let (state, error) = remote.watch(&job.id, &bar).await?;
+                if state != pb::JobState::Succeeded {
+                    eprintln!("fit job {} {}: {error}", job.id, state.name());
+                    return Ok(ExitCode::from(1));
+                }
+                // Indented as the local fit prints it.
+                let doc: capsubot_sim::fit::FitResult =
+                    serde_json::from_slice(&remote.result(&job.id, pb::ResultFormat::Json).await?)?;
+                serde_json::to_string_pretty(&doc)?
+            } else {
+                fit::run(spec)?
+            };
             local::write_out(output.as_ref(), out.as_bytes())?;
         }
         Command::Linearize { spec, remote: r } => {

@@ -196,6 +196,20 @@ impl Remote {
         Ok(r.into_inner().body)
     }
 
+    /// Queues a fit (data inline) and returns its job.
+    pub async fn submit_fit(&mut self, fit_json: String) -> anyhow::Result<pb::Job> {
+        self.client
+            .submit_fit(pb::SubmitFitRequest {
+                fit_json,
+                ..Default::default()
+            })
+            .await
+            .map_err(|s| status(&self.server, s))?
+            .into_inner()
+            .job
+            .ok_or_else(|| anyhow::anyhow!("the server answered SubmitFit without a job"))
+    }
+
     pub async fn design(&mut self, spec_json: String) -> anyhow::Result<String> {
         Ok(self
             .client
@@ -249,6 +263,14 @@ impl Remote {
                     bar.set_message(format!("{} {}", j.state().name(), j.name))
                 }
                 Some(Event::Started(s)) => bar.set_message(format!("running on {}", s.worker)),
+                Some(Event::Progress(p)) if p.fit.is_some() => {
+                    let f = p.fit.unwrap_or_default();
+                    bar.set_position((p.fraction * 1000.0).round() as u64);
+                    bar.set_message(format!(
+                        "iteration {}/{}  cost {:.4e} m^2  {} simulations",
+                        f.iteration, f.max_iterations, f.cost, f.evaluations
+                    ));
+                }
                 Some(Event::Progress(p)) => {
                     bar.set_position((p.fraction * 1000.0).round() as u64);
                     let err = p

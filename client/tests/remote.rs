@@ -581,3 +581,34 @@ async fn the_sample_time_sweep_shows_the_stability_limit() {
     }
     s.shutdown().await.unwrap();
 }
+
+/// `capsubot fit --remote`: the CSV beside the fit file is read by the CLI and sent inline,
+/// the server's fit job prints what the local fit prints, byte for byte; a fit the server
+/// refuses exits 2 naming the field.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_remote_fit_prints_what_the_local_fit_prints() {
+    let s = server("fit", |c| c.workers = Some(1)).await;
+    let addr = format!("http://{}", s.addr);
+    let fit = concat!(env!("CARGO_MANIFEST_DIR"), "/../examples/fit_friction.json");
+    let remote = cli(&addr, &["fit", fit, "--remote"]).await;
+    assert!(remote.status.success(), "{}", err(&remote));
+    let local = cli(&addr, &["fit", fit]).await;
+    assert!(local.status.success(), "{}", err(&local));
+    assert!(
+        remote.stdout == local.stdout,
+        "the server's fit is not the local one"
+    );
+    let r: serde_json::Value = serde_json::from_slice(&remote.stdout).unwrap();
+    assert_eq!(r["converged"], true);
+
+    let dir = tmp("fit-remote");
+    let mut bad: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(fit).unwrap()).unwrap();
+    bad["max_iterations"] = 501.into();
+    bad["data"] = concat!(env!("CARGO_MANIFEST_DIR"), "/../examples/fit_friction.csv").into();
+    let file = dir.join("bad_fit.json");
+    std::fs::write(&file, bad.to_string()).unwrap();
+    let o = cli(&addr, &["fit", file.to_str().unwrap(), "--remote"]).await;
+    assert_eq!(o.status.code(), Some(2), "{}", err(&o));
+    assert!(err(&o).contains("max_iterations"), "{}", err(&o));
+}

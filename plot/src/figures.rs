@@ -1,6 +1,8 @@
-//! The figures capsubot draws: the thesis's Figs 5.1-5.6, a job's full set, a database.
+//! The figures capsubot draws: the thesis's Figs 5.1-5.6, a job's full set, a database, a
+//! fit.
 
 use capsubot_sim::database::Database;
+use capsubot_sim::fit::Fitted;
 use capsubot_sim::{JobSpec, SimResult};
 
 use crate::scene::{Figure, Panel, Series};
@@ -248,4 +250,53 @@ pub fn database_figure(title: &str, db: &Database) -> Figure {
         f.panels.push(p);
     }
     f
+}
+
+/// A fit: the measured capsule positions (markers) against the fitted model's (line), and
+/// the residuals, both in mm against t [s].
+pub fn fit_figure(title: &str, f: &Fitted) -> Figure {
+    let mm = |v: &[f64]| v.iter().map(|x| x * 1e3).collect::<Vec<_>>();
+    let mut fig = Figure::new(title, 1);
+    fig.panels.push(Panel {
+        title: "capsule position: measured and fitted".into(),
+        x_label: "t [s]".into(),
+        y_label: "x_M [mm]".into(),
+        series: vec![
+            Series {
+                label: "measured".into(),
+                key: "capsule_position_measured".into(),
+                x: f.t.clone(),
+                y: mm(&f.capsule_position_measured),
+                color: 6,
+                dashed: false,
+                points: true,
+            },
+            Series {
+                label: "fitted".into(),
+                key: "capsule_position_fitted".into(),
+                x: f.t.clone(),
+                y: mm(&f.capsule_position_fitted),
+                color: 0,
+                dashed: false,
+                points: false,
+            },
+        ],
+        hlines: Vec::new(),
+    });
+    fig.panels.push(Panel {
+        title: "residual: fitted - measured".into(),
+        x_label: "t [s]".into(),
+        y_label: "residual [mm]".into(),
+        series: vec![Series {
+            label: "residual".into(),
+            key: "residual".into(),
+            x: f.t.clone(),
+            y: mm(&f.residual),
+            color: 1,
+            dashed: false,
+            points: true,
+        }],
+        hlines: vec![(0.0, "0".into())],
+    });
+    fig
 }

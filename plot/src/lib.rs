@@ -12,5 +12,5 @@ pub mod figures;
 mod raster;
 mod scene;
 
-pub use figures::{Labelled, database_figure, job_figure, thesis_figure};
+pub use figures::{Labelled, database_figure, fit_figure, job_figure, thesis_figure};
 pub use scene::{Figure, Panel, Series, decimate};

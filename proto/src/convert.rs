@@ -24,12 +24,13 @@ impl v1::JobState {
 }
 
 impl v1::JobKind {
-    /// The kind as the HTTP API writes it (`simulation`, `database`).
+    /// The kind as the HTTP API writes it (`simulation`, `database`, `fit`).
     pub fn name(self) -> &'static str {
         match self {
             v1::JobKind::Unspecified => "unspecified",
             v1::JobKind::Simulation => "simulation",
             v1::JobKind::Database => "database",
+            v1::JobKind::Fit => "fit",
         }
     }
 }

@@ -4,6 +4,9 @@
 // server sends that window's stored samples (decimated to the envelope only when there are
 // more than the chart has pixels for); hover for the values at the cursor (legend); double-click
 // or "Reset zoom" for the whole run. The server-rendered SVG beside it is the no-JS fallback.
+// data-panels='[{"title": ..., "cols": [...], "points": [...]}]' replaces the simulation's
+// panels (a fit's page: measured against fitted, residuals); columns in `points` are drawn
+// as markers.
 (function () {
   "use strict";
   const root = document.getElementById("plots");
@@ -14,7 +17,7 @@
   // data-measured="1": every job has the sampled controller's readings (sensors).
   const linear = root.dataset.linear === "1";
   const measured = root.dataset.measured === "1";
-  const PANELS = [
+  const PANELS = root.dataset.panels ? JSON.parse(root.dataset.panels) : [
     { title: "Positions [m]", cols: ["capsule_position", "capsule_position_desired", "inner_position"]
       .concat(linear ? ["capsule_position_linear", "inner_position_linear"] : [])
       .concat(measured ? ["inner_position_measured"] : []) },
@@ -59,6 +62,8 @@
       dash: ids.length > 1 ? DASH[k % DASH.length]
         : (c.endsWith("_linear") ? DASH[1] : (c.endsWith("_measured") ? DASH[2] : [])),
       width: 1.5, spanGaps: true, value: fmt,
+      ...((panel.points || []).includes(c)
+        ? { paths: () => null, points: { show: true, size: 5, fill: COLORS[k % COLORS.length] } } : {}),
     })));
     const div = document.createElement("div");
     div.className = "chart";
@@ -66,7 +71,9 @@
     const chart = new uPlot({
       title: panel.title, width, height: 220, series,
       scales: { x: { time: false } },
-      axes: [{ label: "t [s]" }, {}],
+      // uPlot's own tick labels round sub-millimetre values to a fixed count of decimals
+      // (and lose their sign): four significant digits instead.
+      axes: [{ label: "t [s]" }, { size: 70, values: (u, splits) => splits.map((v) => String(+v.toPrecision(4))) }],
       legend: { live: true },
       cursor: {
         sync: { key: "capsubot-" + ids.join(","), setSeries: false },

@@ -6,10 +6,15 @@ use capsubot_sim::result::Series;
 
 /// A series as (comma-separated column names, samples, column bytes).
 pub fn encode(s: &Series) -> (String, usize, Vec<u8>) {
-    let cols = s.columns();
-    let len = s.t.len();
+    encode_named(&s.columns())
+}
+
+/// Named columns of equal length (the first one's) in the stored form.
+pub fn encode_named(cols: &[(&str, &[f64])]) -> (String, usize, Vec<u8>) {
+    let len = cols.first().map_or(0, |(_, c)| c.len());
     let mut blob = Vec::with_capacity(cols.len() * len * 8);
-    for (_, c) in &cols {
+    for (_, c) in cols {
+        debug_assert_eq!(c.len(), len, "columns of one series have one length");
         for v in c.iter() {
             blob.extend_from_slice(&v.to_le_bytes());
         }

@@ -9,8 +9,9 @@ use axum::extract::{Path, Query, State};
 use axum::http::StatusCode;
 use axum::response::{Html, IntoResponse, Response};
 use axum::routing::get;
-use capsubot_plot::{Labelled, database_figure, job_figure};
+use capsubot_plot::{Labelled, database_figure, fit_figure, job_figure};
 use capsubot_sim::database::Database;
+use capsubot_sim::fit::{FitResult, FitSpec};
 use capsubot_sim::{JobSpec, SimResult};
 use serde::Deserialize;
 
@@ -175,7 +176,9 @@ if (bars.size) {
   const es = new EventSource('/v1/events?ids=' + [...bars.keys()].map(encodeURIComponent).join(','));
   const show = (bar, s) => { const cell = bar.parentElement.querySelector('[data-state]'); if (cell) { cell.textContent = s; cell.className = 'state ' + s; cell.dataset.state = s; } };
   es.addEventListener('started', (e) => { const d = JSON.parse(e.data); const bar = bars.get(d.id); if (bar) { show(bar, 'running'); } });
-  es.addEventListener('progress', (e) => { const d = JSON.parse(e.data); const bar = bars.get(d.id); if (bar) { bar.value = d.fraction; bar.dataset.live = 'progress'; } });
+  es.addEventListener('progress', (e) => { const d = JSON.parse(e.data); const bar = bars.get(d.id); if (bar) { bar.value = d.fraction; bar.dataset.live = 'progress'; }
+    const it = d.fit && document.querySelector('[data-fit-live="' + d.id + '"]');
+    if (it) { it.textContent = 'iteration ' + d.fit.iteration + ' of at most ' + d.fit.max_iterations + ', cost ' + d.fit.cost.toExponential(4) + ' m^2, ' + d.fit.evaluations + ' simulations'; } });
   es.addEventListener('finished', (e) => {
     const d = JSON.parse(e.data); const bar = bars.get(d.id); if (!bar) { return; }
     bar.value = 1; show(bar, d.state); bars.delete(d.id);
@@ -387,6 +390,140 @@ fn database_job_page(job: &JobView) -> Html<String> {
     Html(html)
 }
 
+/// A fit: the estimates with their standard errors and 95 % intervals against the boxes they
+/// were sought in, the correlations, the warnings, and measured against fitted with the
+/// residuals (interactive over the stored columns; the SVG without JavaScript).
+async fn fit_job_page(state: &AppState, job: &JobView) -> ApiResult<Html<String>> {
+    let spec = FitSpec::from_json(&state.store.get_spec(&job.id).await?)
+        .map_err(|e| ApiError::Internal(e.to_string()))?;
+    let result: Option<FitResult> = if job.state == JobState::Succeeded {
+        match state.store.result_document(&job.id, true).await? {
+            Some(crate::store::StoredResult {
+                document: Some(doc),
+                ..
+            }) => Some(serde_json::from_slice(&doc)?),
+            _ => None,
+        }
+    } else {
+        None
+    };
+    let mut b = format!(
+        "<h2>{}</h2><p>Fit <code>{}</code>: {} <span data-fit-live=\"{}\"></span>",
+        esc(&job.name),
+        esc(&job.id),
+        state_cell(job),
+        esc(&job.id)
+    );
+    if let Some(e) = &job.error {
+        let _ = write!(b, " &mdash; <span class=\"failed\">{}</span>", esc(e));
+    }
+    b.push_str("</p>");
+    attempts_table(&mut b, job);
+    let _ = write!(
+        b,
+        "<details><summary>Fit spec (normalized; the job at the starting values)</summary><pre>{}</pre></details>",
+        esc(&serde_json::to_string_pretty(&spec).unwrap_or_default())
+    );
+    let mut head = String::new();
+    if let Some(r) = &result {
+        let _ = write!(
+            b,
+            "<p>Download: <a href=\"/v1/jobs/{id}/result\" download=\"{id}.json\">fit (JSON)</a> &middot; \
+             <a href=\"/v1/jobs/{id}/result?format=csv\" download=\"{id}.csv\">measured and fitted (CSV)</a></p>",
+            id = esc(&job.id)
+        );
+        b.push_str(
+            "<h3>Estimates</h3><table class=\"estimates\"><thead><tr><th scope=\"col\">Parameter</th><th scope=\"col\">Estimate</th>\
+             <th scope=\"col\">Standard error</th><th scope=\"col\">95 % interval</th><th scope=\"col\">Start</th><th scope=\"col\">Bounds</th></tr></thead><tbody>",
+        );
+        for name in &r.names {
+            let value = r.parameters.get(name).copied().unwrap_or(f64::NAN);
+            let se = r.standard_errors.get(name).copied().flatten();
+            let bounds = spec.parameters.get(name);
+            let _ = write!(
+                b,
+                "<tr data-parameter=\"{n}\"><th scope=\"row\"><code>{n}</code></th><td class=\"num\">{value:.6e}</td><td class=\"num\">{}</td><td class=\"num\">{}</td><td class=\"num\">{}</td><td class=\"num\">{}</td></tr>",
+                se.map_or("not identifiable".into(), |s| format!("{s:.3e}")),
+                se.map_or(String::new(), |s| format!(
+                    "{:.6e} .. {:.6e}",
+                    value - 1.96 * s,
+                    value + 1.96 * s
+                )),
+                bounds.map_or(String::new(), |p| format!("{:.6e}", p.initial)),
+                bounds.map_or(String::new(), |p| format!("[{:.6e}, {:.6e}]", p.min, p.max)),
+                n = esc(name),
+            );
+        }
+        b.push_str("</tbody></table>");
+        if r.names.len() > 1 {
+            b.push_str("<h3>Correlation of the estimates</h3><table class=\"correlation\"><thead><tr><th></th>");
+            for n in &r.names {
+                let _ = write!(b, "<th scope=\"col\"><code>{}</code></th>", esc(n));
+            }
+            b.push_str("</tr></thead><tbody>");
+            for (n, row) in r.names.iter().zip(&r.correlation) {
+                let _ = write!(b, "<tr><th scope=\"row\"><code>{}</code></th>", esc(n));
+                for c in row {
+                    let _ = write!(
+                        b,
+                        "<td class=\"num\">{}</td>",
+                        c.map_or("-".into(), |c| format!("{c:.3}"))
+                    );
+                }
+                b.push_str("</tr>");
+            }
+            b.push_str("</tbody></table>");
+        }
+        let _ = write!(
+            b,
+            "<table class=\"metrics\"><tbody><tr><th scope=\"row\">Residual RMS [um]</th><td class=\"num\">{:.3}</td></tr>\
+             <tr><th scope=\"row\">Data points</th><td class=\"num\">{}</td></tr><tr><th scope=\"row\">Iterations</th><td class=\"num\">{}</td></tr>\
+             <tr><th scope=\"row\">Simulations</th><td class=\"num\">{}</td></tr><tr><th scope=\"row\">Converged</th><td>{} ({})</td></tr></tbody></table>",
+            r.residual_rms * 1e6,
+            r.fitted.t.len(),
+            r.iterations,
+            r.evaluations,
+            if r.converged { "yes" } else { "no" },
+            esc(&r.message)
+        );
+        if !r.warnings.is_empty() {
+            b.push_str("<h3>Warnings</h3>");
+            for w in &r.warnings {
+                let _ = write!(b, "<p class=\"warn\">{}</p>", esc(w));
+            }
+        }
+        let svg = fit_figure(&job.name, &r.fitted).to_svg();
+        let panels = serde_json::json!([
+            {"title": "Capsule position [m]: measured and fitted",
+             "cols": ["capsule_position_measured", "capsule_position_fitted"],
+             "points": ["capsule_position_measured"]},
+            {"title": "Residual, fitted - measured [m]", "cols": ["residual"], "points": ["residual"]},
+        ]);
+        let _ = write!(
+            b,
+            "<h3>Measured and fitted</h3><figure><div id=\"plots\" class=\"plots\" data-jobs=\"{}\" data-labels=\"{}\" data-panels=\"{}\"></div>\
+             <div id=\"plots-svg\">{svg}</div><link rel=\"stylesheet\" href=\"/assets/uplot.min.css\">\
+             <script src=\"/assets/uplot.iife.min.js\"></script><script src=\"/assets/plots.js\"></script>\
+             <figcaption>The measured capsule position (markers) against the model's at the estimates (line), and the residuals. \
+             Drag across a chart to zoom (both follow), hover to read values, double-click to reset.</figcaption></figure>",
+            esc(&job.id),
+            esc(&serde_json::to_string(&[&job.name]).unwrap_or_default()),
+            esc(&panels.to_string())
+        );
+    } else if !job.state.is_terminal() {
+        b.push_str(
+            "<p>The estimates appear when the fit has finished; this page updates itself.</p>",
+        );
+        head.push_str("<noscript><meta http-equiv=\"refresh\" content=\"5\"></noscript>");
+    }
+    b.push_str(&live_js());
+    let Html(mut html) = page(&job.name, &b, &head);
+    if !job.state.is_terminal() {
+        html = html.replacen("<body>", "<body data-reload-on-finish=\"1\">", 1);
+    }
+    Ok(Html(html))
+}
+
 fn attempts_table(b: &mut String, job: &JobView) {
     if job.errors.is_empty() {
         return;
@@ -424,10 +561,12 @@ async fn job_page(
     State(state): State<AppState>,
     Path(id): Path<String>,
 ) -> Result<Response, ApiError> {
-    if let Ok(job) = state.job_view(&id).await
-        && job.kind == JobKind::Database
-    {
-        return Ok(database_job_page(&job).into_response());
+    if let Ok(job) = state.job_view(&id).await {
+        match job.kind {
+            JobKind::Database => return Ok(database_job_page(&job).into_response()),
+            JobKind::Fit => return Ok(fit_job_page(&state, &job).await?.into_response()),
+            JobKind::Simulation => {}
+        }
     }
     let (job, spec, result) = match load_run(&state, &id).await {
         Err(ApiError::NotFound(what)) => {

@@ -6,6 +6,7 @@ use std::pin::Pin;
 
 use capsubot_proto::convert::timestamp;
 use capsubot_proto::v1 as pb;
+use capsubot_sim::fit::FitSummary;
 use capsubot_sim::result::{Series, Summary};
 use futures::{Stream, StreamExt};
 use tonic::{Request, Response, Status};
@@ -37,14 +38,38 @@ fn state_pb(s: JobState) -> pb::JobState {
     }
 }
 
-/// A job's or a finished event's summary: a simulation's, or a database build's key and rows.
+/// A job's or a finished event's summary: a simulation's, a fit's, or a database build's
+/// key and rows.
 enum SummaryPb {
     Simulation(Box<pb::Summary>),
+    Fit(pb::FitSummary),
     Database(pb::DatabaseSummary),
 }
 
+/// The summary, typed by its shape (a finished event from another replica carries no kind).
 fn summary_pb(v: Option<serde_json::Value>) -> Option<SummaryPb> {
     let v = v?;
+    if v.get("residual_rms").is_some()
+        && let Ok(f) = serde_json::from_value::<FitSummary>(v.clone())
+    {
+        return Some(SummaryPb::Fit(pb::FitSummary {
+            estimates: f
+                .parameters
+                .iter()
+                .map(|(path, &value)| pb::ParameterEstimate {
+                    path: path.clone(),
+                    value,
+                    standard_error: f.standard_errors.get(path).copied().flatten(),
+                })
+                .collect(),
+            residual_rms: f.residual_rms,
+            evaluations: f.evaluations,
+            iterations: f.iterations,
+            converged: f.converged,
+            message: f.message,
+            warnings: f.warnings,
+        }));
+    }
     if let Ok(s) = serde_json::from_value::<Summary>(v.clone()) {
         return Some(SummaryPb::Simulation(Box::new(pb::Summary::from(&s))));
     }
@@ -84,9 +109,11 @@ fn job_pb(j: JobView) -> pb::Job {
         kind: match j.kind {
             JobKind::Simulation => pb::JobKind::Simulation,
             JobKind::Database => pb::JobKind::Database,
+            JobKind::Fit => pb::JobKind::Fit,
         } as i32,
         summary: summary_pb(j.summary).map(|s| match s {
             SummaryPb::Simulation(s) => S::SimulationSummary(*s),
+            SummaryPb::Fit(f) => S::FitSummary(f),
             SummaryPb::Database(d) => S::DatabaseSummary(d),
         }),
     }
@@ -121,6 +148,12 @@ fn event_pb(ev: JobEvent) -> pb::WatchJobResponse {
             tracking_error: p.tracking_error,
             steps_per_second: p.steps_per_second,
             steps: p.steps,
+            fit: p.fit.map(|f| pb::FitIteration {
+                iteration: f.iteration,
+                max_iterations: f.max_iterations,
+                cost: f.cost,
+                evaluations: f.evaluations,
+            }),
         }),
         JobEvent::Finished {
             state,
@@ -132,6 +165,7 @@ fn event_pb(ev: JobEvent) -> pb::WatchJobResponse {
             error,
             summary: summary_pb(summary).map(|s| match s {
                 SummaryPb::Simulation(s) => pb::finished::Summary::SimulationSummary(*s),
+                SummaryPb::Fit(f) => pb::finished::Summary::FitSummary(f),
                 SummaryPb::Database(d) => pb::finished::Summary::DatabaseSummary(d),
             }),
         }),
@@ -222,8 +256,13 @@ impl GrpcService {
 type Streamed<T> = Pin<Box<dyn Stream<Item = Result<T, Status>> + Send + 'static>>;
 
 /// An absent or empty idempotency key is no key.
-fn key(k: Option<String>) -> Option<String> {
-    k.filter(|k| !k.is_empty())
+/// A request's submission options; an empty idempotency key is none.
+fn options(priority: i32, key: Option<String>, dedupe: bool) -> SubmitOptions {
+    SubmitOptions {
+        priority: i64::from(priority),
+        idempotency_key: key.filter(|k| !k.is_empty()),
+        dedupe,
+    }
 }
 
 #[tonic::async_trait]
@@ -239,15 +278,32 @@ impl pb::simulation_service_server::SimulationService for GrpcService {
             .state
             .submit_and_wait(
                 &r.spec_json,
-                SubmitOptions {
-                    priority: i64::from(r.priority),
-                    idempotency_key: key(r.idempotency_key),
-                    dedupe: r.dedupe,
-                },
+                options(r.priority, r.idempotency_key, r.dedupe),
                 wait,
             )
             .await?;
         Ok(Response::new(pb::SubmitJobResponse {
+            job: Some(job_pb(job)),
+            existing,
+        }))
+    }
+
+    async fn submit_fit(
+        &self,
+        req: Request<pb::SubmitFitRequest>,
+    ) -> Result<Response<pb::SubmitFitResponse>, Status> {
+        self.authorize(&req)?;
+        let r = req.into_inner();
+        let wait = crate::service::check_wait(r.wait_seconds)?;
+        let (job, existing) = self
+            .state
+            .submit_fit(
+                &r.fit_json,
+                options(r.priority, r.idempotency_key, r.dedupe),
+                wait,
+            )
+            .await?;
+        Ok(Response::new(pb::SubmitFitResponse {
             job: Some(job_pb(job)),
             existing,
         }))
@@ -264,11 +320,7 @@ impl pb::simulation_service_server::SimulationService for GrpcService {
             .into_iter()
             .map(|j| BatchItem {
                 spec: j.spec_json,
-                options: SubmitOptions {
-                    priority: i64::from(j.priority),
-                    idempotency_key: key(j.idempotency_key),
-                    dedupe: j.dedupe,
-                },
+                options: options(j.priority, j.idempotency_key, j.dedupe),
             })
             .collect();
         let results = self

@@ -31,6 +31,7 @@ pub fn router(state: AppState) -> Router {
     Router::new()
         .route("/v1/jobs", post(submit).get(list))
         .route("/v1/jobs:batch", post(submit_batch))
+        .route("/v1/fits", post(submit_fit))
         .route("/v1/jobs/{id}", get(get_job))
         .route("/v1/jobs/{id}/result", get(result))
         .route("/v1/jobs/{id}/events", get(events))
@@ -232,7 +233,46 @@ pub(crate) async fn submit(
     body: Bytes,
 ) -> ApiResult<Response> {
     let Query(q) = q.map_err(query_error)?;
-    // A key that is not visible ASCII is refused, never dropped: a retry would duplicate the job.
+    let wait = crate::service::check_wait(q.wait.unwrap_or(0.0))?;
+    let (job, existing) = state
+        .submit_and_wait(body_text(&body)?, submit_options(&headers, q)?, wait)
+        .await?;
+    submitted(job, existing)
+}
+
+/// Validate and queue a friction identification.
+///
+/// The body is the fit itself (the JSON of `capsubot fit`, its `data` inline). Options as for
+/// `POST /v1/jobs`. The job's progress events carry `fit` (iteration, cost); its result is
+/// the fit JSON, or (`?format=csv`) the measured and fitted trajectory.
+#[utoipa::path(post, path = "/v1/fits", tag = "jobs",
+    params(("priority" = Option<i64>, Query, description = "Higher runs first, -1000..=1000"),
+           ("dedupe" = Option<bool>, Query, description = "Return an existing fit with the same spec hash"),
+           ("wait" = Option<f64>, Query, description = "Seconds (0..=300) to wait for the fit to end: 200 with the finished job if it does, else 202"),
+           ("Idempotency-Key" = Option<String>, Header, description = "The same key returns the same job")),
+    request_body(content = Object, description = "A capsubot fit spec (/v1/schemas/fit.json), data inline", content_type = "application/json"),
+    responses((status = 202, description = "Queued", body = JobView), (status = 200, description = "Finished within `wait`, or an existing job (idempotency key or dedupe)", body = JobView),
+              (status = 400, description = "Invalid fit: error.field is the JSON path", body = ErrorBody, content_type = "application/problem+json"), (status = 401, description = "Missing or wrong bearer token", body = ErrorBody, content_type = "application/problem+json"),
+              (status = 409, description = "Idempotency key used with another spec", body = ErrorBody, content_type = "application/problem+json"), (status = 429, description = "Queue full", body = ErrorBody, content_type = "application/problem+json")),
+    security((), ("bearer" = [])))]
+pub(crate) async fn submit_fit(
+    State(state): State<AppState>,
+    headers: HeaderMap,
+    q: Result<Query<SubmitQuery>, QueryRejection>,
+    body: Bytes,
+) -> ApiResult<Response> {
+    let Query(q) = q.map_err(query_error)?;
+    let wait = crate::service::check_wait(q.wait.unwrap_or(0.0))?;
+    let (job, existing) = state
+        .submit_fit(body_text(&body)?, submit_options(&headers, q)?, wait)
+        .await?;
+    submitted(job, existing)
+}
+
+/// The options of a submission: the query's, with the `Idempotency-Key` header before the
+/// query's key. A key that is not visible ASCII is refused, never dropped: a retry would
+/// duplicate the job.
+fn submit_options(headers: &HeaderMap, q: SubmitQuery) -> ApiResult<SubmitOptions> {
     let key = match headers.get("idempotency-key") {
         Some(v) => Some(
             v.to_str()
@@ -246,19 +286,15 @@ pub(crate) async fn submit(
         ),
         None => q.idempotency_key,
     };
-    let wait = crate::service::check_wait(q.wait.unwrap_or(0.0))?;
-    let (job, existing) = state
-        .submit_and_wait(
-            body_text(&body)?,
-            SubmitOptions {
-                priority: q.priority,
-                idempotency_key: key,
-                dedupe: q.dedupe,
-            },
-            wait,
-        )
-        .await?;
-    // A finished job (waited for, or found by key or dedupe) is 200; a queued one 202.
+    Ok(SubmitOptions {
+        priority: q.priority,
+        idempotency_key: key,
+        dedupe: q.dedupe,
+    })
+}
+
+/// A finished job (waited for, or found by key or dedupe) is 200; a queued one 202.
+fn submitted(job: JobView, existing: bool) -> ApiResult<Response> {
     let status = if existing || job.state.is_terminal() {
         StatusCode::OK
     } else {

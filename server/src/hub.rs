@@ -77,6 +77,20 @@ pub struct ProgressView {
     /// Integration steps per wall-clock second.
     pub steps_per_second: f64,
     pub steps: u64,
+    /// A fit's iteration (fit jobs only).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub fit: Option<FitProgressView>,
+}
+
+/// Where a fit is: its Levenberg-Marquardt iteration and the cost there.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct FitProgressView {
+    pub iteration: u32,
+    pub max_iterations: u32,
+    /// 1/2 sum of squared residuals [m^2].
+    pub cost: f64,
+    /// Simulations run so far.
+    pub evaluations: u64,
 }
 
 /// Broadcast channels by job id, and (with PostgreSQL) the way out to the other replicas.
@@ -245,6 +259,7 @@ mod tests {
             tracking_error: None,
             steps_per_second: 0.0,
             steps: i,
+            fit: None,
         })
     }
 

@@ -74,6 +74,9 @@ pub enum JobKind {
     /// A profile-database build: the spec is a database spec, the result the stored
     /// database (`GET /v1/databases/{key}`; the job's spec_hash is the key).
     Database,
+    /// A friction identification: the spec is a fit spec (data inline), the result the
+    /// estimates with the measured and fitted trajectory as its series.
+    Fit,
 }
 
 impl JobKind {
@@ -81,6 +84,7 @@ impl JobKind {
         match self {
             JobKind::Simulation => "simulation",
             JobKind::Database => "database",
+            JobKind::Fit => "fit",
         }
     }
 }

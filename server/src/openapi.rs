@@ -16,7 +16,7 @@ use crate::service::{JobPage, JobView, SeriesWindow};
 #[openapi(
     info(title = "capsubot", description = "Capsule-robot simulation jobs. SI units. Specs: sim/src/spec.rs and README.md."),
     paths(
-        http::submit, http::submit_batch, http::list, http::get_job, http::result, http::events, http::events_of_many, http::series, http::cancel, http::design,
+        http::submit, http::submit_batch, http::submit_fit, http::list, http::get_job, http::result, http::events, http::events_of_many, http::series, http::cancel, http::design,
         http::database, http::database_alias, http::list_databases, http::get_database, http::linearize, http::healthz, http::readyz,
         http::metrics, http::openapi, http::spec_schema
     ),

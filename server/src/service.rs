@@ -8,6 +8,7 @@ use std::sync::{Arc, Mutex};
 
 use capsubot_sim::JobSpec;
 use capsubot_sim::database::{self, BuildObserver, DatabaseSpec};
+use capsubot_sim::fit::FitSpec;
 use capsubot_sim::footprint;
 use capsubot_sim::linearize::{self, LinearizeSpec};
 use capsubot_sim::profile::DesignSpec;
@@ -293,6 +294,25 @@ impl Shared {
         wait: std::time::Duration,
     ) -> ApiResult<(JobView, bool)> {
         let new = self.prepare(spec_text, opts)?;
+        self.enqueue_and_wait(new, wait).await
+    }
+
+    /// Validates and queues a fit (data inline), then waits as [`Shared::submit_and_wait`].
+    pub async fn submit_fit(
+        self: &Arc<Self>,
+        text: &str,
+        opts: SubmitOptions,
+        wait: std::time::Duration,
+    ) -> ApiResult<(JobView, bool)> {
+        let new = self.prepare_fit(text, opts)?;
+        self.enqueue_and_wait(new, wait).await
+    }
+
+    async fn enqueue_and_wait(
+        self: &Arc<Self>,
+        new: NewJob,
+        wait: std::time::Duration,
+    ) -> ApiResult<(JobView, bool)> {
         if wait.is_zero() {
             return self.enqueue(new).await;
         }
@@ -382,15 +402,7 @@ impl Shared {
             self.metrics.rejected_limits.inc();
             return Err(e);
         }
-        if let Some(k) = &opts.idempotency_key {
-            check_idempotency_key(k)?;
-        }
-        if !(-1000..=1000).contains(&opts.priority) {
-            return Err(ApiError::invalid(
-                "priority",
-                format!("must be within -1000..=1000, got {}", opts.priority),
-            ));
-        }
+        check_options(&opts)?;
         Ok(NewJob {
             id: uuid::Uuid::now_v7().to_string(),
             kind: JobKind::Simulation,
@@ -405,6 +417,85 @@ impl Shared {
             created_at: store::now_ms(),
             max_attempts: self.config.max_attempts,
         })
+    }
+
+    /// [`Shared::prepare`] for a fit: the fit is normalized (so that nothing runs on a bad
+    /// one), its experiment admitted as a job, and all its simulations together as steps.
+    fn prepare_fit(&self, text: &str, opts: SubmitOptions) -> ApiResult<NewJob> {
+        if self.shutting_down.load(Ordering::Relaxed) {
+            return Err(ApiError::Unavailable);
+        }
+        let spec = FitSpec::from_json(text)?.normalize()?;
+        if let Err(e) = self.admit_fit(&spec) {
+            self.metrics.rejected_limits.inc();
+            return Err(e);
+        }
+        check_options(&opts)?;
+        let n = spec.parameters.len();
+        let name = if spec.job.name.is_empty() {
+            format!("fit of {n} parameters")
+        } else {
+            format!("fit: {}", spec.job.name)
+        };
+        Ok(NewJob {
+            id: uuid::Uuid::now_v7().to_string(),
+            kind: JobKind::Fit,
+            name,
+            priority: opts.priority,
+            spec_json: serde_json::to_string(&spec)?,
+            spec_hash: spec.hash(),
+            idempotency_key: opts.idempotency_key,
+            dedupe: opts.dedupe,
+            ground_friction: spec.job.friction.ground.model_name().to_string(),
+            inner_friction: spec.job.friction.inner.model_name().to_string(),
+            created_at: store::now_ms(),
+            max_attempts: self.config.max_attempts,
+        })
+    }
+
+    /// A fit runs its experiment up to [`FitSpec::max_evaluations`] times: each run is
+    /// admitted as a job (errors name `job.<field>`), and all of them together must fit in
+    /// max-steps; the stored result (four columns at the data's times, in binary and JSON)
+    /// in max-result-bytes.
+    fn admit_fit(&self, spec: &FitSpec) -> ApiResult<()> {
+        self.admit(&spec.job).map_err(|e| match e {
+            ApiError::InvalidArgument { field, reason } => ApiError::InvalidArgument {
+                field: format!("job.{field}"),
+                reason,
+            },
+            other => other,
+        })?;
+        let c = &self.config;
+        let runs = spec.max_evaluations();
+        let steps = estimate_min_steps(&spec.job).saturating_mul(runs);
+        if steps > c.max_steps {
+            return Err(ApiError::invalid(
+                "max_iterations",
+                format!(
+                    "the fit may run its job {runs} times ({} iterations x {} parameters), at least {steps} integration steps, \
+                     more than this server's max-steps {}; use fewer iterations, fewer parameters or a shorter job",
+                    spec.max_iterations,
+                    spec.parameters.len(),
+                    c.max_steps
+                ),
+            ));
+        }
+        let points = match &spec.data {
+            capsubot_sim::fit::FitData::Inline(d) => d.t.len() as u64,
+            capsubot_sim::fit::FitData::File(_) => 0,
+        };
+        // Four columns: 8 bytes each in the series, at most 25 as JSON text.
+        let bytes = points.saturating_mul(4 * (8 + 25));
+        if bytes > c.max_result_bytes {
+            return Err(ApiError::invalid(
+                "data.t",
+                format!(
+                    "the result would be about {bytes} bytes ({points} points x 4 columns), more than this server's max-result-bytes {}",
+                    c.max_result_bytes
+                ),
+            ));
+        }
+        Ok(())
     }
 
     /// Inserts a validated job (or finds the existing one) and wakes a worker.
@@ -583,10 +674,18 @@ impl Shared {
     /// stored document read without its series) and the series' stored columns.
     pub async fn result_parts(&self, id: &str) -> ApiResult<ResultParts> {
         let stored = self.stored_result(id, ResultFormat::Json, true).await?;
-        if stored.kind == JobKind::Database {
-            return Err(ApiError::Conflict(format!(
-                "job {id} is a database build: its result is the database JSON (GetResult)"
-            )));
+        match stored.kind {
+            JobKind::Simulation => {}
+            JobKind::Database => {
+                return Err(ApiError::Conflict(format!(
+                    "job {id} is a database build: its result is the database JSON (GetResult)"
+                )));
+            }
+            JobKind::Fit => {
+                return Err(ApiError::Conflict(format!(
+                    "job {id} is a fit: its result is the fit JSON or its fitted trajectory as CSV (GetResult)"
+                )));
+            }
         }
         let missing = || ApiError::Internal(format!("result of succeeded job {id} is missing"));
         let records: ResultRecords = serde_json::from_slice(&stored.document.ok_or_else(missing)?)?;
@@ -611,7 +710,8 @@ impl Shared {
         })
     }
 
-    /// The stored series of a succeeded simulation, for a plot of `[t0, t1]` [s]: `columns`
+    /// The stored series of a succeeded simulation (or a fit's measured and fitted
+    /// trajectory), for a plot of `[t0, t1]` [s]: `columns`
     /// (besides `t`, always sent) at about `points` samples (see [`crate::columns::window`]).
     pub async fn series_window(&self, id: &str, q: &SeriesQuery) -> ApiResult<SeriesWindow> {
         if !(MIN_POINTS..=MAX_POINTS).contains(&q.points) {
@@ -1028,6 +1128,7 @@ impl BuildLimit {
                 tracking_error: None,
                 steps_per_second: if secs > 0.0 { steps as f64 / secs } else { 0.0 },
                 steps,
+                fit: None,
             }),
         );
     }
@@ -1044,6 +1145,20 @@ impl BuildObserver for BuildLimit {
             ControlFlow::Continue(())
         }
     }
+}
+
+/// The options every submission takes: a valid idempotency key and priority.
+fn check_options(opts: &SubmitOptions) -> ApiResult<()> {
+    if let Some(k) = &opts.idempotency_key {
+        check_idempotency_key(k)?;
+    }
+    if !(-1000..=1000).contains(&opts.priority) {
+        return Err(ApiError::invalid(
+            "priority",
+            format!("must be within -1000..=1000, got {}", opts.priority),
+        ));
+    }
+    Ok(())
 }
 
 /// Longest idempotency key [characters].

@@ -20,6 +20,7 @@ use std::time::Duration;
 
 use capsubot_sim::SimResult;
 use capsubot_sim::database::Database;
+use capsubot_sim::fit::FitResult;
 use serde::Serialize;
 use sqlx::Connection;
 use sqlx::postgres::{PgConnectOptions, PgPool, PgPoolOptions};
@@ -198,8 +199,6 @@ macro_rules! job_by_id {
     }};
 }
 
-/// Binds `$1..$10` of an insert of `$new`: id, name, priority, spec, spec_hash,
-/// ground_friction, inner_friction, created_at, max_attempts, kind.
 /// Stores one encoded result (`$stored`: an [`EncodedResult`]) and marks its job succeeded,
 /// fenced by the lease, on the connection or transaction `$e`; the job's final row or None.
 /// PostgreSQL: one statement (a data-modifying CTE). SQLite has no such CTE: the result is
@@ -259,6 +258,8 @@ macro_rules! finish_stored_on {
     }};
 }
 
+/// Binds `$1..$10` of an insert of `$new`: id, name, priority, spec, spec_hash,
+/// ground_friction, inner_friction, created_at, max_attempts, kind.
 macro_rules! bind_new_job {
     ($q:expr, $new:expr) => {
         $q.bind(&$new.id)
@@ -327,6 +328,27 @@ impl EncodedResult {
         let summary = serde_json::to_string(&result.summary)?;
         let document = serde_json::to_vec(&result)?;
         let (columns, len, blob) = columns::encode(&result.series);
+        Ok(EncodedResult {
+            summary,
+            document,
+            columns,
+            len,
+            blob,
+        })
+    }
+
+    /// A fit's result: its summary, the whole document, and the measured and fitted
+    /// trajectory as the series (CSV and plots read it like a simulation's).
+    pub fn encode_fit(result: FitResult) -> ApiResult<EncodedResult> {
+        let summary = serde_json::to_string(&result.summary())?;
+        let document = serde_json::to_vec(&result)?;
+        let f = &result.fitted;
+        let (columns, len, blob) = columns::encode_named(&[
+            ("t", &f.t),
+            ("capsule_position_measured", &f.capsule_position_measured),
+            ("capsule_position_fitted", &f.capsule_position_fitted),
+            ("residual", &f.residual),
+        ]);
         Ok(EncodedResult {
             summary,
             document,

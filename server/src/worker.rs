@@ -9,6 +9,7 @@ use std::sync::atomic::{AtomicU8, Ordering};
 use std::time::{Duration, Instant};
 
 use capsubot_sim::database::{Database, DatabaseSpec};
+use capsubot_sim::fit::{self, FitObserver, FitProgress, FitResult, FitSpec};
 use capsubot_sim::footprint::{self, Footprint};
 use capsubot_sim::{JobSpec, Observer, Progress, SimError, simulate};
 use tokio::sync::{mpsc, watch};
@@ -68,6 +69,7 @@ impl Ready {
     fn of(state: &AppState, outcome: Outcome, secs: f64) -> Ready {
         let (name, steps) = match &outcome {
             Outcome::Succeeded(result) => ("succeeded", result.summary.steps),
+            Outcome::Fit(_, steps) => ("succeeded", *steps),
             Outcome::Database(_) => ("succeeded", 0),
             Outcome::Failed(_) => ("failed", 0),
             Outcome::Cancelled => ("cancelled", 0),
@@ -78,6 +80,10 @@ impl Ready {
         state.metrics.job_finished(name, secs, steps);
         match outcome {
             Outcome::Succeeded(result) => match EncodedResult::encode(*result) {
+                Ok(stored) => Ready::Success(stored),
+                Err(e) => Ready::Other(Outcome::Failed(format!("storing the result: {e}"))),
+            },
+            Outcome::Fit(result, _) => match EncodedResult::encode_fit(*result) {
                 Ok(stored) => Ready::Success(stored),
                 Err(e) => Ready::Other(Outcome::Failed(format!("storing the result: {e}"))),
             },
@@ -262,12 +268,7 @@ struct JobObserver {
 impl Observer for JobObserver {
     fn on_progress(&mut self, p: &Progress) -> ControlFlow<()> {
         if p.steps > self.max_steps {
-            let _ = self.flag.compare_exchange(
-                RUN,
-                STOP_STEP_LIMIT,
-                Ordering::SeqCst,
-                Ordering::SeqCst,
-            );
+            raise(&self.flag, STOP_STEP_LIMIT);
         }
         let size = Footprint {
             samples: p.samples,
@@ -275,12 +276,7 @@ impl Observer for JobObserver {
             records: p.records,
         };
         if size.bytes() > self.max_result_bytes {
-            let _ = self.flag.compare_exchange(
-                RUN,
-                STOP_RESULT_LIMIT,
-                Ordering::SeqCst,
-                Ordering::SeqCst,
-            );
+            raise(&self.flag, STOP_RESULT_LIMIT);
         }
         if self.flag.load(Ordering::SeqCst) != RUN {
             return ControlFlow::Break(());
@@ -302,6 +298,7 @@ impl Observer for JobObserver {
                         0.0
                     },
                     steps: p.steps,
+                    fit: None,
                 }),
             );
         }
@@ -312,6 +309,8 @@ impl Observer for JobObserver {
 /// How a run ended, before it is written to the store.
 enum Outcome {
     Succeeded(Box<capsubot_sim::SimResult>),
+    /// A fit's estimates and fitted trajectory, and the integration steps it took.
+    Fit(Box<FitResult>, u64),
     /// A database job's database is stored; its summary (key, rows, built).
     Database(String),
     /// Final: numerical failure, bad spec, step limit, panic.
@@ -372,15 +371,12 @@ async fn keep_lease(
             .heartbeat(id, owner, lease.as_millis() as i64)
             .await
         {
-            Ok(false) => {
-                let _ =
-                    flag.compare_exchange(RUN, STOP_LEASE_LOST, Ordering::SeqCst, Ordering::SeqCst);
-            }
+            Ok(false) => raise(flag, STOP_LEASE_LOST),
             Ok(true) => {}
             Err(e) => tracing::warn!(error = %e, "heartbeat failed"),
         }
         if let Ok(true) = state.store.cancel_requested(id).await {
-            let _ = flag.compare_exchange(RUN, STOP_CANCEL, Ordering::SeqCst, Ordering::SeqCst);
+            raise(flag, STOP_CANCEL);
         }
     }
 }
@@ -395,8 +391,10 @@ async fn execute(
     if claimed.job.cancel_requested {
         return Outcome::Cancelled;
     }
-    if claimed.job.kind == JobKind::Database {
-        return build_database(state, id, claimed, flag).await;
+    match claimed.job.kind {
+        JobKind::Database => return build_database(state, id, claimed, flag).await,
+        JobKind::Fit => return run_fit(state, id, claimed, flag, started).await,
+        JobKind::Simulation => {}
     }
     let spec = match JobSpec::from_json(&claimed.spec_json).and_then(JobSpec::normalize) {
         Ok(s) => s,
@@ -453,6 +451,102 @@ async fn execute(
     }
 }
 
+/// A fit job: the fit on a blocking thread (its trial simulations in parallel on the core's
+/// thread pool), progress once an iteration, stopped within one simulation's progress tick by
+/// the flag, and failed once its simulations together take more than max-steps.
+async fn run_fit(
+    state: &AppState,
+    id: &str,
+    claimed: &Claimed,
+    flag: Arc<AtomicU8>,
+    started: Instant,
+) -> Outcome {
+    let spec = match FitSpec::from_json(&claimed.spec_json).and_then(FitSpec::normalize) {
+        Ok(s) => s,
+        Err(e) => return Outcome::Failed(format!("stored spec is invalid: {e}")),
+    };
+    let max_steps = state.config.max_steps;
+    let mut observer = FitJobObserver {
+        state: state.clone(),
+        id: id.to_string(),
+        flag: flag.clone(),
+        max_steps,
+        started,
+        steps: 0,
+    };
+    let run = tokio::task::spawn_blocking(move || {
+        let r = fit::fit_with(&spec, &mut observer);
+        (r, observer.steps)
+    })
+    .await;
+    match run {
+        Ok((Ok(result), steps)) => Outcome::Fit(Box::new(result), steps),
+        Ok((Err(SimError::Cancelled { .. }), steps)) => stopped_by_flag(&flag, 0.0, max_steps)
+            .map(|o| match o {
+                Outcome::Failed(_) if flag.load(Ordering::SeqCst) == STOP_STEP_LIMIT => {
+                    Outcome::Failed(format!(
+                        "step limit exceeded: the fit's simulations took {steps} integration steps, more than this server's max-steps {max_steps}"
+                    ))
+                }
+                other => other,
+            })
+            .unwrap_or_else(|| Outcome::Failed("the fit was stopped".into())),
+        Ok((Err(e), _)) => Outcome::Failed(e.to_string()),
+        Err(e) if e.is_panic() => Outcome::Failed("internal error: the fit panicked".into()),
+        Err(e) => Outcome::Retry(format!("worker task: {e}")),
+    }
+}
+
+/// A fit's progress event: `fraction` is iterations over the most allowed (a fit usually
+/// converges well before), `fit` the iteration and its cost.
+fn fit_progress(fraction: f64, p: &FitProgress, started: Instant, steps: u64) -> JobEvent {
+    let secs = started.elapsed().as_secs_f64();
+    JobEvent::Progress(ProgressView {
+        fraction,
+        simulated_time: 0.0,
+        segment: None,
+        tracking_error: None,
+        steps_per_second: if secs > 0.0 { steps as f64 / secs } else { 0.0 },
+        steps,
+        fit: Some(crate::hub::FitProgressView {
+            iteration: p.iteration,
+            max_iterations: p.max_iterations,
+            cost: p.cost,
+            evaluations: p.evaluations,
+        }),
+    })
+}
+
+struct FitJobObserver {
+    state: AppState,
+    id: String,
+    flag: Arc<AtomicU8>,
+    max_steps: u64,
+    started: Instant,
+    steps: u64,
+}
+
+impl FitObserver for FitJobObserver {
+    fn on_iteration(&mut self, p: &FitProgress) -> ControlFlow<()> {
+        self.steps = p.steps;
+        if p.steps > self.max_steps {
+            raise(&self.flag, STOP_STEP_LIMIT);
+        }
+        if self.flag.load(Ordering::SeqCst) != RUN {
+            return ControlFlow::Break(());
+        }
+        let fraction = f64::from(p.iteration) / f64::from(p.max_iterations.max(1));
+        self.state
+            .hub
+            .publish(&self.id, fit_progress(fraction, p, self.started, p.steps));
+        ControlFlow::Continue(())
+    }
+
+    fn stop_requested(&self) -> bool {
+        self.flag.load(Ordering::Relaxed) != RUN
+    }
+}
+
 /// A database job: build (bounded by max-steps, stopped by the flag) and store the database.
 async fn build_database(
     state: &AppState,
@@ -480,6 +574,12 @@ async fn build_database(
         Err(e) if e.is_deterministic() => Outcome::Failed(e.to_string()),
         Err(e) => Outcome::Retry(format!("profile database: {e}")),
     }
+}
+
+/// Asks a running job to stop for `why` (a STOP_ reason), unless it was asked already: the
+/// first reason is the one reported.
+fn raise(flag: &AtomicU8, why: u8) {
+    let _ = flag.compare_exchange(RUN, why, Ordering::SeqCst, Ordering::SeqCst);
 }
 
 /// The outcome a stop flag asks for; None while it says RUN.
@@ -512,6 +612,10 @@ async fn finish(state: &AppState, owner: &str, claimed: &Claimed, outcome: Outco
     };
     let finished = match outcome {
         Outcome::Succeeded(result) => match EncodedResult::encode(*result) {
+            Ok(stored) => record_success(state, owner, claimed, &stored).await,
+            Err(e) => failed(format!("storing the result: {e}")).await,
+        },
+        Outcome::Fit(result, _) => match EncodedResult::encode_fit(*result) {
             Ok(stored) => record_success(state, owner, claimed, &stored).await,
             Err(e) => failed(format!("storing the result: {e}")).await,
         },

@@ -18,8 +18,8 @@ use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
 use crate::error::{Result, SimError};
-use crate::runner::nominal_duration;
-use crate::simulate::simulate;
+use crate::runner::{Observer, Progress, nominal_duration};
+use crate::simulate::simulate_with;
 use crate::spec::{self, JobSpec};
 
 /// Most parameters one fit may estimate.
@@ -118,6 +118,37 @@ pub struct Fitted {
     pub residual: Vec<f64>,
 }
 
+/// A fit's outcome without the data: what a job listing shows.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct FitSummary {
+    /// The estimates [field's unit], by path.
+    pub parameters: BTreeMap<String, f64>,
+    /// One standard error of each estimate [field's unit]; null when not identifiable.
+    pub standard_errors: BTreeMap<String, Option<f64>>,
+    /// RMS of the residuals at the estimates [m].
+    pub residual_rms: f64,
+    pub evaluations: u64,
+    pub iterations: u32,
+    pub converged: bool,
+    pub message: String,
+    pub warnings: Vec<String>,
+}
+
+impl FitResult {
+    pub fn summary(&self) -> FitSummary {
+        FitSummary {
+            parameters: self.parameters.clone(),
+            standard_errors: self.standard_errors.clone(),
+            residual_rms: self.residual_rms,
+            evaluations: self.evaluations,
+            iterations: self.iterations,
+            converged: self.converged,
+            message: self.message.clone(),
+            warnings: self.warnings.clone(),
+        }
+    }
+}
+
 /// Progress of a fit: the iteration and its cost 1/2 sum r^2 [m^2].
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct FitProgress {
@@ -125,12 +156,34 @@ pub struct FitProgress {
     pub max_iterations: u32,
     pub cost: f64,
     pub evaluations: u64,
+    /// Integration steps of all simulations so far.
+    pub steps: u64,
 }
 
 /// Receives progress; `Break` cancels the fit. `()` ignores it.
-pub trait FitObserver {
+pub trait FitObserver: Sync {
     fn on_iteration(&mut self, _p: &FitProgress) -> ControlFlow<()> {
         ControlFlow::Continue(())
+    }
+
+    /// Polled during every simulation, from the threads that run them, so that a stop does
+    /// not wait for the end of an iteration (2n + up to 12 whole simulations): true ends the
+    /// fit with [`SimError::Cancelled`].
+    fn stop_requested(&self) -> bool {
+        false
+    }
+}
+
+/// Ends a trial simulation when the fit's observer asks to stop.
+struct StopCheck<'a>(&'a dyn FitObserver);
+
+impl Observer for StopCheck<'_> {
+    fn on_progress(&mut self, _p: &Progress) -> ControlFlow<()> {
+        if self.0.stop_requested() {
+            ControlFlow::Break(())
+        } else {
+            ControlFlow::Continue(())
+        }
     }
 }
 
@@ -181,6 +234,22 @@ impl FitSpec {
                 ));
             }
         }
+        let starts: Vec<(&str, f64)> = self
+            .parameters
+            .iter()
+            .map(|(k, p)| (k.as_str(), p.initial))
+            .collect();
+        // An error in an estimated field is the parameter's; any other the job's.
+        let parameters = &self.parameters;
+        self.job = with_values(&self.job, starts).map_err(|e| match e {
+            SimError::InvalidSpec { path, reason } if parameters.contains_key(&path) => {
+                SimError::invalid(format!("parameters.{path}"), reason)
+            }
+            SimError::InvalidSpec { path, reason } => {
+                SimError::invalid(format!("job.{path}"), reason)
+            }
+            other => other,
+        })?;
         // Both ends of each box must make a valid job (so that no step can leave it).
         for (path, p) in &self.parameters {
             for v in [p.min, p.max] {
@@ -189,17 +258,6 @@ impl FitSpec {
                 })?;
             }
         }
-        let starts: Vec<(&str, f64)> = self
-            .parameters
-            .iter()
-            .map(|(k, p)| (k.as_str(), p.initial))
-            .collect();
-        self.job = with_values(&self.job, starts).map_err(|e| match e {
-            SimError::InvalidSpec { path, reason } => {
-                SimError::invalid(format!("job.{path}"), reason)
-            }
-            other => other,
-        })?;
         let FitData::Inline(d) = &self.data else {
             return Err(SimError::invalid(
                 "data",
@@ -250,6 +308,11 @@ impl FitSpec {
             }
         }
         Ok(self)
+    }
+
+    /// SHA-256 of the normalized fit's JSON text: equal fits, equal hashes.
+    pub fn hash(&self) -> String {
+        spec::hash_json(self)
     }
 
     /// The most simulations this fit can run: the start and the final Jacobian, then per
@@ -313,10 +376,11 @@ impl Problem<'_> {
             .collect()
     }
 
-    /// Simulated minus measured positions at the data's times, for scaled parameters `u`.
-    fn residuals(&self, u: &[f64]) -> Result<(Vec<f64>, Vec<f64>)> {
+    /// Simulated minus measured positions at the data's times, for scaled parameters `u`,
+    /// the simulated capsule positions and the integration steps taken.
+    fn residuals(&self, u: &[f64], stop: &dyn FitObserver) -> Result<Evaluation> {
         let job = with_values(&self.spec.job, self.values(u))?;
-        let r = simulate(&job)?;
+        let r = simulate_with(&job, &mut StopCheck(stop))?;
         let s = &r.series;
         let capsule = hermite(&s.t, &s.capsule_position, &s.capsule_velocity, &self.data.t);
         let mut res: Vec<f64> = capsule
@@ -328,8 +392,18 @@ impl Problem<'_> {
             let x = hermite(&s.t, &s.inner_position, &s.inner_velocity, &self.data.t);
             res.extend(x.iter().zip(inner).map(|(a, b)| a - b));
         }
-        Ok((res, capsule))
+        Ok(Evaluation {
+            residuals: res,
+            capsule,
+            steps: r.summary.steps,
+        })
     }
+}
+
+struct Evaluation {
+    residuals: Vec<f64>,
+    capsule: Vec<f64>,
+    steps: u64,
 }
 
 /// Cubic Hermite interpolation of a sampled position with its velocity, at `at` (all within
@@ -382,9 +456,13 @@ pub fn fit_with(spec: &FitSpec, observer: &mut dyn FitObserver) -> Result<FitRes
         .iter()
         .map(|b| (b.initial - b.min) / (b.max - b.min))
         .collect();
-    let (mut r, mut fitted) = p.residuals(&u)?;
+    let first = p.residuals(&u, &*observer)?;
+    let (mut r, mut fitted) = (first.residuals, first.capsule);
     let mut c = cost(&r);
-    let mut evaluations = 1u64;
+    let mut count = Count {
+        evaluations: 1,
+        steps: first.steps,
+    };
     let mut lambda = 1e-3;
     let mut iterations = 0;
     let mut converged = false;
@@ -397,7 +475,7 @@ pub fn fit_with(spec: &FitSpec, observer: &mut dyn FitObserver) -> Result<FitRes
     let mut trial_error: Option<String> = None;
     'outer: while iterations < spec.max_iterations {
         iterations += 1;
-        jac = jacobian(&p, &u, diff_step, &mut evaluations)?;
+        jac = jacobian(&p, &u, diff_step, &mut count, &*observer)?;
         let rv = DVector::from_column_slice(&r);
         let g = jac.transpose() * &rv;
         let h = jac.transpose() * &jac;
@@ -428,9 +506,13 @@ pub fn fit_with(spec: &FitSpec, observer: &mut dyn FitObserver) -> Result<FitRes
                 message = "the step became negligible".into();
                 break 'outer;
             }
-            evaluations += 1;
-            let (r_new, f_new) = match p.residuals(&trial) {
-                Ok(x) => x,
+            count.evaluations += 1;
+            let (r_new, f_new) = match p.residuals(&trial, &*observer) {
+                Ok(x) => {
+                    count.steps += x.steps;
+                    (x.residuals, x.capsule)
+                }
+                Err(e @ SimError::Cancelled { .. }) => return Err(e),
                 // A simulation that fails there is a step too far (and said so if the fit
                 // ends on it).
                 Err(e) => {
@@ -451,7 +533,8 @@ pub fn fit_with(spec: &FitSpec, observer: &mut dyn FitObserver) -> Result<FitRes
                     iteration: iterations,
                     max_iterations: spec.max_iterations,
                     cost: c,
-                    evaluations,
+                    evaluations: count.evaluations,
+                    steps: count.steps,
                 };
                 if observer.on_iteration(&progress).is_break() {
                     return Err(SimError::Cancelled { t: 0.0 });
@@ -481,7 +564,7 @@ pub fn fit_with(spec: &FitSpec, observer: &mut dyn FitObserver) -> Result<FitRes
         break;
     }
     if iterations == 0 {
-        jac = jacobian(&p, &u, DIFF_STEP, &mut evaluations)?;
+        jac = jacobian(&p, &u, DIFF_STEP, &mut count, &*observer)?;
     }
     Ok(summarize(
         &p,
@@ -490,7 +573,7 @@ pub fn fit_with(spec: &FitSpec, observer: &mut dyn FitObserver) -> Result<FitRes
         &jac,
         fitted,
         Outcome {
-            evaluations,
+            evaluations: count.evaluations,
             iterations,
             converged,
             message,
@@ -498,9 +581,21 @@ pub fn fit_with(spec: &FitSpec, observer: &mut dyn FitObserver) -> Result<FitRes
     ))
 }
 
+/// Simulations run and their integration steps, so far.
+struct Count {
+    evaluations: u64,
+    steps: u64,
+}
+
 /// Central differences in the scaled coordinates, one-sided at a bound; the 2n simulations
 /// run in parallel and are collected in order.
-fn jacobian(p: &Problem<'_>, u: &[f64], step: f64, evaluations: &mut u64) -> Result<DMatrix<f64>> {
+fn jacobian(
+    p: &Problem<'_>,
+    u: &[f64],
+    step: f64,
+    count: &mut Count,
+    stop: &dyn FitObserver,
+) -> Result<DMatrix<f64>> {
     let n = u.len();
     let points: Vec<(usize, f64)> = (0..n)
         .flat_map(|j| {
@@ -509,22 +604,23 @@ fn jacobian(p: &Problem<'_>, u: &[f64], step: f64, evaluations: &mut u64) -> Res
             [(j, up), (j, down)]
         })
         .collect();
-    let runs: Vec<Result<Vec<f64>>> = points
+    let runs: Vec<Result<Evaluation>> = points
         .par_iter()
         .map(|&(j, x)| {
             let mut v = u.to_vec();
             v[j] = x;
-            p.residuals(&v).map(|r| r.0)
+            p.residuals(&v, stop)
         })
         .collect();
-    *evaluations += runs.len() as u64;
+    count.evaluations += runs.len() as u64;
+    count.steps += runs.iter().flatten().map(|r| r.steps).sum::<u64>();
     let m = p.data.t.len() * (1 + usize::from(p.data.inner_position.is_some()));
     let mut jac = DMatrix::zeros(m, n);
     for j in 0..n {
         let (up, down) = (&runs[2 * j], &runs[2 * j + 1]);
         let (up, down) = (
-            up.as_ref().map_err(Clone::clone)?,
-            down.as_ref().map_err(Clone::clone)?,
+            &up.as_ref().map_err(Clone::clone)?.residuals,
+            &down.as_ref().map_err(Clone::clone)?.residuals,
         );
         let h = points[2 * j].1 - points[2 * j + 1].1;
         for i in 0..m {

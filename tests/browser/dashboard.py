@@ -167,6 +167,38 @@ def check_linear_overlay(page, base):
     assert got["y"] == stored, "the overlaid linear column is not the stored one"
 
 
+def fit_with_data():
+    """The shipped fit with its CSV data inline (the server takes no file names)."""
+    fit = example("fit_friction.json")
+    with open(os.path.join(ROOT, "examples", fit["data"])) as f:
+        rows = [line.split(",") for line in f.read().split()[1:]]
+    fit["data"] = {"t": [float(r[0]) for r in rows], "capsule_position": [float(r[1]) for r in rows]}
+    return fit
+
+
+def check_fit_page(page, base):
+    """A fit's page: two charts (measured against fitted, residuals) drawn from the stored
+    columns, the measured ones as markers, and the estimates table."""
+    job = post(f"{base}/v1/fits?wait=60", fit_with_data())
+    assert job["state"] == "succeeded", job
+    page.goto(f"{base}/jobs/{job['id']}")
+    wait(page, "() => document.getElementById('plots').dataset.ready === '1'", timeout=15_000)
+    got = page.evaluate("""() => window.capsubotPlots.charts.map(c => ({
+        labels: c.series.map(s => s.label),
+        data: c.data.map(d => Array.from(d)),
+        lines: c.series.map(s => s.paths == null ? 'none' : typeof s.paths(c, 1, 0, 1)) }))""")
+    assert [c["labels"][1:] for c in got] == [
+        ["capsule_position_measured", "capsule_position_fitted"], ["residual"]], got
+    fitted = get(f"{base}/v1/jobs/{job['id']}/result")["fitted"]
+    assert got[0]["data"][0] == fitted["t"]
+    assert got[0]["data"][1] == fitted["capsule_position_measured"]
+    assert got[0]["data"][2] == fitted["capsule_position_fitted"]
+    assert got[1]["data"][1] == fitted["residual"]
+    rows = page.locator("table.estimates tbody tr").count()
+    assert rows == len(job["summary"]["parameters"]), rows
+    return job["summary"]
+
+
 def main():
     server_bin = sys.argv[1]
     with capsubot_server.running(server_bin) as addr:
@@ -182,9 +214,11 @@ def main():
             legend = check_job_page(page, base, ids[0])
             check_compare(page, base, ids)
             check_linear_overlay(page, base)
+            fit = check_fit_page(page, base)
             assert not errors, f"browser errors: {errors}"
             browser.close()
         print(f"browser: live list of 10, hover read t = {legend['t']} s, x_M = {legend['x']} m")
+        print(f"browser: fit page of {sorted(fit['parameters'])}")
         print("browser: 1 passed, 0 failed")
 
 

@@ -106,6 +106,30 @@ def check_bad_request(error, field):
     assert reasons == [("capsubot", "INVALID_ARGUMENT")], reasons
 
 
+def check_fit(pb, stub):
+    """SubmitFit of the shipped fit (its CSV inlined here): the typed FitSummary equals the
+    JSON result's numbers, and a refused fit names its field."""
+    fit = json.load(open(os.path.join(ROOT, "examples", "fit_friction.json")))
+    rows = [l.split(",") for l in open(os.path.join(ROOT, "examples", fit["data"])).read().split()[1:]]
+    fit["data"] = {"t": [float(r[0]) for r in rows], "capsule_position": [float(r[1]) for r in rows]}
+    job = stub.SubmitFit(pb.SubmitFitRequest(fit_json=json.dumps(fit), wait_seconds=60)).job
+    assert job.state == pb.JOB_STATE_SUCCEEDED and job.kind == pb.JOB_KIND_FIT, job
+    document = json.loads(stub.GetResult(pb.GetResultRequest(id=job.id)).body)
+    estimates = {e.path: e for e in job.fit_summary.estimates}
+    assert sorted(estimates) == sorted(document["parameters"]), estimates
+    for path, value in document["parameters"].items():
+        assert estimates[path].value == value, (path, estimates[path])
+        assert estimates[path].standard_error == document["standard_errors"][path], path
+    assert job.fit_summary.residual_rms == document["residual_rms"]
+    fit["max_iterations"] = 0
+    try:
+        stub.SubmitFit(pb.SubmitFitRequest(fit_json=json.dumps(fit)))
+        raise AssertionError("an invalid fit was accepted")
+    except grpc.RpcError as e:
+        assert e.code() == grpc.StatusCode.INVALID_ARGUMENT, e
+        check_bad_request(e, "max_iterations")
+
+
 def main():
     server_bin, cli_bin = sys.argv[1], sys.argv[2]
     tmp = tempfile.mkdtemp(prefix="capsubot-interop-")
@@ -187,6 +211,7 @@ def main():
         listed = stub.ListJobs(pb.ListJobsRequest(state=pb.JOB_STATE_SUCCEEDED, page_size=1))
         assert len(listed.jobs) == 1 and listed.next_page_token, listed
         assert listed.jobs[0].state == pb.JOB_STATE_SUCCEEDED, listed
+        check_fit(pb, stub)
         try:
             stub.GetJob(pb.GetJobRequest(id="does-not-exist"))
             raise AssertionError("an unknown job was found")

@@ -11,7 +11,7 @@
 SI units everywhere, as in the server's API: times in s, positions in m, forces in N.
 """
 
-from .client import Client, Job, Result
+from .client import Client, FitResult, Job, Result
 from .errors import (
     CapsubotError,
     Conflict,
@@ -26,6 +26,7 @@ __all__ = [
     "Client",
     "Job",
     "Result",
+    "FitResult",
     "CapsubotError",
     "Conflict",
     "InvalidSpec",

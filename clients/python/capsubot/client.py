@@ -66,6 +66,15 @@ class Client:
         """Validates and queues a job spec (a dict, a path to a JSON file, or JSON text).
         With `wait` [s] (0..300) the server answers once the job ended, if it ends within
         that time. Raises InvalidSpec naming the bad field."""
+        return self._submit("/v1/jobs", _spec_text(spec), priority, idempotency_key, dedupe, wait)
+
+    def fit(self, fit, priority=0, idempotency_key=None, dedupe=False, wait=None):
+        """Queues a friction identification (`POST /v1/fits`; a dict, a path or JSON text
+        of the `capsubot fit` format with its `data` inline) and returns its Job: progress
+        events carry `fit` (iteration, cost), `result()` is a FitResult. Options as submit."""
+        return self._submit("/v1/fits", _spec_text(fit), priority, idempotency_key, dedupe, wait)
+
+    def _submit(self, path, text, priority, idempotency_key, dedupe, wait):
         q = {"priority": priority}
         if dedupe:
             q["dedupe"] = "true"
@@ -73,8 +82,7 @@ class Client:
             q["wait"] = wait
         headers = {"Idempotency-Key": idempotency_key} if idempotency_key else None
         timeout = self.timeout + (wait or 0)
-        body = _spec_text(spec).encode()
-        view = self._json("POST", "/v1/jobs?" + urllib.parse.urlencode(q), body, headers, timeout)
+        view = self._json("POST", path + "?" + urllib.parse.urlencode(q), text.encode(), headers, timeout)
         return Job(self, view)
 
     def submit_many(self, specs, priority=0):
@@ -200,8 +208,10 @@ class Job:
         return self
 
     def result(self):
-        """The result of a succeeded job (Conflict while it has not succeeded)."""
-        return Result(self._client._json("GET", f"/v1/jobs/{self.id}/result"))
+        """The result of a succeeded job (Conflict while it has not succeeded): a Result, or
+        a FitResult for a fit."""
+        document = self._client._json("GET", f"/v1/jobs/{self.id}/result")
+        return FitResult(document) if self.kind == "fit" else Result(document)
 
     def cancel(self):
         """Cancels a queued or running job; returns it as the server then describes it (a
@@ -232,3 +242,26 @@ class Result:
     def __repr__(self):
         n = len(self.document.get("series", {}).get("t", []))
         return f"Result({n} samples, {len(self.cycles)} cycles)"
+
+
+class FitResult:
+    """A fit: `parameters` and `standard_errors` (dicts by path; a standard error is None
+    when the data do not determine it), `names` and `correlation`, `residual_rms` [m],
+    `iterations`, `evaluations`, `converged`, `message`, `warnings`, and `fitted` (a pandas
+    DataFrame of t [s], capsule_position_measured, capsule_position_fitted, residual [m]; a
+    dict of lists without pandas), `document` (the whole JSON)."""
+
+    def __init__(self, document):
+        self.document = document
+        for key in ("parameters", "standard_errors", "names", "correlation", "residual_rms",
+                    "iterations", "evaluations", "converged", "message", "warnings"):
+            setattr(self, key, document[key])
+        try:
+            import pandas
+        except ImportError:
+            pandas = None
+        fitted = document["fitted"]
+        self.fitted = pandas.DataFrame(fitted) if pandas is not None else fitted
+
+    def __repr__(self):
+        return f"FitResult({self.parameters}, converged={self.converged})"

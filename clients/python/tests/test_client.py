@@ -152,3 +152,25 @@ def test_the_readme_example_runs_as_written(server):
         if old is None:
             os.environ.pop("CAPSUBOT_URL", None)
     assert namespace["result"].summary["tracking"]["rms_error"] < 1e-3
+
+
+def test_a_fit_runs_on_the_server(server):
+    client = capsubot.Client(server)
+    fit = example("fit_friction.json")
+    with open(os.path.join(EXAMPLES, fit["data"])) as f:
+        rows = [line.split(",") for line in f.read().split()[1:]]
+    fit["data"] = {"t": [float(r[0]) for r in rows], "capsule_position": [float(r[1]) for r in rows]}
+    job = client.fit(fit, wait=60)
+    assert job.state == "succeeded" and job.kind == "fit", job
+    result = job.result()
+    document = raw(f"{server}/v1/jobs/{job.id}/result")
+    assert isinstance(result, capsubot.FitResult)
+    assert result.parameters == document["parameters"]
+    assert result.standard_errors == document["standard_errors"]
+    assert result.converged and result.residual_rms == document["residual_rms"]
+    assert result.fitted["capsule_position_fitted"].tolist() == document["fitted"]["capsule_position_fitted"]
+    assert job.summary["parameters"] == document["parameters"]
+    fit["parameters"]["friction.ground.mu"]["initial"] = 5.0
+    with pytest.raises(capsubot.InvalidSpec) as e:
+        client.fit(fit)
+    assert e.value.field == "parameters.friction.ground.mu.initial"

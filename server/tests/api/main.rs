@@ -8,6 +8,7 @@ mod conventions;
 mod crash;
 mod dashboard;
 mod deploy;
+mod fits;
 mod grpc;
 mod hardening;
 mod http;

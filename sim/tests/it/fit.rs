@@ -262,3 +262,72 @@ fn positions_are_continuous_in_the_parameters_through_a_locked_stop() {
         assert!((w[2] - 2.0 * w[1] + w[0]).abs() < 1e-13, "{finals:?}");
     }
 }
+
+/// Stops after `after` polls; counts the polls and the iterations it saw.
+struct StopAfter {
+    after: u64,
+    polls: std::sync::atomic::AtomicU64,
+    iterations: Vec<capsubot_sim::fit::FitProgress>,
+}
+
+impl capsubot_sim::fit::FitObserver for StopAfter {
+    fn on_iteration(&mut self, p: &capsubot_sim::fit::FitProgress) -> std::ops::ControlFlow<()> {
+        self.iterations.push(*p);
+        std::ops::ControlFlow::Continue(())
+    }
+
+    fn stop_requested(&self) -> bool {
+        self.polls.fetch_add(1, std::sync::atomic::Ordering::SeqCst) >= self.after
+    }
+}
+
+/// The observer sees each iteration that lowered the cost (iterations increasing, costs
+/// falling, simulations and steps counted); a stop asked for inside a simulation ends the
+/// fit there, as cancelled, within the simulations then running (not at the iteration's end).
+#[test]
+fn a_fit_reports_its_iterations_and_stops_inside_a_simulation() {
+    let spec = fit_spec(
+        experiment(0.05, 1.0),
+        measured(&experiment(0.1, 0.3), 1e-5, 3),
+        json!({"friction.ground.mu": {"initial": 0.05, "min": 0.01, "max": 0.15},
+               "friction.ground.viscous": {"initial": 1.0, "min": 0.0, "max": 10.0}}),
+    );
+    let mut watch = StopAfter {
+        after: u64::MAX,
+        polls: Default::default(),
+        iterations: Vec::new(),
+    };
+    let r = capsubot_sim::fit::fit_with(&spec, &mut watch).unwrap();
+    assert_eq!(r, fit(&spec).unwrap(), "watching changes nothing");
+    let seen = &watch.iterations;
+    assert!(!seen.is_empty());
+    assert!(seen.windows(2).all(|w| w[0].iteration < w[1].iteration
+        && w[0].cost > w[1].cost
+        && w[0].evaluations < w[1].evaluations
+        && w[0].steps < w[1].steps));
+    let last = seen.last().unwrap();
+    assert!(last.iteration <= r.iterations && last.evaluations <= r.evaluations);
+    let single =
+        simulate(&JobSpec::from_json(&serde_json::to_string(&spec.job).unwrap()).unwrap()).unwrap();
+    assert!(last.steps >= last.evaluations * single.summary.steps / 2);
+    let polls_per_run = watch.polls.into_inner() / r.evaluations;
+    assert!(
+        polls_per_run >= 2,
+        "polled {polls_per_run} times a simulation"
+    );
+
+    let mut stop = StopAfter {
+        after: 0,
+        polls: Default::default(),
+        iterations: Vec::new(),
+    };
+    match capsubot_sim::fit::fit_with(&spec, &mut stop) {
+        Err(SimError::Cancelled { .. }) => {}
+        other => panic!("expected a cancelled fit, got {other:?}"),
+    }
+    assert!(
+        stop.iterations.is_empty(),
+        "stopped in the first simulation"
+    );
+    assert_eq!(stop.polls.into_inner(), 1, "at its first poll");
+}
