@@ -69,7 +69,7 @@ impl Ready {
     fn of(state: &AppState, outcome: Outcome, secs: f64) -> Ready {
         let (name, steps) = match &outcome {
             Outcome::Succeeded(result) => ("succeeded", result.summary.steps),
-            Outcome::Fit(_, steps) => ("succeeded", *steps),
+            Outcome::Fit(result) => ("succeeded", result.steps),
             Outcome::Database(_) => ("succeeded", 0),
             Outcome::Failed(_) => ("failed", 0),
             Outcome::Cancelled => ("cancelled", 0),
@@ -83,7 +83,7 @@ impl Ready {
                 Ok(stored) => Ready::Success(stored),
                 Err(e) => Ready::Other(Outcome::Failed(format!("storing the result: {e}"))),
             },
-            Outcome::Fit(result, _) => match EncodedResult::encode_fit(*result) {
+            Outcome::Fit(result) => match EncodedResult::encode_fit(*result) {
                 Ok(stored) => Ready::Success(stored),
                 Err(e) => Ready::Other(Outcome::Failed(format!("storing the result: {e}"))),
             },
@@ -309,8 +309,8 @@ impl Observer for JobObserver {
 /// How a run ended, before it is written to the store.
 enum Outcome {
     Succeeded(Box<capsubot_sim::SimResult>),
-    /// A fit's estimates and fitted trajectory, and the integration steps it took.
-    Fit(Box<FitResult>, u64),
+    /// A fit's estimates and fitted trajectory.
+    Fit(Box<FitResult>),
     /// A database job's database is stored; its summary (key, rows, built).
     Database(String),
     /// Final: numerical failure, bad spec, step limit, panic.
@@ -480,7 +480,7 @@ async fn run_fit(
     })
     .await;
     match run {
-        Ok((Ok(result), steps)) => Outcome::Fit(Box::new(result), steps),
+        Ok((Ok(result), _)) => Outcome::Fit(Box::new(result)),
         Ok((Err(SimError::Cancelled { .. }), steps)) => stopped_by_flag(&flag, 0.0, max_steps)
             .map(|o| match o {
                 Outcome::Failed(_) if flag.load(Ordering::SeqCst) == STOP_STEP_LIMIT => {
@@ -615,7 +615,7 @@ async fn finish(state: &AppState, owner: &str, claimed: &Claimed, outcome: Outco
             Ok(stored) => record_success(state, owner, claimed, &stored).await,
             Err(e) => failed(format!("storing the result: {e}")).await,
         },
-        Outcome::Fit(result, _) => match EncodedResult::encode_fit(*result) {
+        Outcome::Fit(result) => match EncodedResult::encode_fit(*result) {
             Ok(stored) => record_success(state, owner, claimed, &stored).await,
             Err(e) => failed(format!("storing the result: {e}")).await,
         },

@@ -98,6 +98,8 @@ pub struct FitResult {
     pub residual_rms: f64,
     /// Simulations run.
     pub evaluations: u64,
+    /// Integration steps of all simulations together.
+    pub steps: u64,
     /// Levenberg-Marquardt iterations taken.
     pub iterations: u32,
     pub converged: bool,
@@ -574,6 +576,7 @@ pub fn fit_with(spec: &FitSpec, observer: &mut dyn FitObserver) -> Result<FitRes
         fitted,
         Outcome {
             evaluations: count.evaluations,
+            steps: count.steps,
             iterations,
             converged,
             message,
@@ -632,6 +635,7 @@ fn jacobian(
 
 struct Outcome {
     evaluations: u64,
+    steps: u64,
     iterations: u32,
     converged: bool,
     message: String,
@@ -718,6 +722,7 @@ fn summarize(
         correlation,
         residual_rms: (2.0 * cost(r) / m as f64).sqrt(),
         evaluations: o.evaluations,
+        steps: o.steps,
         iterations: o.iterations,
         converged: o.converged,
         message: o.message,

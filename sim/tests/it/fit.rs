@@ -263,6 +263,13 @@ fn positions_are_continuous_in_the_parameters_through_a_locked_stop() {
     }
 }
 
+/// Half the steps of the experiment at the starting values: every trial simulation of the
+/// fit takes at least about as many (the parameters change the steps by far less than 2x).
+fn single_steps_lower_bound(spec: &FitSpec) -> u64 {
+    let job = JobSpec::from_json(&serde_json::to_string(&spec.job).unwrap()).unwrap();
+    simulate(&job).unwrap().summary.steps / 2
+}
+
 /// Stops after `after` polls; counts the polls and the iterations it saw.
 struct StopAfter {
     after: u64,
@@ -307,6 +314,7 @@ fn a_fit_reports_its_iterations_and_stops_inside_a_simulation() {
         && w[0].steps < w[1].steps));
     let last = seen.last().unwrap();
     assert!(last.iteration <= r.iterations && last.evaluations <= r.evaluations);
+    assert!(last.steps <= r.steps && r.steps >= r.evaluations * single_steps_lower_bound(&spec));
     let single =
         simulate(&JobSpec::from_json(&serde_json::to_string(&spec.job).unwrap()).unwrap()).unwrap();
     assert!(last.steps >= last.evaluations * single.summary.steps / 2);
