@@ -545,8 +545,16 @@ fn attempts_table(b: &mut String, job: &JobView) {
     b.push_str("</tbody></table>");
 }
 
+/// A simulation job with its spec and (once it succeeded) its result; 409 for a job of
+/// another kind, whose spec is not a job spec.
 async fn load_run(state: &AppState, id: &str) -> ApiResult<(JobView, JobSpec, Option<SimResult>)> {
     let job = state.job_view(id).await?;
+    if job.kind != JobKind::Simulation {
+        return Err(ApiError::Conflict(format!(
+            "job {id} is a {} job; only simulations have this view",
+            job.kind.as_str()
+        )));
+    }
     let spec = JobSpec::from_json(&state.store.get_spec(id).await?)
         .map_err(|e| ApiError::Internal(e.to_string()))?;
     let result = if job.state == JobState::Succeeded {

@@ -114,6 +114,9 @@ async fn a_fit_runs_on_the_server_as_in_the_core() {
         );
     }
     assert!(html.contains("data-panels=") && html.contains("data-series=\"residual\""));
+    // A fit is not a simulation to compare: a clear 409, not a server error.
+    let compare = get(format!("{base}/compare?ids={id}")).await;
+    assert_eq!(compare.status(), 409);
 
     // The same fit again with dedupe is the stored job.
     let again = post_body(format!("{base}/v1/fits?dedupe=true"), fit.to_string()).await;
