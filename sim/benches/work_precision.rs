@@ -40,10 +40,45 @@ fn run(spec: &JobSpec) -> (f64, f64, u64) {
 
 fn main() {
     let filter = std::env::args().nth(1).filter(|a| !a.starts_with('-'));
+    if filter.as_deref() == Some("unscaled_triangle") {
+        return unscaled_triangle();
+    }
     if filter.as_deref() != Some("c_floors") {
         examples(filter.as_deref());
+        unscaled_triangle();
     }
     c_floors();
+}
+
+/// The canonical triangle with the unscaled 1995 LuGre values on both contacts (sigma0 =
+/// 1e5 N/m, sigma1 = 316 N s/m, sigma2 = 0.4 N s/m): the stiffest setting of
+/// docs/integrator.md, whole job (its simulated database included), best of 5, each method
+/// at its default tolerances. `cargo bench ... -- unscaled_triangle` runs only this.
+fn unscaled_triangle() {
+    let mut base = load("canonical_lugre_triangle.json");
+    for f in [&mut base.friction.ground, &mut base.friction.inner] {
+        if let capsubot_sim::spec::FrictionSpec::Lugre {
+            sigma0,
+            sigma1,
+            sigma2,
+            ..
+        } = f
+        {
+            (*sigma0, *sigma1, *sigma2) = (1e5, 316.0, 0.4);
+        }
+    }
+    println!("\nunscaled canonical LuGre triangle (sigma0 = 1e5 N/m on both contacts), best of 5:");
+    println!(
+        "{:<10} {:>10} {:>22} {:>10}",
+        "method", "time [s]", "x_M(end) [m]", "steps"
+    );
+    for method in [Method::Auto, Method::Rodas4, Method::Dopri5] {
+        let mut s = base.clone();
+        s.integrator.method = method;
+        let (x, t, n) = run(&s);
+        let name = format!("{method:?}").to_lowercase();
+        println!("{name:<10} {t:>10.3} {x:>22.15e} {n:>10}");
+    }
 }
 
 fn examples(filter: Option<&str>) {

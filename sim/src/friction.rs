@@ -137,7 +137,15 @@ impl Law {
         match *self {
             Law::Lugre { fc, fs, vs, .. } => {
                 let r = v / T::c(vs);
-                T::c(fc) + T::c(fs - fc) * (-r * r).exp()
+                let r2 = r * r;
+                // Beyond r^2 = 38.5 + |F_s - F_c| / F_c (> 37.4 + ln(|F_s - F_c| / F_c) + 1)
+                // the decaying term is below e^-39.5 F_c, far under half an ulp of F_c: the
+                // sum is F_c exactly, so the exp (a third of a plant evaluation) is skipped
+                // without changing a bit.
+                if r2.value() * fc > 38.5 * fc + (fs - fc).abs() {
+                    return T::c(fc);
+                }
+                T::c(fc) + T::c(fs - fc) * (-r2).exp()
             }
             _ => T::c(0.0),
         }

@@ -63,6 +63,15 @@ struct Control {
     max_step: f64,
 }
 
+/// The PI step-size controller of Dormand-Prince (Gustafsson's, as dopri5.f has it):
+/// h_new = h 0.9 err^-(0.2 - 0.75 beta) err_old^beta with beta = 0.04. At the stability
+/// boundary of a stiff contact the elementary controller (beta = 0) alternates between too
+/// long and too short steps and rejects a fifth of them; the memory term damps that.
+const PI_BETA: f64 = 0.04;
+const PI_ALPHA: f64 = 0.2 - 0.75 * PI_BETA;
+/// Errors below this count as this in the controller (dopri5.f's 1e-4 for err_old).
+const PI_ERR_FLOOR: f64 = 1e-4;
+
 /// Hairer's stiffness test (dopri5.f): h |lambda| above this on a step means Dormand-Prince
 /// is at its stability boundary there (the real stability interval ends near -3.3).
 const STIFF_H_LAMBDA: f64 = 3.25;
@@ -163,6 +172,11 @@ pub struct Integrator {
     method: Method,
     /// Proposed next step of the adaptive method [s].
     h: f64,
+    /// ln of the error of the last accepted Dormand-Prince step (at least 1e-4): the memory
+    /// of the PI step-size controller.
+    ln_err_old: f64,
+    /// Whether the last Dormand-Prince trial was rejected (no growth right after one).
+    rejected_last: bool,
     max_steps: u64,
     pub stats: Stats,
     /// (t, y) at each located zero of the watched quantity, in time order.
@@ -172,6 +186,8 @@ pub struct Integrator {
     k1: Option<State>,
     /// The seven stages of the last Dormand-Prince step tried (in place: no copies per step).
     stages: [State; 7],
+    /// The argument of its sixth stage (for the stiffness test).
+    stage6_arg: State,
     /// The six stages K of the last RODAS4 step tried.
     rodas: [State; 6],
     /// RODAS4: the Jacobian and time derivative of the right-hand side at the current step's
@@ -185,10 +201,17 @@ pub struct Integrator {
 struct Linearization {
     /// The derivative f(t, y) there.
     f0: State,
-    /// df/dy [1/s per unit], row-major.
-    jy: nalgebra::SMatrix<f64, N, N>,
     /// df/dt.
     ft: State,
+    /// The states the right-hand side reads (`read[..n_read]`, ascending) and the others
+    /// (`unread[..N - n_read]`): the columns of df/dy of the others are exactly zero.
+    read: [usize; N],
+    n_read: usize,
+    unread: [usize; N],
+    /// df/dy [1/s per unit] in those coordinates: `jrr[a][b]` = df_read[a] / dy_read[b],
+    /// `jur[c][b]` = df_unread[c] / dy_read[b].
+    jrr: [State; N],
+    jur: [State; N],
 }
 
 const EPS: f64 = f64::EPSILON;
@@ -203,11 +226,14 @@ impl Integrator {
         Integrator {
             method,
             h,
+            ln_err_old: PI_ERR_FLOOR.ln(),
+            rejected_last: false,
             max_steps,
             stats: Stats::default(),
             extrema: Vec::new(),
             k1: None,
             stages: [[0.0; N]; 7],
+            stage6_arg: [0.0; N],
             rodas: [[0.0; N]; 6],
             jacobian: None,
             switch: Switch::default(),
@@ -253,17 +279,19 @@ impl Integrator {
         }
     }
 
-    /// `Auto`: counts an accepted step from `y` towards a switch of method, and makes the
+    /// `Auto`: counts an accepted step towards a switch of method, and makes the
     /// switch when the count is reached; true when it did. Depends only on the steps taken,
     /// so the choice is as deterministic as they are.
-    fn observe(&mut self, y: &State, step: &Accepted) -> bool {
+    fn observe(&mut self, step: &Accepted) -> bool {
         if !matches!(self.method, Method::Auto { .. }) {
             return false;
         }
         let sw = &mut self.switch;
         match step.dense {
             Dense::Dopri5 => {
-                if dopri5_h_lambda(y, step.h, &step.y1, &self.stages) > STIFF_H_LAMBDA {
+                if dopri5_h_lambda(step.h, &step.y1, &self.stage6_arg, &self.stages)
+                    > STIFF_H_LAMBDA
+                {
                     sw.calm_steps = 0;
                     sw.stiff_steps += 1;
                     if sw.stiff_steps < STIFF_STEPS {
@@ -281,7 +309,7 @@ impl Integrator {
                 let rho = self
                     .jacobian
                     .as_deref()
-                    .map_or(f64::INFINITY, |lin| spectral_radius(&lin.jy));
+                    .map_or(f64::INFINITY, spectral_radius);
                 // The step RODAS4 proposes next, against the explicit stability bound.
                 if self.h * rho < NONSTIFF_H_LAMBDA {
                     sw.calm_steps += 1;
@@ -334,9 +362,8 @@ impl Integrator {
         }
         let mut w0 = ode.watch(y);
         while *t < t_end {
-            let step = self.step_accepted(ode, *t, y, t_end)?;
-            let (h, t1, y1, g1) = (step.h, step.t1, step.y1, step.g1);
-            let switched = self.observe(y, &step);
+            let mut step = self.step_accepted(ode, *t, y, t_end)?;
+            let (h, y1, g1) = (step.h, step.y1, step.g1);
             let mut hit: Option<(f64, State, usize)> = None;
             for j in 0..NG {
                 if armed[j] && g1[j] <= 0.0 {
@@ -355,18 +382,32 @@ impl Integrator {
                     }
                 }
             }
-            let (t_stop, y_stop, h_stop) = match &hit {
-                Some((s, ys, _)) => (*t + *s, *ys, *s),
-                None => (t1, y1, h),
-            };
+            if let Some((s, ys, _)) = &mut hit
+                && let Some((y_s, err)) = self.restep(ode, *t, y, *s)
+            {
+                // The state at an event comes from a step of length s, which the full step's
+                // error estimate does not vouch for: a narrow feature just before the event
+                // (the Stribeck bump of a contact coming to rest) can sit between the full
+                // step's stages. Its own estimate decides; a failed one is a rejected step.
+                if !err.is_finite() || err > 1.0 {
+                    self.reject_event_step(*t, y, *s, err)?;
+                    continue;
+                }
+                *ys = y_s;
+                step.h = *s;
+                step.t1 = *t + *s;
+                step.y1 = y_s;
+            }
+            let switched = self.observe(&step);
+            let (t_stop, y_stop, h_stop) = (step.t1, step.y1, step.h);
             if let Some(g) = grid.as_deref_mut() {
                 match step.dense {
                     Dense::Dopri5 => fill(g, t_stop, |ts| {
-                        dopri5_dense(*t, y, h, &y1, &self.stages, ts)
+                        dopri5_dense(*t, y, h_stop, &y_stop, &self.stages, ts)
                     }),
-                    Dense::Rodas4 => {
-                        fill(g, t_stop, |ts| rodas4_dense(*t, y, h, &y1, &self.rodas, ts))
-                    }
+                    Dense::Rodas4 => fill(g, t_stop, |ts| {
+                        rodas4_dense(*t, y, h_stop, &y_stop, &self.rodas, ts)
+                    }),
                     Dense::None => {}
                 }
             }
@@ -468,6 +509,7 @@ impl Integrator {
                     let (y1, err, g1) = self.dopri5(ode, t, y, &k1, h, t1, rtol, atol);
                     if !err.is_finite() || err > 1.0 {
                         self.stats.rejected += 1;
+                        self.rejected_last = true;
                         let factor = if err.is_finite() {
                             (0.9 * err.powf(-0.2)).clamp(0.1, 0.9)
                         } else {
@@ -485,11 +527,11 @@ impl Integrator {
                         continue;
                     }
                     check_finite(t, y, &y1)?;
-                    let factor = if err == 0.0 {
-                        5.0
-                    } else {
-                        (0.9 * err.powf(-0.2)).clamp(0.2, 5.0)
-                    };
+                    let ln_err = err.max(PI_ERR_FLOOR).ln();
+                    let factor = (0.9 * (PI_BETA * self.ln_err_old - PI_ALPHA * ln_err).exp())
+                        .clamp(0.2, if self.rejected_last { 1.0 } else { 5.0 });
+                    self.ln_err_old = ln_err;
+                    self.rejected_last = false;
                     self.h = if truncated {
                         self.h.max(h * factor)
                     } else {
@@ -524,16 +566,8 @@ impl Integrator {
                     let lin = self.jacobian.as_deref().expect("set above");
                     let step = rodas4_step(ode, t, y, lin, h, &mut self.rodas);
                     self.stats.evaluations += 5;
-                    let k6 = self.rodas[5];
                     let err = match &step {
-                        Some(y1) => {
-                            let mut sum = 0.0;
-                            for i in 0..N_CONTROLLED {
-                                let sc = atol + rtol * y[i].abs().max(y1[i].abs());
-                                sum += (k6[i] / sc) * (k6[i] / sc);
-                            }
-                            (sum / N_CONTROLLED as f64).sqrt()
-                        }
+                        Some(y1) => rodas4_error(y, y1, &self.rodas[5], rtol, atol),
                         None => f64::INFINITY,
                     };
                     let factor = if err == 0.0 {
@@ -583,6 +617,50 @@ impl Integrator {
                 }
             }
         }
+    }
+
+    /// The adaptive method's step of length `s` from (t, y) again, with its stages kept for
+    /// the dense output and its own error estimate: (state, error norm). None for RK4.
+    fn restep(&mut self, ode: &impl Ode, t: f64, y: &State, s: f64) -> Option<(State, f64)> {
+        match self.active() {
+            Active::Rk4 { .. } => None,
+            Active::Dopri5(Control { rtol, atol, .. }) => {
+                let k1 = self.k1.expect("advance sets the first stage");
+                let (y1, err, _) = self.dopri5(ode, t, y, &k1, s, t + s, rtol, atol);
+                Some((y1, err))
+            }
+            Active::Rodas4(Control { rtol, atol, .. }) => {
+                let lin = self.jacobian.as_deref().expect("set by the step");
+                self.stats.evaluations += 5;
+                let y1 = rodas4_step(ode, t, y, lin, s, &mut self.rodas)?;
+                Some((y1, rodas4_error(y, &y1, &self.rodas[5], rtol, atol)))
+            }
+        }
+    }
+
+    /// Rejects the step of length `s` [s] to an event whose own error norm `err` exceeded 1:
+    /// the next trial from (t, y) is shorter, as after any rejected step.
+    fn reject_event_step(&mut self, t: f64, y: &State, s: f64, err: f64) -> Result<()> {
+        self.stats.rejected += 1;
+        self.rejected_last = true;
+        let order_exponent = match self.active() {
+            Active::Rodas4(_) => -0.25,
+            _ => -0.2,
+        };
+        let factor = if err.is_finite() {
+            (0.9 * err.powf(order_exponent)).clamp(0.1, 0.9)
+        } else {
+            0.1
+        };
+        self.h = s * factor;
+        if self.h < 16.0 * EPS * t.abs().max(1e-3) {
+            return Err(SimError::StepSizeUnderflow {
+                t,
+                h: self.h,
+                state: y.to_vec(),
+            });
+        }
+        Ok(())
     }
 
     /// Root of `f(t + s, step(y, s))` in (0, h] by the Illinois method on the step map.
@@ -651,7 +729,7 @@ impl Integrator {
                 // Its own stages: the accepted step's are still needed for the dense output.
                 let mut scratch = [[0.0; N]; 7];
                 self.stats.evaluations += 5;
-                dopri5_stages(ode, t, y, &k1, h, &mut scratch)
+                dopri5_stages(ode, t, y, &k1, h, &mut scratch).0
             }
             _ => self.rk4(ode, t, y, h),
         }
@@ -687,7 +765,8 @@ impl Integrator {
         atol: f64,
     ) -> (State, f64, Guards) {
         let k = &mut self.stages;
-        let y1 = dopri5_stages(ode, t, y, k1, h, k);
+        let (y1, y6) = dopri5_stages(ode, t, y, k1, h, k);
+        self.stage6_arg = y6;
         let (k7, g1) = ode.rhs_guards(t1, &y1);
         k[6] = k7;
         self.stats.evaluations += 6;
@@ -738,7 +817,8 @@ const E5: f64 = -17253.0 / 339200.0;
 const E6: f64 = 22.0 / 525.0;
 const E7: f64 = -1.0 / 40.0;
 /// The stages k2..k6 of a Dormand-Prince step of length `h` from (t, y) whose first stage is
-/// `k1`, written into `k` (k[0] = k1; k[6] is left alone), and the 5th-order solution.
+/// `k1`, written into `k` (k[0] = k1; k[6] is left alone), and the 5th-order solution with
+/// the sixth stage's argument.
 fn dopri5_stages(
     ode: &impl Ode,
     t: f64,
@@ -746,7 +826,7 @@ fn dopri5_stages(
     k1: &State,
     h: f64,
     k: &mut [State; 7],
-) -> State {
+) -> (State, State) {
     k[0] = *k1;
     let mut s = *y;
     for i in 0..N {
@@ -775,7 +855,7 @@ fn dopri5_stages(
         y1[i] =
             y[i] + h * (B1 * k[0][i] + B3 * k[2][i] + B4 * k[3][i] + B5 * k[4][i] + B6 * k[5][i]);
     }
-    y1
+    (y1, s)
 }
 
 /// Hairer's dense-output coefficients of Dormand-Prince 5(4) (dopri5.f, CONTD5).
@@ -858,17 +938,15 @@ fn rodas4_dense(t: f64, y: &State, h: f64, y1: &State, k: &[State; 6], ts: f64) 
     out
 }
 
-/// Hairer's estimate of h |lambda| for a Dormand-Prince step (t, y) -> (t + h, y1) with
-/// stages `k` (dopri5.f): the last two stages are the derivative at one time at two nearby
-/// points, the solution and the sixth stage's argument, so their difference quotient
+/// Hairer's estimate of h |lambda| for a Dormand-Prince step of length h ending at `y1`,
+/// with stages `k` and sixth-stage argument `y6` (dopri5.f): the last two stages are the
+/// derivative at one time at two nearby points, y1 and y6, so their difference quotient
 /// estimates the dominant eigenvalue's magnitude.
-fn dopri5_h_lambda(y: &State, h: f64, y1: &State, k: &[State; 7]) -> f64 {
+fn dopri5_h_lambda(h: f64, y1: &State, y6: &State, k: &[State; 7]) -> f64 {
     let (mut num, mut den) = (0.0, 0.0);
     for i in 0..N_CONTROLLED {
-        let y6 = y[i]
-            + h * (A61 * k[0][i] + A62 * k[1][i] + A63 * k[2][i] + A64 * k[3][i] + A65 * k[4][i]);
         num += (k[6][i] - k[5][i]) * (k[6][i] - k[5][i]);
-        den += (y1[i] - y6) * (y1[i] - y6);
+        den += (y1[i] - y6[i]) * (y1[i] - y6[i]);
     }
     if den > 0.0 {
         h * (num / den).sqrt()
@@ -877,27 +955,171 @@ fn dopri5_h_lambda(y: &State, h: f64, y1: &State, k: &[State; 7]) -> f64 {
     }
 }
 
-/// An estimate of the spectral radius [1/s] of `j`: the geometric mean growth of eight
-/// power iterations from the all-ones vector (deterministic; a dominant complex pair makes
-/// single ratios oscillate, their mean does not).
-fn spectral_radius(j: &nalgebra::SMatrix<f64, N, N>) -> f64 {
+/// An estimate of the spectral radius [1/s] of the Jacobian: the geometric mean growth of
+/// eight power iterations from the all-ones vector (deterministic; a dominant complex pair
+/// makes single ratios oscillate, their mean does not). Over the read states only: with the
+/// unread columns zero, J is block-triangular and its other eigenvalues are 0.
+fn spectral_radius(lin: &Linearization) -> f64 {
+    match lin.n_read {
+        0 => 0.0,
+        1 => spectral_radius_of::<1>(&lin.jrr),
+        2 => spectral_radius_of::<2>(&lin.jrr),
+        3 => spectral_radius_of::<3>(&lin.jrr),
+        4 => spectral_radius_of::<4>(&lin.jrr),
+        5 => spectral_radius_of::<5>(&lin.jrr),
+        6 => spectral_radius_of::<6>(&lin.jrr),
+        7 => spectral_radius_of::<7>(&lin.jrr),
+        _ => spectral_radius_of::<N>(&lin.jrr),
+    }
+}
+
+/// [`spectral_radius`] of the leading M x M block (M known at compile time: the loops
+/// unroll).
+fn spectral_radius_of<const M: usize>(j: &[State; N]) -> f64 {
     const ITERATIONS: usize = 8;
-    let mut x = nalgebra::SVector::<f64, N>::repeat(1.0);
-    x /= x.norm();
-    let mut log_growth = 0.0;
+    let mut x = [1.0 / (M as f64).sqrt(); M];
+    let mut growth_product = 1.0;
     for _ in 0..ITERATIONS {
-        let next = j * x;
-        let growth = next.norm();
+        let mut next = [0.0; M];
+        let mut norm2 = 0.0;
+        for a in 0..M {
+            let mut acc = 0.0;
+            for b in 0..M {
+                acc += j[a][b] * x[b];
+            }
+            next[a] = acc;
+            norm2 += acc * acc;
+        }
+        let growth = norm2.sqrt();
         if growth == 0.0 {
             return 0.0;
         }
         if !growth.is_finite() {
             return f64::INFINITY;
         }
-        log_growth += growth.ln();
-        x = next / growth;
+        growth_product *= growth;
+        for a in 0..M {
+            x[a] = next[a] / growth;
+        }
     }
-    (log_growth / ITERATIONS as f64).exp()
+    // One root instead of a logarithm per iteration; a product beyond f64 (growths of
+    // 1e38 a step) reads as infinitely stiff.
+    growth_product.powf(1.0 / ITERATIONS as f64)
+}
+
+/// W = I / (gamma h) - J factored for the RODAS4 stages. Only the read states need an LU:
+/// their block W_RR couples them; a state nobody reads has a zero column in J, so its
+/// component follows from the others, x_u = gamma h (b_u + J_uR x_R). For the ideal drive
+/// that is 3 of the 8 states, for a force drive on two LuGre contacts 5.
+struct Factored {
+    /// LU factors of W_RR in place (unit lower triangle below the diagonal), rows permuted.
+    lu: [State; N],
+    /// Row permutation of partial pivoting: row a of `lu` is row `perm[a]` of W_RR.
+    perm: [usize; N],
+    /// gamma h [s].
+    gh: f64,
+}
+
+impl Factored {
+    /// None when W_RR is singular (a zero pivot).
+    fn new(lin: &Linearization, h: f64) -> Option<Factored> {
+        let gh = R_GAMMA * h;
+        let lu = match lin.n_read {
+            0 => Some(([[0.0; N]; N], [0; N])),
+            1 => lu_of::<1>(&lin.jrr, gh),
+            2 => lu_of::<2>(&lin.jrr, gh),
+            3 => lu_of::<3>(&lin.jrr, gh),
+            4 => lu_of::<4>(&lin.jrr, gh),
+            5 => lu_of::<5>(&lin.jrr, gh),
+            6 => lu_of::<6>(&lin.jrr, gh),
+            7 => lu_of::<7>(&lin.jrr, gh),
+            _ => lu_of::<N>(&lin.jrr, gh),
+        };
+        lu.map(|(lu, perm)| Factored { lu, perm, gh })
+    }
+
+    /// x with W x = b.
+    fn solve(&self, lin: &Linearization, b: &State) -> State {
+        match lin.n_read {
+            0 => self.solve_of::<0>(lin, b),
+            1 => self.solve_of::<1>(lin, b),
+            2 => self.solve_of::<2>(lin, b),
+            3 => self.solve_of::<3>(lin, b),
+            4 => self.solve_of::<4>(lin, b),
+            5 => self.solve_of::<5>(lin, b),
+            6 => self.solve_of::<6>(lin, b),
+            7 => self.solve_of::<7>(lin, b),
+            _ => self.solve_of::<N>(lin, b),
+        }
+    }
+
+    /// [`Factored::solve`] with M = `lin.n_read` read states.
+    fn solve_of<const M: usize>(&self, lin: &Linearization, b: &State) -> State {
+        let r = &lin.read;
+        let mut z = [0.0; M];
+        for a in 0..M {
+            let mut acc = b[r[self.perm[a]]];
+            for c in 0..a {
+                acc -= self.lu[a][c] * z[c];
+            }
+            z[a] = acc;
+        }
+        for a in (0..M).rev() {
+            let mut acc = z[a];
+            for c in a + 1..M {
+                acc -= self.lu[a][c] * z[c];
+            }
+            z[a] = acc / self.lu[a][a];
+        }
+        let mut x = [0.0; N];
+        for a in 0..M {
+            x[r[a]] = z[a];
+        }
+        for c in 0..N - M {
+            let u = lin.unread[c];
+            let mut acc = b[u];
+            for a in 0..M {
+                acc += lin.jur[c][a] * z[a];
+            }
+            x[u] = self.gh * acc;
+        }
+        x
+    }
+}
+
+/// LU factors with partial pivoting of W_RR = I / gh - J_RR (the leading M x M block of
+/// `jrr`), and the row permutation; None at a zero pivot.
+fn lu_of<const M: usize>(jrr: &[State; N], gh: f64) -> Option<([State; N], [usize; N])> {
+    let mut lu = [[0.0; N]; N];
+    for a in 0..M {
+        for b in 0..M {
+            lu[a][b] = -jrr[a][b];
+        }
+        lu[a][a] += 1.0 / gh;
+    }
+    let mut perm = [0, 1, 2, 3, 4, 5, 6, 7];
+    for c in 0..M {
+        let mut p = c;
+        for a in c + 1..M {
+            if lu[a][c].abs() > lu[p][c].abs() {
+                p = a;
+            }
+        }
+        if lu[p][c] == 0.0 || !lu[p][c].is_finite() {
+            return None;
+        }
+        lu.swap(c, p);
+        perm.swap(c, p);
+        let inv = 1.0 / lu[c][c];
+        for a in c + 1..M {
+            let l = lu[a][c] * inv;
+            lu[a][c] = l;
+            for b in c + 1..M {
+                lu[a][b] -= l * lu[c][b];
+            }
+        }
+    }
+    Some((lu, perm))
 }
 
 /// df/dy and df/dt at (t, y) by forward differences (increments as in Hairer's codes:
@@ -907,11 +1129,16 @@ fn linearize(ode: &impl Ode, t: f64, y: &State) -> (Linearization, u64) {
     let reads = ode.reads();
     let f0 = ode.rhs(t, y);
     let mut evaluations = 1;
-    let mut jy = nalgebra::SMatrix::<f64, N, N>::zeros();
+    let mut jy = [[0.0; N]; N];
+    let (mut read, mut n_read, mut unread, mut n_unread) = ([0; N], 0, [0; N], 0);
     for j in 0..N {
         if !reads.states[j] {
+            unread[n_unread] = j;
+            n_unread += 1;
             continue;
         }
+        read[n_read] = j;
+        n_read += 1;
         evaluations += 1;
         let d = (EPS * y[j].abs().max(1e-5)).sqrt();
         let mut yp = *y;
@@ -919,7 +1146,7 @@ fn linearize(ode: &impl Ode, t: f64, y: &State) -> (Linearization, u64) {
         let d = yp[j] - y[j];
         let fp = ode.rhs(t, &yp);
         for i in 0..N {
-            jy[(i, j)] = (fp[i] - f0[i]) / d;
+            jy[i][n_read - 1] = (fp[i] - f0[i]) / d;
         }
     }
     let mut ft = [0.0; N];
@@ -932,7 +1159,26 @@ fn linearize(ode: &impl Ode, t: f64, y: &State) -> (Linearization, u64) {
             ft[i] = (fp[i] - f0[i]) / (tp - t);
         }
     }
-    (Linearization { f0, jy, ft }, evaluations)
+    // Rows in the read / unread order (jy's columns are already the read ones, compacted).
+    let (mut jrr, mut jur) = ([[0.0; N]; N], [[0.0; N]; N]);
+    for (row, &i) in jrr.iter_mut().zip(&read[..n_read]) {
+        *row = jy[i];
+    }
+    for (row, &i) in jur.iter_mut().zip(&unread[..n_unread]) {
+        *row = jy[i];
+    }
+    (
+        Linearization {
+            f0,
+            ft,
+            read,
+            n_read,
+            unread,
+            jrr,
+            jur,
+        },
+        evaluations,
+    )
 }
 
 /// RODAS4's coefficients (Hairer & Wanner, Solving ODEs II, and rodas.f) in the transformed
@@ -1017,8 +1263,7 @@ fn rodas4_step(
     h: f64,
     k: &mut [State; 6],
 ) -> Option<State> {
-    let w = nalgebra::SMatrix::<f64, N, N>::identity() / (R_GAMMA * h) - lin.jy;
-    let lu = w.lu();
+    let w = Factored::new(lin, h)?;
     for s in 0..6 {
         let mut ys = *y;
         for (j, kj) in k.iter().enumerate().take(s) {
@@ -1031,18 +1276,20 @@ fn rodas4_step(
         } else {
             ode.rhs(t + R_ALPHA[s] * h, &ys)
         };
-        let mut b = nalgebra::SVector::<f64, N>::zeros();
+        let mut c = [0.0; 5];
+        for (j, cj) in c.iter_mut().enumerate().take(s) {
+            *cj = R_C[s][j] / h;
+        }
+        let dh = h * R_D[s];
+        let mut b = [0.0; N];
         for i in 0..N {
-            let mut acc = f[i] + h * R_D[s] * lin.ft[i];
+            let mut acc = f[i] + dh * lin.ft[i];
             for (j, kj) in k.iter().enumerate().take(s) {
-                acc += R_C[s][j] / h * kj[i];
+                acc += c[j] * kj[i];
             }
             b[i] = acc;
         }
-        let x = lu.solve(&b)?;
-        for i in 0..N {
-            k[s][i] = x[i];
-        }
+        k[s] = w.solve(lin, &b);
     }
     // Stiffly accurate: y1 is the last stage's argument plus K6.
     let mut y1 = *y;
@@ -1057,6 +1304,17 @@ fn rodas4_step(
     Some(y1)
 }
 
+/// RODAS4's error norm of a step y -> y1 whose last stage is `k6` (the embedded estimate of
+/// a stiffly accurate method): RMS over the controlled states.
+fn rodas4_error(y: &State, y1: &State, k6: &State, rtol: f64, atol: f64) -> f64 {
+    let mut sum = 0.0;
+    for i in 0..N_CONTROLLED {
+        let sc = atol + rtol * y[i].abs().max(y1[i].abs());
+        sum += (k6[i] / sc) * (k6[i] / sc);
+    }
+    (sum / N_CONTROLLED as f64).sqrt()
+}
+
 fn axpy(y: &State, h: f64, k: &State) -> State {
     let mut out = *y;
     for i in 0..N {
@@ -1066,6 +1324,10 @@ fn axpy(y: &State, h: f64, k: &State) -> State {
 }
 
 fn check_finite(t: f64, y: &State, y1: &State) -> Result<()> {
+    // A NaN or infinity anywhere makes the sum non-finite: one test per step.
+    if y1.iter().sum::<f64>().is_finite() {
+        return Ok(());
+    }
     if let Some(i) = y1.iter().position(|v| !v.is_finite()) {
         return Err(SimError::NonFinite {
             t,
@@ -1074,4 +1336,88 @@ fn check_finite(t: f64, y: &State, y1: &State) -> Result<()> {
         });
     }
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The block solve over the read states equals a dense LU solve of the whole 8 x 8
+    /// W = I / (gamma h) - J (nalgebra, an independent computation), for every count of read
+    /// states, with the unread columns of J zero as `linearize` leaves them.
+    #[test]
+    fn the_block_solve_equals_a_dense_solve_of_w() {
+        let h = 1e-3;
+        let mut seed = 0x2545_f491_4f6c_dd1d_u64;
+        let mut next = || {
+            seed ^= seed << 13;
+            seed ^= seed >> 7;
+            seed ^= seed << 17;
+            (seed >> 11) as f64 / (1u64 << 53) as f64 * 2.0 - 1.0
+        };
+        for n_read in 0..=N {
+            // Read states: every other index first, so that the read set is not a prefix.
+            let order = [1, 3, 5, 7, 0, 2, 4, 6];
+            let mut read = [0; N];
+            let mut unread = [0; N];
+            let mut is_read = [false; N];
+            for &i in &order[..n_read] {
+                is_read[i] = true;
+            }
+            let (mut a, mut b) = (0, 0);
+            for i in 0..N {
+                if is_read[i] {
+                    read[a] = i;
+                    a += 1;
+                } else {
+                    unread[b] = i;
+                    b += 1;
+                }
+            }
+            let mut jy = [[0.0; N]; N];
+            for row in &mut jy {
+                for (j, v) in row.iter_mut().enumerate() {
+                    if is_read[j] {
+                        // Stiff and non-symmetric, as a sliding LuGre contact is.
+                        *v = 1e4 * next();
+                    }
+                }
+            }
+            let (mut jrr, mut jur) = ([[0.0; N]; N], [[0.0; N]; N]);
+            for (ra, &i) in read[..n_read].iter().enumerate() {
+                for (rb, &j) in read[..n_read].iter().enumerate() {
+                    jrr[ra][rb] = jy[i][j];
+                }
+            }
+            for (c, &u) in unread[..N - n_read].iter().enumerate() {
+                for (rb, &j) in read[..n_read].iter().enumerate() {
+                    jur[c][rb] = jy[u][j];
+                }
+            }
+            let lin = Linearization {
+                f0: [0.0; N],
+                ft: [0.0; N],
+                read,
+                n_read,
+                unread,
+                jrr,
+                jur,
+            };
+            let rhs: State = std::array::from_fn(|_| next());
+            let x = Factored::new(&lin, h).unwrap().solve(&lin, &rhs);
+            let w = nalgebra::SMatrix::<f64, N, N>::from_fn(|i, j| {
+                f64::from(u8::from(i == j)) / (R_GAMMA * h) - jy[i][j]
+            });
+            let dense = w.lu().solve(&nalgebra::SVector::from(rhs)).unwrap();
+            for i in 0..N {
+                let scale = dense[i].abs().max(1e-300);
+                assert!(
+                    (x[i] - dense[i]).abs() <= 1e-10 * scale.max(dense.amax()),
+                    "{n_read} read states, component {i}: {} vs {}",
+                    x[i],
+                    dense[i]
+                );
+            }
+        }
+    }
 }

@@ -279,6 +279,7 @@ impl Plant {
     }
 
     /// Accelerations and forces at (t, y) in the given modes.
+    #[inline(always)]
     pub fn evaluate(&self, t: f64, y: &State, modes: &Modes, input: &Input) -> Eval {
         let (mm, m) = (self.shell_mass, self.inner_mass);
         let (fg, zg_dot, fi, zi_dot) = self.state_frictions(y, modes);
@@ -344,6 +345,7 @@ impl Plant {
     }
 
     /// Time derivative of the state, and the evaluation it came from.
+    #[inline(always)]
     pub fn rhs(&self, t: f64, y: &State, modes: &Modes, input: &Input) -> (State, Eval) {
         let ev = self.evaluate(t, y, modes, input);
         let power = ev.force * (y[VI] - y[VM]);

@@ -180,12 +180,14 @@ struct Phase<'a> {
 }
 
 impl Ode for Phase<'_> {
+    #[inline(always)]
     fn rhs(&self, t: f64, y: &State) -> State {
         self.plant.rhs(t, y, &self.modes, &self.input).0
     }
     fn guards(&self, t: f64, y: &State) -> Guards {
         self.plant.guards(t, y, &self.modes, &self.input)
     }
+    #[inline(always)]
     fn rhs_guards(&self, t: f64, y: &State) -> (State, Guards) {
         let (dy, ev) = self.plant.rhs(t, y, &self.modes, &self.input);
         (dy, self.plant.guards_of(&ev, y, &self.modes))
@@ -334,10 +336,26 @@ impl<'a> Runner<'a> {
             },
             spec.integrator.max_steps,
         );
+        // The columns hold one sample per output time of the nominal run: reserved at once
+        // (growing eleven vectors by doubling costs a tenth of a small job), at most 2^20.
+        let samples = ((t_nominal / spec.integrator.output_dt).ceil() as usize)
+            .saturating_add(2)
+            .min(1 << 20);
+        let column = || Vec::with_capacity(samples);
         let lugre = |f: &FrictionSpec| matches!(f, FrictionSpec::Lugre { .. });
         let series = Series {
-            ground_bristle: lugre(&spec.friction.ground).then(Vec::new),
-            inner_bristle: lugre(&spec.friction.inner).then(Vec::new),
+            t: column(),
+            capsule_position: column(),
+            capsule_velocity: column(),
+            capsule_acceleration: column(),
+            inner_position: column(),
+            inner_velocity: column(),
+            inner_acceleration: column(),
+            capsule_position_desired: column(),
+            inner_position_desired: column(),
+            force: column(),
+            ground_bristle: lugre(&spec.friction.ground).then(column),
+            inner_bristle: lugre(&spec.friction.inner).then(column),
             ..Series::default()
         };
         let seed = spec.sensors.as_ref().map_or(0, |s| s.seed);
@@ -360,7 +378,7 @@ impl<'a> Runner<'a> {
         });
         let capsule_sensor = sensor(|s| s.capsule_position.as_ref(), sensors::CAPSULE_STREAM);
         let series = Series {
-            inner_position_measured: measured.then(Vec::new),
+            inner_position_measured: measured.then(column),
             ..series
         };
         let mut r = Runner {

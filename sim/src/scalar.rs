@@ -15,6 +15,8 @@ pub trait Scalar:
 {
     /// A constant.
     fn c(v: f64) -> Self;
+    /// The value (without its derivative part).
+    fn value(self) -> f64;
     fn exp(self) -> Self;
     fn powf(self, e: f64) -> Self;
 }
@@ -22,6 +24,9 @@ pub trait Scalar:
 impl Scalar for f64 {
     fn c(v: f64) -> Self {
         v
+    }
+    fn value(self) -> f64 {
+        self
     }
     fn exp(self) -> Self {
         f64::exp(self)
@@ -92,6 +97,9 @@ impl Neg for Dual {
 impl Scalar for Dual {
     fn c(v: f64) -> Self {
         Dual { re: v, du: 0.0 }
+    }
+    fn value(self) -> f64 {
+        self.re
     }
     fn exp(self) -> Self {
         let e = self.re.exp();

@@ -37,8 +37,9 @@ fn simulated_database_is_independent_of_thread_count() {
     assert_eq!(build(1), build(2));
 }
 
-/// Golden bytes: one Coulomb cycle (only +, -, *, / and sqrt, all correctly rounded in
-/// IEEE 754, so the bytes are the same on every conforming platform). A change here means
+/// Golden bytes: one Coulomb cycle (its dynamics use only +, -, *, / and sqrt, all
+/// correctly rounded in IEEE 754; the step-size controller's exp and ln come from the
+/// platform's libm, so another libm may move a step). A change here means
 /// the numerics changed: check why before updating the hash.
 #[test]
 fn golden_result_hash() {
@@ -75,7 +76,11 @@ fn auto_is_dopri5_on_a_non_stiff_job() {
 /// summary gained `implicit_steps` and `method_switches` and the spec echoes `"auto"`; this
 /// Coulomb cycle is not stiff, so auto takes the same Dormand-Prince steps and every number
 /// is unchanged.
-const GOLDEN: &str = "98d19efad1d4f9b1a6d256213bba45759c079d3901650118a2f7a58892254c6c";
+/// Changed on 2026-12-17 (from 98d19efa...): the state at an event is now error-controlled
+/// as a step of its own (the step to each of this cycle's three events is computed once more
+/// with its stages and estimate: 197 -> 215 evaluations, 27 -> 28 steps) and Dormand-Prince
+/// has a PI step-size controller; every sample moved by < 1e-16 (rounding).
+const GOLDEN: &str = "800601ce8dc691757b98faf64472b4385383edd67a3b076680282e858b579377";
 
 /// Numerical breakdown is an error that says where: y' = y^2 from y(0) = 1 blows up at t = 1.
 #[test]

@@ -150,6 +150,57 @@ fn dense_samples_of_a_job_agree_with_a_tight_rk4_run() {
     }
 }
 
+/// The state at an event has the tolerance's accuracy, not just the step that contains it.
+/// A shell pushed and pulled on a Stribeck ground comes to rest and slides back (an event):
+/// its friction changes by F_s - F_c within |v| < 3 v_s, a few hundred microseconds before the
+/// event, which a long step can hold between its stages. Along a line of (mu, viscous) in the
+/// region a friction fit explored, the final position at the default tolerances agrees with
+/// a run at rtol 1e-12 to 1e-9 m at every point. (Before the step to an event was
+/// error-controlled on its own, points of this scan were off by up to 6.4 um, and positions
+/// jumped between neighbouring parameters.)
+#[test]
+fn the_state_at_an_event_meets_the_tolerance() {
+    let mut job: serde_json::Value = serde_json::from_str(&example("replay_force.json")).unwrap();
+    job["input"]["force"] = serde_json::json!([
+        [0.0, 0.02, 1.2],
+        [0.02, 0.06, -1.2],
+        [0.06, 0.08, 1.2],
+        [0.08, 0.12, 0.0]
+    ]);
+    let (a, b) = (
+        (0.077_310_967_549_929_35, 2.385_718_510_068_261_6),
+        (0.1, 0.3),
+    );
+    for k in 0..16 {
+        let f = 0.001 * k as f64;
+        job["friction"]["ground"] = serde_json::json!({
+            "model": "stribeck", "mu": a.0 + f * (b.0 - a.0), "mu_static": 0.15,
+            "stribeck_velocity": 1e-3, "viscous": a.1 + f * (b.1 - a.1)});
+        let spec = JobSpec::from_json(&job.to_string())
+            .unwrap()
+            .normalize()
+            .unwrap();
+        let mut tight = spec.clone();
+        tight.integrator.method = capsubot_sim::spec::Method::Dopri5;
+        tight.integrator.rtol = 1e-12;
+        tight.integrator.atol = 1e-15;
+        let x = simulate(&spec)
+            .unwrap()
+            .summary
+            .final_state
+            .capsule_position;
+        let reference = simulate(&tight)
+            .unwrap()
+            .summary
+            .final_state
+            .capsule_position;
+        assert!(
+            (x - reference).abs() < 1e-9,
+            "point {k}: {x:e} vs {reference:e} m"
+        );
+    }
+}
+
 /// y' = f(t, y) in state 0 only.
 struct Scalar<F: Fn(f64, f64) -> f64>(F);
 
