@@ -41,7 +41,11 @@ impl Server {
         std::fs::create_dir_all(&dir).unwrap();
         let addr_file = dir.join("addr");
         let _ = std::fs::remove_file(&addr_file);
-        let child = Command::new(env!("CARGO_BIN_EXE_capsubot-server"))
+        // CAPSUBOT_BENCH_SERVER: another build of the server to measure (A/B of a change
+        // with one bench binary, runs alternating); default the one built with the bench.
+        let binary = std::env::var("CAPSUBOT_BENCH_SERVER")
+            .unwrap_or_else(|_| env!("CARGO_BIN_EXE_capsubot-server").to_string());
+        let child = Command::new(binary)
             .args(["--database", database, "--listen", "127.0.0.1:0"])
             .arg("--addr-file")
             .arg(&addr_file)

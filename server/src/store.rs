@@ -70,6 +70,11 @@ pub struct StoredAttemptError {
     pub error: String,
 }
 
+/// Bytes of an SQLite database file its connections map into memory for reading [B]: 1 GiB
+/// of address space (pages are shared with the OS cache; a larger file reads its tail by
+/// copying, as before).
+const MMAP_SIZE: u64 = 1 << 30;
+
 const JOB_COLUMNS: &str = "id, kind, name, state, priority, spec_hash, idempotency_key, ground_friction, inner_friction, \
      created_at, started_at, finished_at, worker, attempts, max_attempts, error, errors, summary, cancel_requested";
 
@@ -462,7 +467,11 @@ impl Store {
             .journal_mode(SqliteJournalMode::Wal)
             .synchronous(SqliteSynchronous::Normal)
             .busy_timeout(Duration::from_secs(10))
-            .foreign_keys(true);
+            .foreign_keys(true)
+            // Reads map the file instead of copying its pages into each connection's cache:
+            // in WAL mode every commit empties the other connections' caches, so a reader
+            // used to copy (and page-fault in) the pages of every job it served again.
+            .pragma("mmap_size", MMAP_SIZE.to_string());
         if url.contains(":memory:") {
             anyhow::bail!(
                 "an in-memory SQLite database is not supported: each connection would see a database of its own; use a file"
