@@ -152,6 +152,10 @@ struct Accepted {
     y1: State,
     g1: Guards,
     dense: Dense,
+    /// The derivative at the step's end, when the step evaluated it (both adaptive methods:
+    /// Dormand-Prince's last stage, RODAS4's evaluation for the guards there); the next step
+    /// starts from it.
+    f1: Option<State>,
 }
 
 /// The continuous extension of an accepted step.
@@ -280,11 +284,11 @@ impl Integrator {
     }
 
     /// `Auto`: counts an accepted step towards a switch of method, and makes the
-    /// switch when the count is reached; true when it did. Depends only on the steps taken,
+    /// switch when the count is reached. Depends only on the steps taken,
     /// so the choice is as deterministic as they are.
-    fn observe(&mut self, step: &Accepted) -> bool {
+    fn observe(&mut self, step: &Accepted) {
         if !matches!(self.method, Method::Auto { .. }) {
-            return false;
+            return;
         }
         let sw = &mut self.switch;
         match step.dense {
@@ -295,14 +299,14 @@ impl Integrator {
                     sw.calm_steps = 0;
                     sw.stiff_steps += 1;
                     if sw.stiff_steps < STIFF_STEPS {
-                        return false;
+                        return;
                     }
                 } else {
                     sw.calm_steps += 1;
                     if sw.calm_steps >= NONSTIFF_RESET {
                         sw.stiff_steps = 0;
                     }
-                    return false;
+                    return;
                 }
             }
             Dense::Rodas4 => {
@@ -314,20 +318,19 @@ impl Integrator {
                 if self.h * rho < NONSTIFF_H_LAMBDA {
                     sw.calm_steps += 1;
                     if sw.calm_steps < NONSTIFF_STEPS {
-                        return false;
+                        return;
                     }
                 } else {
                     sw.calm_steps = 0;
-                    return false;
+                    return;
                 }
             }
-            Dense::None => return false,
+            Dense::None => return,
         }
         sw.stiff = !sw.stiff;
         sw.stiff_steps = 0;
         sw.calm_steps = 0;
         self.stats.switches += 1;
-        true
     }
 
     /// Integrates from (t, y) to `t_end`, or to the first armed guard crossing, filling
@@ -351,7 +354,13 @@ impl Integrator {
                 self.k1 = Some(k1);
                 g0
             }
-            Active::Rk4 { .. } | Active::Rodas4(_) => {
+            Active::Rodas4(_) => {
+                let (f0, g0) = ode.rhs_guards(*t, y);
+                self.stats.evaluations += 1;
+                self.k1 = Some(f0);
+                g0
+            }
+            Active::Rk4 { .. } => {
                 self.k1 = None;
                 ode.guards(*t, y)
             }
@@ -397,8 +406,9 @@ impl Integrator {
                 step.h = *s;
                 step.t1 = *t + *s;
                 step.y1 = y_s;
+                step.f1 = None;
             }
-            let switched = self.observe(&step);
+            self.observe(&step);
             let (t_stop, y_stop, h_stop) = (step.t1, step.y1, step.h);
             if let Some(g) = grid.as_deref_mut() {
                 match step.dense {
@@ -441,15 +451,9 @@ impl Integrator {
                 return Ok(Advance::Guard(j));
             }
             // First same as last: the step's last stage is the derivative at its end.
-            self.k1 = (step.dense == Dense::Dopri5).then_some(self.stages[6]);
-            if switched {
-                // The other method goes on from here; Dormand-Prince needs its first stage.
-                self.k1 = None;
-                if let Active::Dopri5(_) = self.active() {
-                    self.k1 = Some(ode.rhs(*t, y));
-                    self.stats.evaluations += 1;
-                }
-            }
+            // First same as last, for either method (and across a switch: both read `k1` as
+            // f(t, y) at the current point).
+            self.k1 = step.f1;
             for j in 0..NG {
                 if g1[j] > 0.0 {
                     armed[j] = true;
@@ -490,6 +494,7 @@ impl Integrator {
                     y1,
                     g1: ode.guards(t1, &y1),
                     dense: Dense::None,
+                    f1: None,
                 })
             }
             Active::Dopri5(Control {
@@ -543,6 +548,7 @@ impl Integrator {
                         y1,
                         g1,
                         dense: Dense::Dopri5,
+                        f1: Some(self.stages[6]),
                     });
                 }
             }
@@ -551,7 +557,7 @@ impl Integrator {
                 atol,
                 max_step,
             }) => {
-                let (lin, evaluations) = linearize(ode, t, y);
+                let (lin, evaluations) = linearize(ode, t, y, self.k1);
                 self.jacobian = Some(Box::new(lin));
                 self.stats.evaluations += evaluations;
                 let mut rejected_last = false;
@@ -607,12 +613,16 @@ impl Integrator {
                         h * factor
                     };
                     self.stats.implicit_steps += 1;
+                    // The guards' plant evaluation gives the next step's f(t, y) too.
+                    let (f1, g1) = ode.rhs_guards(t1, &y1);
+                    self.stats.evaluations += 1;
                     return Ok(Accepted {
                         h,
                         t1,
                         y1,
-                        g1: ode.guards(t1, &y1),
+                        g1,
                         dense: Dense::Rodas4,
+                        f1: Some(f1),
                     });
                 }
             }
@@ -1123,12 +1133,15 @@ fn lu_of<const M: usize>(jrr: &[State; N], gh: f64) -> Option<([State; N], [usiz
 }
 
 /// df/dy and df/dt at (t, y) by forward differences (increments as in Hairer's codes:
-/// sqrt(eps max(1e-5, |x|))), and the evaluations spent: one, plus one per argument the
-/// right-hand side reads (the other columns are exactly zero).
-fn linearize(ode: &impl Ode, t: f64, y: &State) -> (Linearization, u64) {
+/// sqrt(eps max(1e-5, |x|))), and the evaluations spent: one for f(t, y) unless `f0` is it
+/// (the previous step's evaluation at its end), plus one per argument the right-hand side
+/// reads (the other columns are exactly zero).
+fn linearize(ode: &impl Ode, t: f64, y: &State, f0: Option<State>) -> (Linearization, u64) {
     let reads = ode.reads();
-    let f0 = ode.rhs(t, y);
-    let mut evaluations = 1;
+    let (f0, mut evaluations) = match f0 {
+        Some(f0) => (f0, 0),
+        None => (ode.rhs(t, y), 1),
+    };
     let mut jy = [[0.0; N]; N];
     let (mut read, mut n_read, mut unread, mut n_unread) = ([0; N], 0, [0; N], 0);
     for j in 0..N {

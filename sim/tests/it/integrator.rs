@@ -273,9 +273,13 @@ fn rodas4_takes_accuracy_sized_steps_on_a_stiff_problem() {
     let (mut t, mut y) = (0.0, [0.0; 8]);
     integ.advance(&ode, &mut t, &mut y, 2.0, None).unwrap();
     // The Jacobian differences only what the right-hand side reads (y0 and t): three
-    // evaluations an accepted step, and five a step attempt.
+    // evaluations an accepted step (two Jacobian columns, and f at its end, which gives the
+    // guards there and the next step's f(t, y)), five a step attempt, one at the start.
     let st = integ.stats;
-    assert_eq!(st.evaluations, 3 * st.steps + 5 * (st.steps + st.rejected));
+    assert_eq!(
+        st.evaluations,
+        1 + 3 * st.steps + 5 * (st.steps + st.rejected)
+    );
     let (e_ro, n_ro) = run(rodas4(1e-8, 0.1));
     let (e_dp, n_dp) = run(Integrator::new(
         Method::Dopri5 {
