@@ -391,21 +391,25 @@ impl Integrator {
                     }
                 }
             }
-            if let Some((s, ys, _)) = &mut hit
-                && let Some((y_s, err)) = self.restep(ode, *t, y, *s)
-            {
+            // The step whose stages the dense output reads: the full one, unless the step to
+            // an event is taken again below.
+            let (mut dense_h, mut dense_y1) = (h, y1);
+            if let Some((s, ys, _)) = &mut hit {
                 // The state at an event comes from a step of length s, which the full step's
                 // error estimate does not vouch for: a narrow feature just before the event
                 // (the Stribeck bump of a contact coming to rest) can sit between the full
                 // step's stages. Its own estimate decides; a failed one is a rejected step.
-                if !err.is_finite() || err > 1.0 {
-                    self.reject_event_step(*t, y, *s, err)?;
-                    continue;
+                if let Some((y_s, err)) = self.restep(ode, *t, y, *s) {
+                    if !err.is_finite() || err > 1.0 {
+                        self.reject_event_step(*t, y, *s, err)?;
+                        continue;
+                    }
+                    *ys = y_s;
+                    (dense_h, dense_y1) = (*s, y_s);
                 }
-                *ys = y_s;
                 step.h = *s;
                 step.t1 = *t + *s;
-                step.y1 = y_s;
+                step.y1 = *ys;
                 step.f1 = None;
             }
             self.observe(&step);
@@ -413,10 +417,10 @@ impl Integrator {
             if let Some(g) = grid.as_deref_mut() {
                 match step.dense {
                     Dense::Dopri5 => fill(g, t_stop, |ts| {
-                        dopri5_dense(*t, y, h_stop, &y_stop, &self.stages, ts)
+                        dopri5_dense(*t, y, dense_h, &dense_y1, &self.stages, ts)
                     }),
                     Dense::Rodas4 => fill(g, t_stop, |ts| {
-                        rodas4_dense(*t, y, h_stop, &y_stop, &self.rodas, ts)
+                        rodas4_dense(*t, y, dense_h, &dense_y1, &self.rodas, ts)
                     }),
                     Dense::None => {}
                 }

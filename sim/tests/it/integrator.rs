@@ -201,6 +201,37 @@ fn the_state_at_an_event_meets_the_tolerance() {
     }
 }
 
+/// RK4 locates events on its step map too: the stick-slip events of a Coulomb cycle at the
+/// default fixed step (2e-5 s) are at the times of a run at rtol 1e-12 to 1e-9 s, not at the
+/// end of the step that contains them (one regression put the inner contact's slide- a whole
+/// step, 2e-5 s, late). The inner contact comes to relative rest at the cycle's very end by
+/// design; whether rounding puts that crossing 1e-13 s before or after the end differs
+/// between the methods, so events within 1e-9 s of the end are not compared.
+#[test]
+fn rk4_stops_at_the_located_event() {
+    let spec = JobSpec::from_json(&example("utorque_forward_cycle.json"))
+        .unwrap()
+        .normalize()
+        .unwrap();
+    let mut rk4 = spec.clone();
+    rk4.integrator.method = capsubot_sim::spec::Method::Rk4;
+    let mut tight = spec;
+    tight.integrator.method = capsubot_sim::spec::Method::Dopri5;
+    tight.integrator.rtol = 1e-12;
+    tight.integrator.atol = 1e-15;
+    let (a, b) = (simulate(&rk4).unwrap(), simulate(&tight).unwrap());
+    let inside = |r: &capsubot_sim::SimResult| -> Vec<_> {
+        let end = r.summary.duration - 1e-9;
+        r.events.iter().filter(|e| e.t < end).cloned().collect()
+    };
+    let (a, b) = (inside(&a), inside(&b));
+    assert_eq!(a.len(), b.len());
+    assert!(a.len() >= 3, "the cycle has stick-slip events");
+    for (x, y) in a.iter().zip(&b) {
+        assert!((x.t - y.t).abs() < 1e-9, "{x:?} vs {y:?}");
+    }
+}
+
 /// y' = f(t, y) in state 0 only.
 struct Scalar<F: Fn(f64, f64) -> f64>(F);
 
