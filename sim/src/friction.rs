@@ -141,7 +141,8 @@ impl Law {
                 // Beyond r^2 = 38.5 + |F_s - F_c| / F_c (> 37.4 + ln(|F_s - F_c| / F_c) + 1)
                 // the decaying term is below e^-39.5 F_c, far under half an ulp of F_c: the
                 // sum is F_c exactly, so the exp (a third of a plant evaluation) is skipped
-                // without changing a bit.
+                // without changing a bit of the value. (In dual numbers the derivative it
+                // drops is below e^-39 |F_s - F_c| 2 |r| / v_s: nothing at these speeds.)
                 if r2.value() * fc > 38.5 * fc + (fs - fc).abs() {
                     return T::c(fc);
                 }
