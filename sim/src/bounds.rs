@@ -91,17 +91,19 @@ pub const TABLE: &[(&str, Bound)] = &[
     ("sensors.*.noise_sd, sensors.*.quantization", SENSOR_NOISE),
 ];
 
-/// Checks that `v` is finite and within `bound`, naming `path` otherwise.
-pub fn check(path: &str, v: f64, bound: Bound) -> Result<()> {
+/// Checks that `v` is finite and within `bound`, naming `path` otherwise. The path is
+/// formatted only for an error (`format_args!` at the call sites): normalizing a spec checks
+/// ~40 fields, and formatting each path on success was a few per cent of a small job.
+pub fn check(path: impl std::fmt::Display, v: f64, bound: Bound) -> Result<()> {
     if !v.is_finite() {
         return Err(SimError::invalid(
-            path,
+            path.to_string(),
             format!("must be a finite number, got {v}"),
         ));
     }
     if v < bound.lo || v > bound.hi {
         return Err(SimError::invalid(
-            path,
+            path.to_string(),
             format!(
                 "must be within [{}, {}] {}, got {v}",
                 num(bound.lo),

@@ -194,7 +194,7 @@ impl InputSpec {
             }
         }
         bounds::check(
-            &at(rows.len() - 1, 1),
+            at(rows.len() - 1, 1),
             rows[rows.len() - 1][1],
             bounds::DURATION,
         )?;
@@ -353,7 +353,7 @@ impl FrictionSpec {
         match self {
             FrictionSpec::None => {}
             FrictionSpec::Coulomb { mu, mu_static } => {
-                bounds::check(&format!("{path}.mu"), *mu, bounds::FRICTION_COEFFICIENT)?;
+                bounds::check(format_args!("{path}.mu"), *mu, bounds::FRICTION_COEFFICIENT)?;
                 let s = *mu_static.get_or_insert(*mu);
                 check_static(path, *mu, s)?;
             }
@@ -364,16 +364,16 @@ impl FrictionSpec {
                 delta,
                 viscous,
             } => {
-                bounds::check(&format!("{path}.mu"), *mu, bounds::FRICTION_COEFFICIENT)?;
+                bounds::check(format_args!("{path}.mu"), *mu, bounds::FRICTION_COEFFICIENT)?;
                 let s = *mu_static.get_or_insert(*mu);
                 check_static(path, *mu, s)?;
                 bounds::check(
-                    &format!("{path}.stribeck_velocity"),
+                    format_args!("{path}.stribeck_velocity"),
                     *stribeck_velocity,
                     bounds::STRIBECK_VELOCITY,
                 )?;
-                bounds::check(&format!("{path}.delta"), *delta, bounds::STRIBECK_DELTA)?;
-                bounds::check(&format!("{path}.viscous"), *viscous, bounds::VISCOUS)?;
+                bounds::check(format_args!("{path}.delta"), *delta, bounds::STRIBECK_DELTA)?;
+                bounds::check(format_args!("{path}.viscous"), *viscous, bounds::VISCOUS)?;
             }
             FrictionSpec::Lugre {
                 mu,
@@ -385,22 +385,26 @@ impl FrictionSpec {
                 z0,
             } => {
                 check_pos(&format!("{path}.mu"), *mu)?;
-                bounds::check(&format!("{path}.mu"), *mu, bounds::FRICTION_COEFFICIENT)?;
+                bounds::check(format_args!("{path}.mu"), *mu, bounds::FRICTION_COEFFICIENT)?;
                 let s = *mu_static.get_or_insert(*mu);
                 check_static(path, *mu, s)?;
                 bounds::check(
-                    &format!("{path}.stribeck_velocity"),
+                    format_args!("{path}.stribeck_velocity"),
                     *stribeck_velocity,
                     bounds::STRIBECK_VELOCITY,
                 )?;
                 bounds::check(
-                    &format!("{path}.sigma0"),
+                    format_args!("{path}.sigma0"),
                     *sigma0,
                     bounds::BRISTLE_STIFFNESS,
                 )?;
-                bounds::check(&format!("{path}.sigma1"), *sigma1, bounds::BRISTLE_DAMPING)?;
-                bounds::check(&format!("{path}.sigma2"), *sigma2, bounds::VISCOUS)?;
-                bounds::check(&format!("{path}.z0"), *z0, bounds::BRISTLE_DEFLECTION)?;
+                bounds::check(
+                    format_args!("{path}.sigma1"),
+                    *sigma1,
+                    bounds::BRISTLE_DAMPING,
+                )?;
+                bounds::check(format_args!("{path}.sigma2"), *sigma2, bounds::VISCOUS)?;
+                bounds::check(format_args!("{path}.z0"), *z0, bounds::BRISTLE_DEFLECTION)?;
             }
         }
         Ok(())
@@ -409,7 +413,7 @@ impl FrictionSpec {
 
 fn check_static(path: &str, mu: f64, mu_static: f64) -> Result<()> {
     bounds::check(
-        &format!("{path}.mu_static"),
+        format_args!("{path}.mu_static"),
         mu_static,
         bounds::FRICTION_COEFFICIENT,
     )?;
@@ -639,7 +643,7 @@ impl GridSpec {
         for (name, g) in [("small", self.small), ("big", self.big)] {
             let p = format!("{path}.{name}");
             for (i, v) in g.iter().enumerate() {
-                bounds::check(&format!("{p}[{i}]"), *v, bounds::ACCELERATION)?;
+                bounds::check(format_args!("{p}[{i}]"), *v, bounds::ACCELERATION)?;
             }
             if g[1] < g[0] {
                 return Err(SimError::invalid(
@@ -871,16 +875,16 @@ impl Default for IntegratorSpec {
 
 impl IntegratorSpec {
     pub fn normalize(&self, path: &str) -> Result<()> {
-        bounds::check(&format!("{path}.dt"), self.dt, bounds::TIME_STEP)?;
-        bounds::check(&format!("{path}.rtol"), self.rtol, bounds::RTOL)?;
-        bounds::check(&format!("{path}.atol"), self.atol, bounds::ATOL)?;
+        bounds::check(format_args!("{path}.dt"), self.dt, bounds::TIME_STEP)?;
+        bounds::check(format_args!("{path}.rtol"), self.rtol, bounds::RTOL)?;
+        bounds::check(format_args!("{path}.atol"), self.atol, bounds::ATOL)?;
         bounds::check(
-            &format!("{path}.max_step"),
+            format_args!("{path}.max_step"),
             self.max_step,
             bounds::TIME_STEP,
         )?;
         bounds::check(
-            &format!("{path}.output_dt"),
+            format_args!("{path}.output_dt"),
             self.output_dt,
             bounds::TIME_STEP,
         )?;
@@ -897,13 +901,17 @@ impl IntegratorSpec {
 impl PlantSpec {
     pub fn normalize(&mut self, path: &str) -> Result<()> {
         bounds::check(
-            &format!("{path}.capsule_mass"),
+            format_args!("{path}.capsule_mass"),
             self.capsule_mass,
             bounds::MASS,
         )?;
-        bounds::check(&format!("{path}.inner_mass"), self.inner_mass, bounds::MASS)?;
         bounds::check(
-            &format!("{path}.half_stroke"),
+            format_args!("{path}.inner_mass"),
+            self.inner_mass,
+            bounds::MASS,
+        )?;
+        bounds::check(
+            format_args!("{path}.half_stroke"),
             self.half_stroke,
             bounds::HALF_STROKE,
         )?;
@@ -925,7 +933,11 @@ impl PlantSpec {
                 ),
             ));
         }
-        bounds::check(&format!("{path}.gravity"), self.gravity, bounds::GRAVITY)?;
+        bounds::check(
+            format_args!("{path}.gravity"),
+            self.gravity,
+            bounds::GRAVITY,
+        )?;
         Ok(())
     }
 
@@ -950,9 +962,13 @@ impl PlantSpec {
 
 impl ActuatorSpec {
     pub fn normalize(&self, path: &str) -> Result<()> {
-        bounds::check(&format!("{path}.max_force"), self.max_force, bounds::FORCE)?;
         bounds::check(
-            &format!("{path}.max_acceleration"),
+            format_args!("{path}.max_force"),
+            self.max_force,
+            bounds::FORCE,
+        )?;
+        bounds::check(
+            format_args!("{path}.max_acceleration"),
             self.max_acceleration,
             bounds::ACCELERATION,
         )?;
@@ -981,7 +997,7 @@ pub(crate) fn check_accelerations(path: &str, profile: ProfileKind, acc: &[f64])
         ));
     }
     for (i, a) in acc.iter().enumerate() {
-        bounds::check(&format!("{path}[{i}]"), *a, bounds::ACCELERATION)?;
+        bounds::check(format_args!("{path}[{i}]"), *a, bounds::ACCELERATION)?;
     }
     Ok(())
 }
@@ -1038,7 +1054,7 @@ impl OperatingPoint {
             ),
             ("force", self.force, bounds::OPERATING_FORCE),
         ] {
-            bounds::check(&format!("{path}.{name}"), v, bound)?;
+            bounds::check(format_args!("{path}.{name}"), v, bound)?;
         }
         Ok(())
     }
@@ -1078,7 +1094,7 @@ pub struct LinearComparisonSpec {
 impl LinearComparisonSpec {
     fn normalize(&self, path: &str, friction: &FrictionPair) -> Result<()> {
         bounds::check(
-            &format!("{path}.sharpness"),
+            format_args!("{path}.sharpness"),
             self.sharpness,
             bounds::SHARPNESS,
         )?;
@@ -1132,12 +1148,12 @@ impl JobSpec {
         ] {
             if let Some(sn) = sensor {
                 bounds::check(
-                    &format!("sensors.{name}.noise_sd"),
+                    format_args!("sensors.{name}.noise_sd"),
                     sn.noise_sd,
                     bounds::SENSOR_NOISE,
                 )?;
                 bounds::check(
-                    &format!("sensors.{name}.quantization"),
+                    format_args!("sensors.{name}.quantization"),
                     sn.quantization,
                     bounds::SENSOR_NOISE,
                 )?;
@@ -1236,7 +1252,7 @@ impl JobSpec {
                 }
                 for (i, [t, x]) in w.iter().enumerate() {
                     check_finite(&format!("path.waypoints[{i}][0]"), *t)?;
-                    bounds::check(&format!("path.waypoints[{i}][1]"), *x, bounds::POSITION)?;
+                    bounds::check(format_args!("path.waypoints[{i}][1]"), *x, bounds::POSITION)?;
                 }
                 if w[0][0] != 0.0 {
                     return Err(SimError::invalid(
@@ -1305,8 +1321,13 @@ impl JobSpec {
 /// SHA-256 of a value's serde_json text (struct fields in declaration order, no maps).
 pub fn hash_json<T: Serialize>(value: &T) -> String {
     let bytes = serde_json::to_vec(value).expect("specs always serialize");
-    let digest = Sha256::digest(&bytes);
-    digest.iter().map(|b| format!("{b:02x}")).collect()
+    const HEX: &[u8; 16] = b"0123456789abcdef";
+    let mut hex = String::with_capacity(64);
+    for b in Sha256::digest(&bytes) {
+        hex.push(char::from(HEX[usize::from(b >> 4)]));
+        hex.push(char::from(HEX[usize::from(b & 15)]));
+    }
+    hex
 }
 
 /// Deserializes one JSON document (nothing but whitespace after it), naming the JSON path of
