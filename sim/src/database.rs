@@ -67,12 +67,14 @@ impl DatabaseSpec {
         Ok(self)
     }
 
-    /// Key of the database: the hash of what determines its rows. Analytic rows depend on
-    /// neither the inner friction nor the integrator, so those are left out of the key.
+    /// Key of the database: the hash of what determines its rows. No row depends on the
+    /// inner friction (analytic rows ignore it, simulated rows run the ideal drive, under
+    /// which it does not move the shell) and analytic rows not on the integrator, so those
+    /// are left out of the key.
     pub fn key(&self) -> String {
         let mut k = self.clone();
+        k.friction.inner = FrictionSpec::None;
         if k.source == DatabaseSource::Analytic {
-            k.friction.inner = FrictionSpec::None;
             k.integrator = IntegratorSpec::default();
         }
         spec::hash_json(&k)
@@ -210,7 +212,7 @@ fn analytic_row(
     }
 }
 
-/// One cycle with the spec's friction models, ideal drive, from rest; with its steps.
+/// One cycle with the spec's ground friction, ideal drive, from rest; with its steps.
 fn simulated_row(
     spec: &DatabaseSpec,
     dp: &DesignPlant,
@@ -226,7 +228,14 @@ fn simulated_row(
     let job = JobSpec {
         name: String::new(),
         plant: spec.plant.clone(),
-        friction: spec.friction.clone(),
+        // Under the ideal drive the inner friction cancels from the shell's equation
+        // (M a_M = -m a_d - f_g, model.rs), and a row reads only the shell and x_m - x_M: the
+        // inner contact would cost steps (a stiff LuGre bristle, stick-slip events) and
+        // change nothing the row keeps.
+        friction: FrictionPair {
+            ground: spec.friction.ground.clone(),
+            inner: FrictionSpec::None,
+        },
         actuator: spec.actuator.clone(),
         path: None,
         motion: Some(vec![MotionBlock {

@@ -196,7 +196,7 @@ pub struct Integrator {
     rodas: [State; 6],
     /// RODAS4: the Jacobian and time derivative of the right-hand side at the current step's
     /// start, reused by every trial and root-finding step from that point.
-    jacobian: Option<Box<Linearization>>,
+    jacobian: Option<Linearization>,
     switch: Switch,
 }
 
@@ -312,7 +312,7 @@ impl Integrator {
             Dense::Rodas4 => {
                 let rho = self
                     .jacobian
-                    .as_deref()
+                    .as_ref()
                     .map_or(f64::INFINITY, spectral_radius);
                 // The step RODAS4 proposes next, against the explicit stability bound.
                 if self.h * rho < NONSTIFF_H_LAMBDA {
@@ -561,9 +561,9 @@ impl Integrator {
                 atol,
                 max_step,
             }) => {
-                let (lin, evaluations) = linearize(ode, t, y, self.k1);
-                self.jacobian = Some(Box::new(lin));
-                self.stats.evaluations += evaluations;
+                // In place: the record is a kilobyte, rebuilt every implicit step.
+                let lin = self.jacobian.get_or_insert_with(Linearization::zero);
+                self.stats.evaluations += linearize(ode, t, y, self.k1, lin);
                 let mut rejected_last = false;
                 loop {
                     let hp = self.h.min(max_step);
@@ -573,7 +573,7 @@ impl Integrator {
                     } else {
                         (hp, t + hp)
                     };
-                    let lin = self.jacobian.as_deref().expect("set above");
+                    let lin = self.jacobian.as_ref().expect("set above");
                     let step = rodas4_step(ode, t, y, lin, h, &mut self.rodas);
                     self.stats.evaluations += 5;
                     let err = match &step {
@@ -644,7 +644,7 @@ impl Integrator {
                 Some((y1, err))
             }
             Active::Rodas4(Control { rtol, atol, .. }) => {
-                let lin = self.jacobian.as_deref().expect("set by the step");
+                let lin = self.jacobian.as_ref().expect("set by the step");
                 self.stats.evaluations += 5;
                 let y1 = rodas4_step(ode, t, y, lin, s, &mut self.rodas)?;
                 Some((y1, rodas4_error(y, &y1, &self.rodas[5], rtol, atol)))
@@ -732,7 +732,7 @@ impl Integrator {
     /// One step of the method without error control (used inside root finding): for
     /// Dormand-Prince the 5th-order solution from the step's first stage (five evaluations).
     fn single_step(&mut self, ode: &impl Ode, t: f64, y: &State, h: f64) -> State {
-        if let (Active::Rodas4(_), Some(lin)) = (self.active(), self.jacobian.as_deref()) {
+        if let (Active::Rodas4(_), Some(lin)) = (self.active(), self.jacobian.as_ref()) {
             // Its own stages: the accepted step's are still needed for the dense output.
             let mut scratch = [[0.0; N]; 6];
             self.stats.evaluations += 5;
@@ -1028,8 +1028,9 @@ fn spectral_radius_of<const M: usize>(j: &[State; N]) -> f64 {
 struct Factored {
     /// LU factors of W_RR in place (unit lower triangle below the diagonal), rows permuted.
     lu: [State; N],
-    /// Row permutation of partial pivoting: row a of `lu` is row `perm[a]` of W_RR.
-    perm: [usize; N],
+    /// Row permutation of partial pivoting composed with the read states: row a of `lu` is
+    /// the equation of state `src[a]` (one lookup a row in each solve instead of two).
+    src: [usize; N],
     /// gamma h [s].
     gh: f64,
 }
@@ -1049,7 +1050,12 @@ impl Factored {
             7 => lu_of::<7>(&lin.jrr, gh),
             _ => lu_of::<N>(&lin.jrr, gh),
         };
-        lu.map(|(lu, perm)| Factored { lu, perm, gh })
+        let (lu, perm) = lu?;
+        let mut src = [0; N];
+        for (s, &p) in src.iter_mut().zip(&perm[..lin.n_read]) {
+            *s = lin.read[p];
+        }
+        Some(Factored { lu, src, gh })
     }
 
     /// x with W x = b.
@@ -1072,7 +1078,7 @@ impl Factored {
         let r = &lin.read;
         let mut z = [0.0; M];
         for a in 0..M {
-            let mut acc = b[r[self.perm[a]]];
+            let mut acc = b[self.src[a]];
             for c in 0..a {
                 acc -= self.lu[a][c] * z[c];
             }
@@ -1140,62 +1146,71 @@ fn lu_of<const M: usize>(jrr: &[State; N], gh: f64) -> Option<([State; N], [usiz
 /// sqrt(eps max(1e-5, |x|))), and the evaluations spent: one for f(t, y) unless `f0` is it
 /// (the previous step's evaluation at its end), plus one per argument the right-hand side
 /// reads (the other columns are exactly zero).
-fn linearize(ode: &impl Ode, t: f64, y: &State, f0: Option<State>) -> (Linearization, u64) {
+fn linearize(ode: &impl Ode, t: f64, y: &State, f0: Option<State>, lin: &mut Linearization) -> u64 {
     let reads = ode.reads();
-    let (f0, mut evaluations) = match f0 {
-        Some(f0) => (f0, 0),
-        None => (ode.rhs(t, y), 1),
-    };
-    let mut jy = [[0.0; N]; N];
-    let (mut read, mut n_read, mut unread, mut n_unread) = ([0; N], 0, [0; N], 0);
-    for j in 0..N {
-        if !reads.states[j] {
-            unread[n_unread] = j;
-            n_unread += 1;
-            continue;
+    let mut evaluations = 0;
+    lin.f0 = match f0 {
+        Some(f0) => f0,
+        None => {
+            evaluations += 1;
+            ode.rhs(t, y)
         }
-        read[n_read] = j;
-        n_read += 1;
+    };
+    let f0 = &lin.f0;
+    let (mut n_read, mut n_unread) = (0, 0);
+    for j in 0..N {
+        if reads.states[j] {
+            lin.read[n_read] = j;
+            n_read += 1;
+        } else {
+            lin.unread[n_unread] = j;
+            n_unread += 1;
+        }
+    }
+    lin.n_read = n_read;
+    // Column b of df/dy: row a of `jrr` is the read state read[a], row c of `jur` unread[c].
+    for b in 0..n_read {
+        let j = lin.read[b];
         evaluations += 1;
         let d = (EPS * y[j].abs().max(1e-5)).sqrt();
         let mut yp = *y;
         yp[j] += d;
         let d = yp[j] - y[j];
         let fp = ode.rhs(t, &yp);
-        for i in 0..N {
-            jy[i][n_read - 1] = (fp[i] - f0[i]) / d;
+        for a in 0..n_read {
+            let i = lin.read[a];
+            lin.jrr[a][b] = (fp[i] - f0[i]) / d;
+        }
+        for c in 0..n_unread {
+            let i = lin.unread[c];
+            lin.jur[c][b] = (fp[i] - f0[i]) / d;
         }
     }
-    let mut ft = [0.0; N];
+    lin.ft = [0.0; N];
     if reads.time {
         evaluations += 1;
         let dt = (EPS * t.abs().max(1e-5)).sqrt();
         let tp = t + dt;
         let fp = ode.rhs(tp, y);
         for i in 0..N {
-            ft[i] = (fp[i] - f0[i]) / (tp - t);
+            lin.ft[i] = (fp[i] - f0[i]) / (tp - t);
         }
     }
-    // Rows in the read / unread order (jy's columns are already the read ones, compacted).
-    let (mut jrr, mut jur) = ([[0.0; N]; N], [[0.0; N]; N]);
-    for (row, &i) in jrr.iter_mut().zip(&read[..n_read]) {
-        *row = jy[i];
-    }
-    for (row, &i) in jur.iter_mut().zip(&unread[..n_unread]) {
-        *row = jy[i];
-    }
-    (
+    evaluations
+}
+
+impl Linearization {
+    fn zero() -> Linearization {
         Linearization {
-            f0,
-            ft,
-            read,
-            n_read,
-            unread,
-            jrr,
-            jur,
-        },
-        evaluations,
-    )
+            f0: [0.0; N],
+            ft: [0.0; N],
+            read: [0; N],
+            n_read: 0,
+            unread: [0; N],
+            jrr: [[0.0; N]; N],
+            jur: [[0.0; N]; N],
+        }
+    }
 }
 
 /// RODAS4's coefficients (Hairer & Wanner, Solving ODEs II, and rodas.f) in the transformed
@@ -1281,44 +1296,64 @@ fn rodas4_step(
     k: &mut [State; 6],
 ) -> Option<State> {
     let w = Factored::new(lin, h)?;
-    for s in 0..6 {
-        let mut ys = *y;
-        for (j, kj) in k.iter().enumerate().take(s) {
-            for i in 0..N {
-                ys[i] += R_A[s][j] * kj[i];
-            }
-        }
-        let f = if s == 0 {
-            lin.f0
-        } else {
-            ode.rhs(t + R_ALPHA[s] * h, &ys)
-        };
-        let mut c = [0.0; 5];
-        for (j, cj) in c.iter_mut().enumerate().take(s) {
-            *cj = R_C[s][j] / h;
-        }
-        let dh = h * R_D[s];
-        let mut b = [0.0; N];
-        for i in 0..N {
-            let mut acc = f[i] + dh * lin.ft[i];
-            for (j, kj) in k.iter().enumerate().take(s) {
-                acc += c[j] * kj[i];
-            }
-            b[i] = acc;
-        }
-        k[s] = w.solve(lin, &b);
-    }
+    rodas4_stage::<0>(ode, t, y, lin, &w, h, k);
+    rodas4_stage::<1>(ode, t, y, lin, &w, h, k);
+    rodas4_stage::<2>(ode, t, y, lin, &w, h, k);
+    rodas4_stage::<3>(ode, t, y, lin, &w, h, k);
+    rodas4_stage::<4>(ode, t, y, lin, &w, h, k);
+    rodas4_stage::<5>(ode, t, y, lin, &w, h, k);
     // Stiffly accurate: y1 is the last stage's argument plus K6.
-    let mut y1 = *y;
-    for (j, kj) in k.iter().enumerate().take(5) {
-        for i in 0..N {
-            y1[i] += R_A[5][j] * kj[i];
-        }
-    }
+    let mut y1 = stage_argument::<5>(y, k);
     for i in 0..N {
         y1[i] += k[5][i];
     }
     Some(y1)
+}
+
+/// Stage S of [`rodas4_step`]: K_S from the stages before it. S is a constant so that the
+/// sums over the earlier stages unroll (they were a third of RODAS4's own instructions as
+/// loops of run-time length).
+#[inline(always)]
+fn rodas4_stage<const S: usize>(
+    ode: &impl Ode,
+    t: f64,
+    y: &State,
+    lin: &Linearization,
+    w: &Factored,
+    h: f64,
+    k: &mut [State; 6],
+) {
+    let f = if S == 0 {
+        lin.f0
+    } else {
+        ode.rhs(t + R_ALPHA[S] * h, &stage_argument::<S>(y, k))
+    };
+    let mut c = [0.0; 5];
+    for j in 0..S {
+        c[j] = R_C[S][j] / h;
+    }
+    let dh = h * R_D[S];
+    let mut b = [0.0; N];
+    for i in 0..N {
+        let mut acc = f[i] + dh * lin.ft[i];
+        for j in 0..S {
+            acc += c[j] * k[j][i];
+        }
+        b[i] = acc;
+    }
+    k[S] = w.solve(lin, &b);
+}
+
+/// y + sum_{j < S} A[S][j] K_j, summed in the order of j.
+#[inline(always)]
+fn stage_argument<const S: usize>(y: &State, k: &[State; 6]) -> State {
+    let mut ys = *y;
+    for j in 0..S {
+        for i in 0..N {
+            ys[i] += R_A[S][j] * k[j][i];
+        }
+    }
+    ys
 }
 
 /// RODAS4's error norm of a step y -> y1 whose last stage is `k6` (the embedded estimate of

@@ -46,6 +46,88 @@ fn canonical_lugre_triangle_is_tracked_within_a_millimetre() {
     assert!(tr.final_error.abs() < 1e-3 && tr.rms_error < 1e-3, "{tr:?}");
 }
 
+/// Under the ideal drive the inner friction is internal: the shell obeys
+/// (M + m) a_M = -m a_r - f_g whatever the inner contact does (and the simulated database
+/// leans on this to leave it out). Checked on the unscaled, stiff LuGre inner contact
+/// (sigma0 = 1e5 N/m) against a frictionless one and a Coulomb one: the shell's samples agree
+/// to 1e-9 m (the integrators' tolerance), while the actuator force, which does carry the
+/// inner friction, differs by at least its Coulomb level. Then the simulated database rows
+/// of the canonical triangle equal a whole cycle run with both contacts, to 1e-9 m.
+#[test]
+fn the_inner_friction_does_not_move_the_shell_under_an_ideal_drive() {
+    let triangle = JobSpec::from_json(&example("canonical_lugre_triangle.json")).unwrap();
+    let cycle = |inner: FrictionSpec, accelerations: Vec<f64>, design| {
+        let mut spec = triangle.clone();
+        spec.path = None;
+        spec.friction.inner = inner;
+        spec.controller.law = ControlLaw::Ideal;
+        spec.motion = Some(vec![MotionBlock {
+            profile: ProfileKind::UtorqueForward,
+            accelerations,
+            cycles: 1,
+            design,
+        }]);
+        simulate(&spec).unwrap()
+    };
+    let stiff = FrictionSpec::Lugre {
+        mu: 0.2,
+        mu_static: Some(0.3),
+        stribeck_velocity: 1e-3,
+        sigma0: 1e5,
+        sigma1: 316.0,
+        sigma2: 0.4,
+        z0: 0.0,
+    };
+    let coulomb = FrictionSpec::Coulomb {
+        mu: 0.2,
+        mu_static: None,
+    };
+    let acc = vec![2.5, 21.0, 21.0, 2.5];
+    let free = cycle(FrictionSpec::None, acc.clone(), None);
+    let inner_fc = 0.2 * triangle.plant.inner_mass * 9.81;
+    for inner in [stiff, coulomb] {
+        let r = cycle(inner, acc.clone(), None);
+        assert_eq!(r.series.t, free.series.t);
+        let dx = r
+            .series
+            .capsule_position
+            .iter()
+            .zip(&free.series.capsule_position)
+            .map(|(a, b)| (a - b).abs())
+            .fold(0.0, f64::max);
+        assert!(
+            dx < 1e-9,
+            "the shell moved by {dx:e} m with the inner friction"
+        );
+        let df = r
+            .series
+            .force
+            .iter()
+            .zip(&free.series.force)
+            .map(|(a, b)| (a - b).abs())
+            .fold(0.0, f64::max);
+        assert!(
+            df > 0.9 * inner_fc,
+            "the inner friction is not acting: force difference {df:e} N"
+        );
+    }
+    let db = capsubot_sim::database::build(&capsubot_sim::database::DatabaseSpec::for_job(
+        &triangle.clone().normalize().unwrap(),
+    ))
+    .unwrap();
+    let rows: Vec<_> = db.utorque.iter().filter(|r| r.feasible).collect();
+    assert!(rows.len() > 10);
+    for row in [rows[0], rows[rows.len() / 2], rows[rows.len() - 1]] {
+        let r = cycle(
+            triangle.friction.inner.clone(),
+            row.accelerations.clone(),
+            Some(db.design),
+        );
+        let d = r.summary.final_state.capsule_position - row.displacement;
+        assert!(d.abs() < 1e-9, "row {row:?}: {d:e} m");
+    }
+}
+
 /// A path that stays put is held: no cycles, the capsule does not move.
 #[test]
 fn a_still_path_is_held() {
