@@ -14,6 +14,7 @@
 
 use crate::error::{Result, SimError};
 use crate::model::{Guards, N, N_CONTROLLED, NG, Reads, State};
+use crate::scalar::{Jet, Scalar};
 
 /// A smooth right-hand side with guards, valid between two events.
 pub trait Ode {
@@ -29,7 +30,18 @@ pub trait Ode {
     fn reads(&self) -> Reads {
         Reads::ALL
     }
+    /// `rhs` in jets whose K directions the caller seeds (the read states, then the time):
+    /// the exact columns of df/dy and df/dt in one evaluation. `None`, the default: RODAS4
+    /// takes forward differences instead.
+    fn rhs_jet<const K: usize>(&self, _t: Jet<K>, _y: &[Jet<K>; N]) -> Option<[Jet<K>; N]> {
+        None
+    }
 }
+
+/// The most directions a Jacobian is taken in jets: the most arguments the plant's
+/// right-hand side reads (v_M, v_m, both bristles and x_m, and the time; `Plant::reads`).
+/// Beyond it, forward differences.
+const JET: usize = 6;
 
 /// Integration method and its parameters.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -1148,15 +1160,6 @@ fn lu_of<const M: usize>(jrr: &[State; N], gh: f64) -> Option<([State; N], [usiz
 /// reads (the other columns are exactly zero).
 fn linearize(ode: &impl Ode, t: f64, y: &State, f0: Option<State>, lin: &mut Linearization) -> u64 {
     let reads = ode.reads();
-    let mut evaluations = 0;
-    lin.f0 = match f0 {
-        Some(f0) => f0,
-        None => {
-            evaluations += 1;
-            ode.rhs(t, y)
-        }
-    };
-    let f0 = &lin.f0;
     let (mut n_read, mut n_unread) = (0, 0);
     for j in 0..N {
         if reads.states[j] {
@@ -1168,6 +1171,18 @@ fn linearize(ode: &impl Ode, t: f64, y: &State, f0: Option<State>, lin: &mut Lin
         }
     }
     lin.n_read = n_read;
+    if let Some(evaluations) = linearize_in_jets(ode, t, y, f0, reads.time, lin) {
+        return evaluations;
+    }
+    let mut evaluations = 0;
+    lin.f0 = match f0 {
+        Some(f0) => f0,
+        None => {
+            evaluations += 1;
+            ode.rhs(t, y)
+        }
+    };
+    let f0 = &lin.f0;
     // Column b of df/dy: row a of `jrr` is the read state read[a], row c of `jur` unread[c].
     for b in 0..n_read {
         let j = lin.read[b];
@@ -1197,6 +1212,64 @@ fn linearize(ode: &impl Ode, t: f64, y: &State, f0: Option<State>, lin: &mut Lin
         }
     }
     evaluations
+}
+
+/// [`linearize`] from one evaluation in jets (the read states' and the time's columns,
+/// exact) when the right-hand side offers it and reads at most [`JET`] arguments; the
+/// evaluations spent (one), or `None` for the differences. `lin`'s read and unread states
+/// are set.
+fn linearize_in_jets(
+    ode: &impl Ode,
+    t: f64,
+    y: &State,
+    f0: Option<State>,
+    time: bool,
+    lin: &mut Linearization,
+) -> Option<u64> {
+    // As many directions as arguments: a jet's cost grows with its length.
+    match lin.n_read + usize::from(time) {
+        0 | 1 => jets::<1>(ode, t, y, f0, time, lin),
+        2 => jets::<2>(ode, t, y, f0, time, lin),
+        3 => jets::<3>(ode, t, y, f0, time, lin),
+        4 => jets::<4>(ode, t, y, f0, time, lin),
+        5 => jets::<5>(ode, t, y, f0, time, lin),
+        JET => jets::<JET>(ode, t, y, f0, time, lin),
+        _ => None,
+    }
+}
+
+/// [`linearize_in_jets`] in jets of K directions (K >= the read states plus the time).
+fn jets<const K: usize>(
+    ode: &impl Ode,
+    t: f64,
+    y: &State,
+    f0: Option<State>,
+    time: bool,
+    lin: &mut Linearization,
+) -> Option<u64> {
+    let n_read = lin.n_read;
+    let tj = if time {
+        Jet::variable(t, n_read)
+    } else {
+        Jet::c(t)
+    };
+    let mut yj = y.map(Jet::<K>::c);
+    for (b, &j) in lin.read[..n_read].iter().enumerate() {
+        yj[j] = Jet::variable(y[j], b);
+    }
+    let fj = ode.rhs_jet(tj, &yj)?;
+    // The value parts are the plain evaluation, bit for bit: the given f0 is the same.
+    lin.f0 = f0.unwrap_or_else(|| fj.map(|x| x.re));
+    for a in 0..n_read {
+        lin.jrr[a][..n_read].copy_from_slice(&fj[lin.read[a]].du[..n_read]);
+    }
+    for c in 0..N - n_read {
+        lin.jur[c][..n_read].copy_from_slice(&fj[lin.unread[c]].du[..n_read]);
+    }
+    for i in 0..N {
+        lin.ft[i] = if time { fj[i].du[n_read] } else { 0.0 };
+    }
+    Some(1)
 }
 
 impl Linearization {

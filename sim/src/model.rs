@@ -11,6 +11,7 @@
 //! the actuator and the inner friction are internal.
 
 use crate::friction::Law;
+use crate::scalar::Scalar;
 use crate::spec::Compensation;
 
 /// Number of continuous states.
@@ -123,20 +124,30 @@ pub struct Input {
 impl Input {
     /// Desired IM (position, velocity, acceleration) at t.
     pub fn inner(&self, t: f64) -> (f64, f64, f64) {
-        let s = t - self.t0;
+        self.inner_at(t)
+    }
+
+    /// [`Input::inner`] over any [`Scalar`] time.
+    fn inner_at<T: Scalar>(&self, t: T) -> (T, T, T) {
+        let s = t - T::c(self.t0);
         (
-            self.x + self.v * s + 0.5 * self.a * s * s,
-            self.v + self.a * s,
-            self.a,
+            T::c(self.x) + T::c(self.v) * s + T::c(0.5 * self.a) * s * s,
+            T::c(self.v) + T::c(self.a) * s,
+            T::c(self.a),
         )
     }
 
     /// Nominal shell (position, velocity) at t.
     pub fn shell(&self, t: f64) -> (f64, f64) {
-        let s = t - self.t0;
+        self.shell_at(t)
+    }
+
+    /// [`Input::shell`] over any [`Scalar`] time.
+    fn shell_at<T: Scalar>(&self, t: T) -> (T, T) {
+        let s = t - T::c(self.t0);
         (
-            self.shell_x + self.shell_v * s + 0.5 * self.shell_a * s * s,
-            self.shell_v + self.shell_a * s,
+            T::c(self.shell_x) + T::c(self.shell_v) * s + T::c(0.5 * self.shell_a) * s * s,
+            T::c(self.shell_v) + T::c(self.shell_a) * s,
         )
     }
 }
@@ -151,23 +162,24 @@ pub struct Resolution {
     pub violation: f64,
 }
 
-/// Everything the dynamics compute at one point, beyond the derivative.
-#[derive(Debug, Clone, Copy, PartialEq, Default)]
-pub struct Eval {
+/// Everything the dynamics compute at one point, beyond the derivative; over `f64`, or over
+/// jets for the Jacobian.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Eval<T = f64> {
     /// Shell and IM accelerations [m/s^2].
-    pub a_shell: f64,
-    pub a_inner: f64,
+    pub a_shell: T,
+    pub a_inner: T,
     /// Actuator force after saturation [N], and before it.
-    pub force: f64,
-    pub raw_force: f64,
+    pub force: T,
+    pub raw_force: T,
     /// Ground friction on the shell [N] (the required force when stuck).
-    pub f_ground: f64,
+    pub f_ground: T,
     /// Inner friction on the IM [N] (its known part when coupled).
-    pub f_inner: f64,
+    pub f_inner: T,
     /// Constraint force of the IM on the shell while coupled [N].
-    pub q: f64,
-    pub zg_dot: f64,
-    pub zi_dot: f64,
+    pub q: T,
+    pub zg_dot: T,
+    pub zi_dot: T,
 }
 
 /// The arguments a right-hand side depends on (see [`Plant::reads`]).
@@ -219,25 +231,31 @@ fn sign(x: f64) -> i8 {
 impl Plant {
     /// Friction parts that are functions of the state for these modes:
     /// (f_g, z_g', f_i, z_i'). Stuck contacts contribute 0 (their force is a constraint).
-    fn state_frictions(&self, y: &State, modes: &Modes) -> (f64, f64, f64, f64) {
+    #[inline(always)]
+    fn state_frictions<T: Scalar>(&self, y: &[T; N], modes: &Modes) -> (T, T, T, T) {
         let vr = y[VI] - y[VM];
+        let zero = T::c(0.0);
+        // lugre_with / sliding with |v| as `lugre` / `sliding_force` compute it.
         let (fg, zg) = match modes.ground {
-            Contact::Smooth => self.ground.lugre(y[VM], y[ZG]),
-            Contact::Slide(d) => (self.ground.sliding_force(y[VM], f64::from(d)), 0.0),
-            Contact::Stick => (0.0, 0.0),
+            Contact::Smooth => self.ground.lugre_with(y[VM], y[VM].abs(), y[ZG]),
+            Contact::Slide(d) => (
+                self.ground.sliding(y[VM], y[VM].abs(), T::c(f64::from(d))),
+                zero,
+            ),
+            Contact::Stick => (zero, zero),
         };
         let (fi, zi) = match modes.inner {
-            Contact::Smooth => self.inner.lugre(vr, y[ZI]),
-            Contact::Slide(d) => (self.inner.sliding_force(vr, f64::from(d)), 0.0),
-            Contact::Stick => (0.0, 0.0),
+            Contact::Smooth => self.inner.lugre_with(vr, vr.abs(), y[ZI]),
+            Contact::Slide(d) => (self.inner.sliding(vr, vr.abs(), T::c(f64::from(d))), zero),
+            Contact::Stick => (zero, zero),
         };
         (fg, zg, fi, zi)
     }
 
     /// Unsaturated control force [N] of a force drive: the held command, or the law.
-    fn control_force(&self, t: f64, y: &State, input: &Input, f_inner_model: f64) -> f64 {
+    fn control_force<T: Scalar>(&self, t: T, y: &[T; N], input: &Input, f_inner_model: T) -> T {
         match input.held {
-            Some(f) => f,
+            Some(f) => T::c(f),
             None => self.law(t, y[XI], y[VI], input, f_inner_model),
         }
     }
@@ -251,7 +269,7 @@ impl Plant {
     }
 
     /// The control law (4.21) at IM position `x` [m] and velocity `v` [m/s].
-    fn law(&self, t: f64, x: f64, v: f64, input: &Input, f_inner_model: f64) -> f64 {
+    fn law<T: Scalar>(&self, t: T, x: T, v: T, input: &Input, f_inner_model: T) -> T {
         let Drive::Force {
             feedback,
             k1,
@@ -259,83 +277,96 @@ impl Plant {
             compensation,
         } = self.drive
         else {
-            return 0.0;
+            return T::c(0.0);
         };
-        let (xd, vd, ad) = input.inner(t);
+        let (xd, vd, ad) = input.inner_at(t);
         let beta = match compensation {
-            Compensation::None => 0.0,
+            Compensation::None => T::c(0.0),
             Compensation::Feedforward => {
-                let (_, sv) = input.shell(t);
+                let (_, sv) = input.shell_at(t);
                 feedforward_friction(&self.inner, vd - sv, input.ff_dir)
             }
             Compensation::Model => f_inner_model,
         };
         let tau = if feedback {
-            ad - k1 * (v - vd) - k2 * (x - xd)
+            ad - T::c(k1) * (v - vd) - T::c(k2) * (x - xd)
         } else {
             ad
         };
-        self.inner_mass * tau + beta
+        T::c(self.inner_mass) * tau + beta
     }
 
     /// Accelerations and forces at (t, y) in the given modes.
     #[inline(always)]
-    pub fn evaluate(&self, t: f64, y: &State, modes: &Modes, input: &Input) -> Eval {
+    pub fn evaluate<T: Scalar>(&self, t: T, y: &[T; N], modes: &Modes, input: &Input) -> Eval<T> {
         let (mm, m) = (self.shell_mass, self.inner_mass);
+        let zero = T::c(0.0);
         let (fg, zg_dot, fi, zi_dot) = self.state_frictions(y, modes);
         let ground_stuck = modes.ground == Contact::Stick;
         let mut ev = Eval {
-            f_inner: fi,
+            a_shell: zero,
+            a_inner: zero,
+            force: zero,
+            raw_force: zero,
             f_ground: fg,
+            f_inner: fi,
+            q: zero,
             zg_dot,
             zi_dot,
-            ..Eval::default()
         };
         match self.drive {
             Drive::Ideal => {
-                let ad = input.a;
-                ev.force = m * ad + fi;
+                let ad = T::c(input.a);
+                ev.force = T::c(m) * ad + fi;
                 ev.raw_force = ev.force;
                 if modes.stop == 0 {
                     // The inner friction cancels from the shell's equation: M a_M = -m a_d - f_g.
                     ev.a_inner = ad;
                     if ground_stuck {
-                        ev.f_ground = -m * ad;
+                        ev.f_ground = T::c(-m) * ad;
                     } else {
-                        ev.a_shell = (-m * ad - fg) / mm;
+                        ev.a_shell = (T::c(-m) * ad - fg) / T::c(mm);
                     }
                 } else {
                     // Locked against a stop: the pair moves as one body under ground friction,
                     // and the stop carries what the drive pushes beyond that.
-                    let a = if ground_stuck { 0.0 } else { -fg / (mm + m) };
+                    let a = if ground_stuck {
+                        zero
+                    } else {
+                        -fg / T::c(mm + m)
+                    };
                     if ground_stuck {
-                        ev.f_ground = 0.0;
+                        ev.f_ground = zero;
                     }
                     ev.a_inner = a;
                     ev.a_shell = a;
-                    ev.q = m * (ad - a);
+                    ev.q = T::c(m) * (ad - a);
                 }
             }
             Drive::Force { .. } => {
                 ev.raw_force = self.control_force(t, y, input, fi);
                 ev.force = match modes.sat {
                     0 => ev.raw_force,
-                    s => f64::from(s) * self.max_force,
+                    s => T::c(f64::from(s) * self.max_force),
                 };
                 let coupled = modes.inner == Contact::Stick || modes.stop != 0;
                 if !coupled {
-                    ev.a_inner = (ev.force - fi) / m;
+                    ev.a_inner = (ev.force - fi) / T::c(m);
                     if ground_stuck {
                         ev.f_ground = -ev.force + fi;
                     } else {
-                        ev.a_shell = (-ev.force + fi - fg) / mm;
+                        ev.a_shell = (-ev.force + fi - fg) / T::c(mm);
                     }
                 } else {
-                    let a = if ground_stuck { 0.0 } else { -fg / (mm + m) };
+                    let a = if ground_stuck {
+                        zero
+                    } else {
+                        -fg / T::c(mm + m)
+                    };
                     if ground_stuck {
-                        ev.f_ground = 0.0;
+                        ev.f_ground = zero;
                     }
-                    ev.q = ev.force - fi - m * a;
+                    ev.q = ev.force - fi - T::c(m) * a;
                     ev.a_inner = a;
                     ev.a_shell = a;
                 }
@@ -344,9 +375,16 @@ impl Plant {
         ev
     }
 
-    /// Time derivative of the state, and the evaluation it came from.
+    /// Time derivative of the state, and the evaluation it came from; over `f64`, or over
+    /// jets for the exact Jacobian (the value parts are the `f64` evaluation, bit for bit).
     #[inline(always)]
-    pub fn rhs(&self, t: f64, y: &State, modes: &Modes, input: &Input) -> (State, Eval) {
+    pub fn rhs<T: Scalar>(
+        &self,
+        t: T,
+        y: &[T; N],
+        modes: &Modes,
+        input: &Input,
+    ) -> ([T; N], Eval<T>) {
         let ev = self.evaluate(t, y, modes, input);
         let power = ev.force * (y[VI] - y[VM]);
         let dy = [
@@ -624,13 +662,13 @@ impl Plant {
 
 /// Friction the feed-forward compensation (4.18) expects at desired relative velocity v
 /// [m/s] moving in direction `dir`: the contact's steady-state force.
-pub fn feedforward_friction(law: &Law, v: f64, dir: f64) -> f64 {
+pub fn feedforward_friction<T: Scalar>(law: &Law, v: T, dir: f64) -> T {
     if dir == 0.0 {
-        return 0.0;
+        return T::c(0.0);
     }
     match *law {
-        Law::None => 0.0,
-        Law::Coulomb { .. } | Law::Stribeck { .. } => law.sliding_force(v, dir),
-        Law::Lugre { s2, .. } => dir * law.lugre_g(v) + s2 * v,
+        Law::None => T::c(0.0),
+        Law::Coulomb { .. } | Law::Stribeck { .. } => law.sliding(v, v.abs(), T::c(dir)),
+        Law::Lugre { s2, .. } => T::c(dir) * law.lugre_g(v) + T::c(s2) * v,
     }
 }

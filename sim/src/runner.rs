@@ -16,6 +16,7 @@ use crate::result::{
     CycleRecord, EventRecord, FinalState, InnerTracking, SegmentRecord, Series, SimResult, Summary,
     Tracking,
 };
+use crate::scalar::Jet;
 use crate::sensors::{self, Due, Sampler, Sensor};
 use crate::spec::{ControlLaw, DesignKind, FrictionSpec, InputKind, JobSpec, Method, ProfileKind};
 
@@ -197,6 +198,13 @@ impl Ode for Phase<'_> {
     }
     fn reads(&self) -> model::Reads {
         self.plant.reads(&self.modes)
+    }
+    fn rhs_jet<const K: usize>(
+        &self,
+        t: Jet<K>,
+        y: &[Jet<K>; model::N],
+    ) -> Option<[Jet<K>; model::N]> {
+        Some(self.plant.rhs(t, y, &self.modes, &self.input).0)
     }
 }
 

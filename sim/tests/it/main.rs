@@ -10,6 +10,7 @@ mod fit;
 mod friction;
 mod input;
 mod integrator;
+mod jacobian;
 mod layers;
 mod linear;
 mod linearization;
