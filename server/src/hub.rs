@@ -134,8 +134,21 @@ impl Hub {
     }
 
     /// Publishes to this replica's watchers only (events that came from another replica).
+    /// A job nobody watches here has no channel, and gets none: a watch subscribes first.
     pub fn publish_local(&self, id: &str, event: JobEvent) {
-        let _ = self.sender(id).send(event);
+        let tx = self.channels.lock().expect("hub lock").get(id).cloned();
+        if let Some(tx) = tx {
+            let _ = tx.send(event);
+        }
+    }
+
+    /// Whether anyone on this replica watches the job.
+    pub fn watched(&self, id: &str) -> bool {
+        self.channels
+            .lock()
+            .expect("hub lock")
+            .get(id)
+            .is_some_and(|tx| tx.receiver_count() > 0)
     }
 
     /// Sends what other replicas must hear (a queued job, a cancel) when there are any.

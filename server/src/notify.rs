@@ -24,8 +24,12 @@ const MAX_PAYLOAD: usize = 7900;
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(tag = "k", rename_all = "snake_case")]
 pub enum Outgoing {
-    /// A job was queued: wake an idle worker.
-    Queued,
+    /// `n` jobs were queued: wake an idle worker, or all of them for several.
+    Queued {
+        /// (Absent from replicas older than the count: one.)
+        #[serde(default = "one")]
+        n: u64,
+    },
     /// Cancel this job if you run it.
     Cancel { job: String },
     /// A started or progress event of a job.
@@ -33,6 +37,13 @@ pub enum Outgoing {
     /// The job reached a terminal state (read it from the store).
     Finished { job: String },
 }
+
+fn one() -> u64 {
+    1
+}
+
+/// Most messages sent in one statement.
+const MAX_BATCH: usize = 256;
 
 #[derive(Debug, Serialize, Deserialize)]
 struct Wire {
@@ -50,20 +61,36 @@ pub fn start(state: &AppState, pool: PgPool) {
     tokio::spawn(listen_loop(state.clone(), pool));
 }
 
+/// Sends what is waiting in one statement (one transaction, one round trip): under load
+/// the replica's messages queue up while a statement is in flight, and one statement a
+/// message made two of the four statements (and commits) a tiny job cost PostgreSQL.
+/// Within a transaction the notifications keep their order; identical payloads collapse
+/// into one, which only `Queued` can repeat, and one wake-up per batch is what it asks for.
 async fn send_loop(origin: String, pool: PgPool, mut rx: mpsc::UnboundedReceiver<Outgoing>) {
-    while let Some(m) = rx.recv().await {
-        let Ok(payload) = serde_json::to_string(&Wire {
-            o: origin.clone(),
-            m,
-        }) else {
-            continue;
-        };
-        if payload.len() > MAX_PAYLOAD {
+    let mut batch = Vec::new();
+    while let Some(first) = rx.recv().await {
+        batch.clear();
+        let mut next = Some(first);
+        while let Some(m) = next {
+            if let Ok(payload) = serde_json::to_string(&Wire {
+                o: origin.clone(),
+                m,
+            }) && payload.len() <= MAX_PAYLOAD
+            {
+                batch.push(payload);
+            }
+            next = if batch.len() < MAX_BATCH {
+                rx.try_recv().ok()
+            } else {
+                None
+            };
+        }
+        if batch.is_empty() {
             continue;
         }
-        if let Err(e) = sqlx::query("SELECT pg_notify($1, $2)")
+        if let Err(e) = sqlx::query("SELECT count(pg_notify($1, p)) FROM unnest($2::text[]) AS p")
             .bind(CHANNEL)
-            .bind(&payload)
+            .bind(&batch)
             .execute(&pool)
             .await
         {
@@ -111,7 +138,12 @@ async fn handle(state: &AppState, payload: &str) {
         return;
     }
     match w.m {
-        Outgoing::Queued => state.wake.notify_one(),
+        Outgoing::Queued { n } => {
+            if n > 1 {
+                state.wake.notify_waiters();
+            }
+            state.wake.notify_one();
+        }
         Outgoing::Cancel { job } => {
             let flag = state
                 .running
@@ -124,6 +156,9 @@ async fn handle(state: &AppState, payload: &str) {
             }
         }
         Outgoing::Event { job, event } => state.hub.publish_local(&job, event),
+        // Read the final view only for a job watched here: a watch that starts later reads
+        // the store itself after subscribing, and the store is written before the NOTIFY.
+        Outgoing::Finished { job } if !state.hub.watched(&job) => state.hub.close(&job),
         Outgoing::Finished { job } => {
             if let Ok(view) = state.job_view(&job).await
                 && view.state.is_terminal()
@@ -134,5 +169,38 @@ async fn handle(state: &AppState, payload: &str) {
                 state.hub.close(&job);
             }
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A replica of the previous version sends `queued` without a count: one job.
+    #[test]
+    fn a_queued_message_without_a_count_is_one_job() {
+        let w: Wire = serde_json::from_str(r#"{"o":"r1","k":"queued"}"#).unwrap();
+        assert_eq!(w.m, Outgoing::Queued { n: 1 });
+        let w: Wire = serde_json::from_str(r#"{"o":"r1","k":"queued","n":3000}"#).unwrap();
+        assert_eq!(w.m, Outgoing::Queued { n: 3000 });
+    }
+
+    /// ... and reads this version's `queued` (with its count) as its unit message.
+    #[test]
+    fn a_replica_of_the_previous_version_reads_a_counted_queued_message() {
+        #[derive(Debug, PartialEq, Deserialize)]
+        #[serde(tag = "k", rename_all = "snake_case")]
+        enum Previous {
+            Queued,
+        }
+        let payload = serde_json::to_string(&Wire {
+            o: "r2".into(),
+            m: Outgoing::Queued { n: 7 },
+        })
+        .unwrap();
+        assert_eq!(
+            serde_json::from_str::<Previous>(&payload).unwrap(),
+            Previous::Queued
+        );
     }
 }

@@ -535,7 +535,8 @@ impl Shared {
                 self.wake.notify_waiters();
             }
             self.wake.notify_one();
-            self.hub.tell_replicas(crate::notify::Outgoing::Queued);
+            self.hub
+                .tell_replicas(crate::notify::Outgoing::Queued { n: queued });
         }
         Ok(out)
     }
