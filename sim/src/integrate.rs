@@ -1154,10 +1154,11 @@ fn lu_of<const M: usize>(jrr: &[State; N], gh: f64) -> Option<([State; N], [usiz
     Some((lu, perm))
 }
 
-/// df/dy and df/dt at (t, y) by forward differences (increments as in Hairer's codes:
-/// sqrt(eps max(1e-5, |x|))), and the evaluations spent: one for f(t, y) unless `f0` is it
-/// (the previous step's evaluation at its end), plus one per argument the right-hand side
-/// reads (the other columns are exactly zero).
+/// df/dy and df/dt at (t, y) into `lin`, and the evaluations spent: exact from one
+/// evaluation in jets where the right-hand side offers it ([`linearize_in_jets`]), else by
+/// forward differences (increments as in Hairer's codes: sqrt(eps max(1e-5, |x|))), one
+/// evaluation for f(t, y) unless `f0` is it (the previous step's evaluation at its end) plus
+/// one per argument the right-hand side reads. The other columns are exactly zero.
 fn linearize(ode: &impl Ode, t: f64, y: &State, f0: Option<State>, lin: &mut Linearization) -> u64 {
     let reads = ode.reads();
     let (mut n_read, mut n_unread) = (0, 0);
