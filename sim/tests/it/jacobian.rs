@@ -2,7 +2,7 @@
 //! differences of the plain right-hand side, in every kind of mode.
 
 use capsubot_sim::friction::Law;
-use capsubot_sim::model::{Contact, Drive, Input, Modes, N, Plant, State};
+use capsubot_sim::model::{Contact, Drive, Input, Modes, N, Plant, State, ZG, ZI};
 use capsubot_sim::scalar::Jet;
 use capsubot_sim::spec::Compensation;
 
@@ -76,7 +76,7 @@ fn central_jacobian(p: &Plant, t: f64, y: &State, m: &Modes, input: &Input) -> [
     let mut jac = [[0.0; N + 1]; N];
     for j in 0..=N {
         let x = if j < N { y[j] } else { t };
-        let h = 1e-6 * x.abs().max(if j == 4 || j == 5 { 1e-6 } else { 1e-2 });
+        let h = 1e-6 * x.abs().max(if j == ZG || j == ZI { 1e-6 } else { 1e-2 });
         let at = |d: f64| {
             let mut yy = *y;
             let mut tt = t;
