@@ -12,7 +12,8 @@
 //! * server CPU per job in the sequential HTTP phase, and beyond the simulation itself (the
 //!   core's own time for the job, measured here);
 //! * jobs/s server-side for 3000 jobs submitted in batches of 500 (`POST /v1/jobs:batch`),
-//!   from the stored times (first created to last finished), and server CPU per job there.
+//!   from the stored times (first created to last finished), and server CPU per job there;
+//! * on PostgreSQL, the WAL written and the result bytes stored per job of the batch.
 //!
 //! PostgreSQL runs two replicas (one worker each, then four each) on one queue; SQLite one
 //! server with two.
@@ -233,6 +234,31 @@ struct Row {
     cpu_seq_ms: f64,
     jobs_per_s: f64,
     cpu_batch_ms: f64,
+    /// PostgreSQL: WAL written a job in the batch [bytes] (the whole server's WAL: nothing
+    /// else runs meanwhile), and the results table with its TOAST and index a job [bytes].
+    storage: Option<(f64, f64)>,
+}
+
+/// PostgreSQL's current WAL position [bytes].
+async fn wal_position(url: &str) -> i64 {
+    use sqlx::Connection;
+    let mut conn = sqlx::PgConnection::connect(url).await.unwrap();
+    sqlx::query_scalar("SELECT pg_wal_lsn_diff(pg_current_wal_lsn(), '0/0')::bigint")
+        .fetch_one(&mut conn)
+        .await
+        .unwrap()
+}
+
+/// Bytes of the results table (heap, TOAST, index) per stored result.
+async fn stored_result_bytes(url: &str) -> f64 {
+    use sqlx::Connection;
+    let mut conn = sqlx::PgConnection::connect(url).await.unwrap();
+    let (size, rows): (i64, i64) =
+        sqlx::query_as("SELECT pg_total_relation_size('results'), (SELECT count(*) FROM results)")
+            .fetch_one(&mut conn)
+            .await
+            .unwrap();
+    size as f64 / rows.max(1) as f64
 }
 
 async fn measure(backend: &'static str, urls: &[String], workers: usize, spec: &str) -> Row {
@@ -267,9 +293,21 @@ async fn measure(backend: &'static str, urls: &[String], workers: usize, spec: &
     }
     let grpc_ms = ms(&mut lat);
     let spec_value: Value = serde_json::from_str(spec).unwrap();
+    let pg = urls[0].starts_with("postgres").then_some(urls[0].as_str());
     let c0 = cpu(&servers);
+    let wal0 = match pg {
+        Some(url) => wal_position(url).await,
+        None => 0,
+    };
     let jobs_per_s = batch_phase(&http, &base, &spec_value).await;
     let cpu_batch_ms = (cpu(&servers) - c0) / BATCH_JOBS as f64 * 1e3;
+    let storage = match pg {
+        Some(url) => Some((
+            (wal_position(url).await - wal0) as f64 / BATCH_JOBS as f64,
+            stored_result_bytes(url).await,
+        )),
+        None => None,
+    };
     Row {
         backend,
         http: http_ms,
@@ -277,6 +315,7 @@ async fn measure(backend: &'static str, urls: &[String], workers: usize, spec: &
         cpu_seq_ms,
         jobs_per_s,
         cpu_batch_ms,
+        storage,
     }
 }
 
@@ -352,12 +391,16 @@ async fn main() {
     );
     println!(
         "| backend | HTTP POST ?wait + result: median / p99 [ms] | gRPC SubmitJob wait + GetResult: median / p99 [ms] \
-         | server CPU per job, sequential [ms] (beyond the simulation) | batch: jobs/s (3000 jobs) | server CPU per job, batch [ms] (beyond) |"
+         | server CPU per job, sequential [ms] (beyond the simulation) | batch: jobs/s (3000 jobs) | server CPU per job, batch [ms] (beyond) \
+         | batch: WAL per job / results stored per job [kB] |"
     );
-    println!("|---|---|---|---|---|---|");
+    println!("|---|---|---|---|---|---|---|");
     for r in &rows {
+        let storage = r.storage.map_or("-".to_string(), |(wal, stored)| {
+            format!("{:.1} / {:.1}", wal / 1e3, stored / 1e3)
+        });
         println!(
-            "| {} | {:.2} / {:.2} | {:.2} / {:.2} | {:.2} ({:.2}) | {:.0} | {:.2} ({:.2}) |",
+            "| {} | {:.2} / {:.2} | {:.2} / {:.2} | {:.2} ({:.2}) | {:.0} | {:.2} ({:.2}) | {storage} |",
             r.backend,
             r.http.0,
             r.http.1,

@@ -114,17 +114,14 @@ impl Law {
     /// the hybrid model, smooth in the linearization). 0 for the other laws.
     pub fn sliding<T: Scalar>(&self, v: T, speed: T, dir: T) -> T {
         match *self {
-            Law::Coulomb { fc, .. } => dir * T::c(fc),
+            Law::Coulomb { fc, .. } => dir * fc,
             Law::Stribeck {
                 fc,
                 fs,
                 vs,
                 delta,
                 viscous,
-            } => {
-                dir * (T::c(fc) + T::c(fs - fc) * (-(speed / T::c(vs)).powf(delta)).exp())
-                    + T::c(viscous) * v
-            }
+            } => dir * (T::c(fc) + (-(speed / vs).powf(delta)).exp() * (fs - fc)) + v * viscous,
             Law::None | Law::Lugre { .. } => T::c(0.0),
         }
     }
@@ -136,7 +133,7 @@ impl Law {
     pub fn lugre_g<T: Scalar>(&self, v: T) -> T {
         match *self {
             Law::Lugre { fc, fs, vs, .. } => {
-                let r = v / T::c(vs);
+                let r = v / vs;
                 let r2 = r * r;
                 // Beyond r^2 = 38.5 + |F_s - F_c| / F_c (> 37.4 + ln(|F_s - F_c| / F_c) + 1)
                 // the decaying term is below e^-39.5 F_c, far under half an ulp of F_c: the
@@ -146,7 +143,7 @@ impl Law {
                 if r2.value() * fc > 38.5 * fc + (fs - fc).abs() {
                     return T::c(fc);
                 }
-                T::c(fc) + T::c(fs - fc) * (-r2).exp()
+                T::c(fc) + (-r2).exp() * (fs - fc)
             }
             _ => T::c(0.0),
         }
@@ -163,8 +160,8 @@ impl Law {
     pub fn lugre_with<T: Scalar>(&self, v: T, speed: T, z: T) -> (T, T) {
         match *self {
             Law::Lugre { s0, s1, s2, .. } => {
-                let zdot = v - T::c(s0) * speed * z / self.lugre_g(v);
-                (T::c(s0) * z + T::c(s1) * zdot + T::c(s2) * v, zdot)
+                let zdot = v - speed * s0 * z / self.lugre_g(v);
+                (z * s0 + zdot * s1 + v * s2, zdot)
             }
             _ => (T::c(0.0), T::c(0.0)),
         }

@@ -17,6 +17,10 @@ use crate::model::{Guards, N, N_CONTROLLED, NG, Reads, State};
 use crate::scalar::{Jet, Scalar};
 
 /// A smooth right-hand side with guards, valid between two events.
+///
+/// Invariant: `rhs` does not read the quadratures, the states from `N_CONTROLLED` on (the
+/// actuator's work): the stages leave them out of their arguments, which then hold the
+/// step's starting values there.
 pub trait Ode {
     fn rhs(&self, t: f64, y: &State) -> State;
     fn guards(&self, t: f64, y: &State) -> Guards;
@@ -322,12 +326,15 @@ impl Integrator {
                 }
             }
             Dense::Rodas4 => {
-                let rho = self
-                    .jacobian
-                    .as_ref()
-                    .map_or(f64::INFINITY, spectral_radius);
-                // The step RODAS4 proposes next, against the explicit stability bound.
-                if self.h * rho < NONSTIFF_H_LAMBDA {
+                // The step RODAS4 proposes next, against the explicit stability bound. The
+                // trace is the sum of the eigenvalues, so rho >= |tr J| / M: where that alone
+                // puts the step beyond the bound (most stiff steps), the power iteration is
+                // not needed (it was 5 % of the unscaled LuGre triangle's instructions).
+                let calm = self.jacobian.as_ref().is_some_and(|lin| {
+                    self.h * trace_bound(lin) < NONSTIFF_H_LAMBDA
+                        && self.h * spectral_radius(lin) < NONSTIFF_H_LAMBDA
+                });
+                if calm {
                     sw.calm_steps += 1;
                     if sw.calm_steps < NONSTIFF_STEPS {
                         return;
@@ -854,24 +861,26 @@ fn dopri5_stages(
     k: &mut [State; 7],
 ) -> (State, State) {
     k[0] = *k1;
+    // Arguments over the controlled states only (the quadratures are read by nobody: see
+    // `Ode`); `s` keeps y's quadratures.
     let mut s = *y;
-    for i in 0..N {
+    for i in 0..N_CONTROLLED {
         s[i] = y[i] + h * A21 * k[0][i];
     }
     k[1] = ode.rhs(t + C2 * h, &s);
-    for i in 0..N {
+    for i in 0..N_CONTROLLED {
         s[i] = y[i] + h * (A31 * k[0][i] + A32 * k[1][i]);
     }
     k[2] = ode.rhs(t + C3 * h, &s);
-    for i in 0..N {
+    for i in 0..N_CONTROLLED {
         s[i] = y[i] + h * (A41 * k[0][i] + A42 * k[1][i] + A43 * k[2][i]);
     }
     k[3] = ode.rhs(t + C4 * h, &s);
-    for i in 0..N {
+    for i in 0..N_CONTROLLED {
         s[i] = y[i] + h * (A51 * k[0][i] + A52 * k[1][i] + A53 * k[2][i] + A54 * k[3][i]);
     }
     k[4] = ode.rhs(t + C5 * h, &s);
-    for i in 0..N {
+    for i in 0..N_CONTROLLED {
         s[i] = y[i]
             + h * (A61 * k[0][i] + A62 * k[1][i] + A63 * k[2][i] + A64 * k[3][i] + A65 * k[4][i]);
     }
@@ -999,6 +1008,16 @@ fn spectral_radius(lin: &Linearization) -> f64 {
     }
 }
 
+/// |tr J| / M [1/s] over the M read states, a lower bound of J's spectral radius (the
+/// trace is the sum of the eigenvalues).
+fn trace_bound(lin: &Linearization) -> f64 {
+    if lin.n_read == 0 {
+        return 0.0;
+    }
+    let trace: f64 = (0..lin.n_read).map(|a| lin.jrr[a][a]).sum();
+    trace.abs() / lin.n_read as f64
+}
+
 /// [`spectral_radius`] of the leading M x M block (M known at compile time: the loops
 /// unroll).
 fn spectral_radius_of<const M: usize>(j: &[State; N]) -> f64 {
@@ -1050,24 +1069,67 @@ struct Factored {
 impl Factored {
     /// None when W_RR is singular (a zero pivot).
     fn new(lin: &Linearization, h: f64) -> Option<Factored> {
-        let gh = R_GAMMA * h;
-        let lu = match lin.n_read {
-            0 => Some(([[0.0; N]; N], [0; N])),
-            1 => lu_of::<1>(&lin.jrr, gh),
-            2 => lu_of::<2>(&lin.jrr, gh),
-            3 => lu_of::<3>(&lin.jrr, gh),
-            4 => lu_of::<4>(&lin.jrr, gh),
-            5 => lu_of::<5>(&lin.jrr, gh),
-            6 => lu_of::<6>(&lin.jrr, gh),
-            7 => lu_of::<7>(&lin.jrr, gh),
-            _ => lu_of::<N>(&lin.jrr, gh),
+        let mut w = Factored {
+            lu: [[0.0; N]; N],
+            src: [0; N],
+            gh: R_GAMMA * h,
         };
-        let (lu, perm) = lu?;
-        let mut src = [0; N];
-        for (s, &p) in src.iter_mut().zip(&perm[..lin.n_read]) {
-            *s = lin.read[p];
+        let factored = match lin.n_read {
+            0 => true,
+            1 => w.factor::<1>(lin),
+            2 => w.factor::<2>(lin),
+            3 => w.factor::<3>(lin),
+            4 => w.factor::<4>(lin),
+            5 => w.factor::<5>(lin),
+            6 => w.factor::<6>(lin),
+            7 => w.factor::<7>(lin),
+            _ => w.factor::<N>(lin),
+        };
+        factored.then_some(w)
+    }
+
+    /// LU factors with partial pivoting of W_RR = I / gh - J_RR (the leading M x M block
+    /// of `lin.jrr`) into `self`; false at a zero pivot. Worked on an M x M array: rows of
+    /// length M swap and eliminate, not of length 8.
+    fn factor<const M: usize>(&mut self, lin: &Linearization) -> bool {
+        let inv_gh = 1.0 / self.gh;
+        let mut lu = [[0.0; M]; M];
+        for a in 0..M {
+            for b in 0..M {
+                lu[a][b] = -lin.jrr[a][b];
+            }
+            lu[a][a] += inv_gh;
         }
-        Some(Factored { lu, src, gh })
+        let mut perm = [0; M];
+        for (a, p) in perm.iter_mut().enumerate() {
+            *p = a;
+        }
+        for c in 0..M {
+            let mut p = c;
+            for a in c + 1..M {
+                if lu[a][c].abs() > lu[p][c].abs() {
+                    p = a;
+                }
+            }
+            if lu[p][c] == 0.0 || !lu[p][c].is_finite() {
+                return false;
+            }
+            lu.swap(c, p);
+            perm.swap(c, p);
+            let inv = 1.0 / lu[c][c];
+            for a in c + 1..M {
+                let l = lu[a][c] * inv;
+                lu[a][c] = l;
+                for b in c + 1..M {
+                    lu[a][b] -= l * lu[c][b];
+                }
+            }
+        }
+        for a in 0..M {
+            self.lu[a][..M].copy_from_slice(&lu[a]);
+            self.src[a] = lin.read[perm[a]];
+        }
+        true
     }
 
     /// x with W x = b.
@@ -1117,41 +1179,6 @@ impl Factored {
         }
         x
     }
-}
-
-/// LU factors with partial pivoting of W_RR = I / gh - J_RR (the leading M x M block of
-/// `jrr`), and the row permutation; None at a zero pivot.
-fn lu_of<const M: usize>(jrr: &[State; N], gh: f64) -> Option<([State; N], [usize; N])> {
-    let mut lu = [[0.0; N]; N];
-    for a in 0..M {
-        for b in 0..M {
-            lu[a][b] = -jrr[a][b];
-        }
-        lu[a][a] += 1.0 / gh;
-    }
-    let mut perm = [0, 1, 2, 3, 4, 5, 6, 7];
-    for c in 0..M {
-        let mut p = c;
-        for a in c + 1..M {
-            if lu[a][c].abs() > lu[p][c].abs() {
-                p = a;
-            }
-        }
-        if lu[p][c] == 0.0 || !lu[p][c].is_finite() {
-            return None;
-        }
-        lu.swap(c, p);
-        perm.swap(c, p);
-        let inv = 1.0 / lu[c][c];
-        for a in c + 1..M {
-            let l = lu[a][c] * inv;
-            lu[a][c] = l;
-            for b in c + 1..M {
-                lu[a][b] -= l * lu[c][b];
-            }
-        }
-    }
-    Some((lu, perm))
 }
 
 /// df/dy and df/dt at (t, y) into `lin`, and the evaluations spent: exact from one
@@ -1377,7 +1404,7 @@ fn rodas4_step(
     rodas4_stage::<4>(ode, t, y, lin, &w, h, k);
     rodas4_stage::<5>(ode, t, y, lin, &w, h, k);
     // Stiffly accurate: y1 is the last stage's argument plus K6.
-    let mut y1 = stage_argument::<5>(y, k);
+    let mut y1 = stage_argument::<5, N>(y, k);
     for i in 0..N {
         y1[i] += k[5][i];
     }
@@ -1400,7 +1427,7 @@ fn rodas4_stage<const S: usize>(
     let f = if S == 0 {
         lin.f0
     } else {
-        ode.rhs(t + R_ALPHA[S] * h, &stage_argument::<S>(y, k))
+        ode.rhs(t + R_ALPHA[S] * h, &stage_argument::<S, N_CONTROLLED>(y, k))
     };
     let mut c = [0.0; 5];
     for j in 0..S {
@@ -1418,12 +1445,13 @@ fn rodas4_stage<const S: usize>(
     k[S] = w.solve(lin, &b);
 }
 
-/// y + sum_{j < S} A[S][j] K_j, summed in the order of j.
+/// y + sum_{j < S} A[S][j] K_j in the first LEN components (N for the solution,
+/// `N_CONTROLLED` for a stage's argument: see `Ode`), summed in the order of j.
 #[inline(always)]
-fn stage_argument<const S: usize>(y: &State, k: &[State; 6]) -> State {
+fn stage_argument<const S: usize, const LEN: usize>(y: &State, k: &[State; 6]) -> State {
     let mut ys = *y;
     for j in 0..S {
-        for i in 0..N {
+        for i in 0..LEN {
             ys[i] += R_A[S][j] * k[j][i];
         }
     }

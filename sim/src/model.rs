@@ -131,8 +131,8 @@ impl Input {
     fn inner_at<T: Scalar>(&self, t: T) -> (T, T, T) {
         let s = t - T::c(self.t0);
         (
-            T::c(self.x) + T::c(self.v) * s + T::c(0.5 * self.a) * s * s,
-            T::c(self.v) + T::c(self.a) * s,
+            T::c(self.x) + s * self.v + s * (0.5 * self.a) * s,
+            T::c(self.v) + s * self.a,
             T::c(self.a),
         )
     }
@@ -146,8 +146,8 @@ impl Input {
     fn shell_at<T: Scalar>(&self, t: T) -> (T, T) {
         let s = t - T::c(self.t0);
         (
-            T::c(self.shell_x) + T::c(self.shell_v) * s + T::c(0.5 * self.shell_a) * s * s,
-            T::c(self.shell_v) + T::c(self.shell_a) * s,
+            T::c(self.shell_x) + s * self.shell_v + s * (0.5 * self.shell_a) * s,
+            T::c(self.shell_v) + s * self.shell_a,
         )
     }
 }
@@ -289,11 +289,11 @@ impl Plant {
             Compensation::Model => f_inner_model,
         };
         let tau = if feedback {
-            ad - T::c(k1) * (v - vd) - T::c(k2) * (x - xd)
+            ad - (v - vd) * k1 - (x - xd) * k2
         } else {
             ad
         };
-        T::c(self.inner_mass) * tau + beta
+        tau * self.inner_mass + beta
     }
 
     /// Accelerations and forces at (t, y) in the given modes.
@@ -317,30 +317,26 @@ impl Plant {
         match self.drive {
             Drive::Ideal => {
                 let ad = T::c(input.a);
-                ev.force = T::c(m) * ad + fi;
+                ev.force = ad * m + fi;
                 ev.raw_force = ev.force;
                 if modes.stop == 0 {
                     // The inner friction cancels from the shell's equation: M a_M = -m a_d - f_g.
                     ev.a_inner = ad;
                     if ground_stuck {
-                        ev.f_ground = T::c(-m) * ad;
+                        ev.f_ground = ad * -m;
                     } else {
-                        ev.a_shell = (T::c(-m) * ad - fg) / T::c(mm);
+                        ev.a_shell = (ad * -m - fg) / mm;
                     }
                 } else {
                     // Locked against a stop: the pair moves as one body under ground friction,
                     // and the stop carries what the drive pushes beyond that.
-                    let a = if ground_stuck {
-                        zero
-                    } else {
-                        -fg / T::c(mm + m)
-                    };
+                    let a = if ground_stuck { zero } else { -fg / (mm + m) };
                     if ground_stuck {
                         ev.f_ground = zero;
                     }
                     ev.a_inner = a;
                     ev.a_shell = a;
-                    ev.q = T::c(m) * (ad - a);
+                    ev.q = (ad - a) * m;
                 }
             }
             Drive::Force { .. } => {
@@ -351,22 +347,18 @@ impl Plant {
                 };
                 let coupled = modes.inner == Contact::Stick || modes.stop != 0;
                 if !coupled {
-                    ev.a_inner = (ev.force - fi) / T::c(m);
+                    ev.a_inner = (ev.force - fi) / m;
                     if ground_stuck {
                         ev.f_ground = -ev.force + fi;
                     } else {
-                        ev.a_shell = (-ev.force + fi - fg) / T::c(mm);
+                        ev.a_shell = (-ev.force + fi - fg) / mm;
                     }
                 } else {
-                    let a = if ground_stuck {
-                        zero
-                    } else {
-                        -fg / T::c(mm + m)
-                    };
+                    let a = if ground_stuck { zero } else { -fg / (mm + m) };
                     if ground_stuck {
                         ev.f_ground = zero;
                     }
-                    ev.q = ev.force - fi - T::c(m) * a;
+                    ev.q = ev.force - fi - a * m;
                     ev.a_inner = a;
                     ev.a_shell = a;
                 }
@@ -669,6 +661,6 @@ pub fn feedforward_friction<T: Scalar>(law: &Law, v: T, dir: f64) -> T {
     match *law {
         Law::None => T::c(0.0),
         Law::Coulomb { .. } | Law::Stribeck { .. } => law.sliding(v, v.abs(), T::c(dir)),
-        Law::Lugre { s2, .. } => T::c(dir) * law.lugre_g(v) + T::c(s2) * v,
+        Law::Lugre { s2, .. } => law.lugre_g(v) * dir + v * s2,
     }
 }

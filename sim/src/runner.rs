@@ -50,7 +50,7 @@ pub trait Observer {
 impl Observer for () {}
 
 /// Runs a normalized job without a path: its motion blocks' cycles, then a hold to
-/// `duration` when it is given.
+/// `duration` when it is given. The result's `spec_hash` is left empty (see [`Runner::finish`]).
 pub(crate) fn run_motion(spec: &JobSpec, observer: &mut dyn Observer) -> Result<SimResult> {
     let mut r = Runner::new(spec, observer);
     if let Some(input) = &spec.input {
@@ -853,6 +853,8 @@ impl<'a> Runner<'a> {
         Ok(())
     }
 
+    /// The result, its `spec_hash` empty: the public entry points stamp it
+    /// (`simulate::simulate_planned`), internal runs such as a database row need not.
     pub(crate) fn finish(mut self) -> SimResult {
         if let Some(s) = self.rec.sat_since.take() {
             self.rec.sat_time += self.t - s;
@@ -959,7 +961,7 @@ impl<'a> Runner<'a> {
             linear_comparison,
         };
         SimResult {
-            spec_hash: self.spec.hash(),
+            spec_hash: String::new(),
             summary,
             cycles: self.rec.cycles,
             segments: self.rec.segments,

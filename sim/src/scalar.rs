@@ -5,13 +5,18 @@
 
 use std::ops::{Add, Div, Mul, Neg, Sub};
 
-/// Field operations plus the few functions the friction laws use.
+/// Field operations plus the few functions the friction laws use. Products and quotients
+/// with a plain `f64` constant are operations of their own: in jets they scale the
+/// derivatives (K multiplications) instead of multiplying out a constant's zero derivatives
+/// (3 K operations), with the same values (x * c equals c * x in IEEE arithmetic).
 pub trait Scalar:
     Copy
     + Add<Output = Self>
     + Sub<Output = Self>
     + Mul<Output = Self>
     + Div<Output = Self>
+    + Mul<f64, Output = Self>
+    + Div<f64, Output = Self>
     + Neg<Output = Self>
 {
     /// A constant.
@@ -87,6 +92,26 @@ impl Div for Dual {
         Dual {
             re: self.re / o.re,
             du: (self.du * o.re - self.re * o.du) / (o.re * o.re),
+        }
+    }
+}
+
+impl Mul<f64> for Dual {
+    type Output = Dual;
+    fn mul(self, c: f64) -> Dual {
+        Dual {
+            re: self.re * c,
+            du: self.du * c,
+        }
+    }
+}
+
+impl Div<f64> for Dual {
+    type Output = Dual;
+    fn div(self, c: f64) -> Dual {
+        Dual {
+            re: self.re / c,
+            du: self.du / c,
         }
     }
 }
@@ -211,6 +236,27 @@ impl<const K: usize> Div for Jet<K> {
             *d = (self.du[k] - q * o.du[k]) / o.re;
         }
         Jet { re: q, du }
+    }
+}
+
+impl<const K: usize> Mul<f64> for Jet<K> {
+    type Output = Self;
+    fn mul(self, c: f64) -> Self {
+        self.scaled(self.re * c, c)
+    }
+}
+
+impl<const K: usize> Div<f64> for Jet<K> {
+    type Output = Self;
+    fn div(self, c: f64) -> Self {
+        let mut du = self.du;
+        for d in &mut du {
+            *d /= c;
+        }
+        Jet {
+            re: self.re / c,
+            du,
+        }
     }
 }
 

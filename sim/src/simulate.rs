@@ -35,15 +35,21 @@ pub fn simulate_planned(
     db: Option<&Database>,
     observer: &mut dyn Observer,
 ) -> Result<SimResult> {
-    let Some(path) = &spec.path else {
-        return crate::runner::run_motion(spec, observer);
+    let mut result = match &spec.path {
+        None => crate::runner::run_motion(spec, observer)?,
+        Some(path) => {
+            let db = db.ok_or_else(|| {
+                SimError::invalid("planner.database", "a path job needs a profile database")
+            })?;
+            let mut r = Runner::new(spec, observer);
+            run_path(&mut r, path, db)?;
+            r.finish()
+        }
     };
-    let db = db.ok_or_else(|| {
-        SimError::invalid("planner.database", "a path job needs a profile database")
-    })?;
-    let mut r = Runner::new(spec, observer);
-    run_path(&mut r, path, db)?;
-    Ok(r.finish())
+    // Stamped here, not by the runner: a simulated database row runs a job of its own and
+    // keeps four numbers of it, and hashing its spec was an eighth of a row's instructions.
+    result.spec_hash = spec.hash();
+    Ok(result)
 }
 
 /// Plans each segment of the path from the database and runs the chosen cycles.

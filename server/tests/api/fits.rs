@@ -415,12 +415,14 @@ async fn an_older_database_migrates_to_the_fit_kind_with_its_rows() {
         let src = format!("{}/../migrations/{dialect}", env!("CARGO_MANIFEST_DIR"));
         let old = dir.join(format!("old-{dialect}"));
         std::fs::create_dir_all(&old).unwrap();
-        for e in std::fs::read_dir(&src).unwrap() {
-            let e = e.unwrap();
-            let name = e.file_name().into_string().unwrap();
-            if !name.contains("fit_kind") {
-                std::fs::copy(e.path(), old.join(&name)).unwrap();
-            }
+        let mut names: Vec<String> = std::fs::read_dir(&src)
+            .unwrap()
+            .map(|e| e.unwrap().file_name().into_string().unwrap())
+            .collect();
+        names.sort();
+        // Those before the fit kind, not the ones after it either.
+        for name in names.iter().take_while(|n| !n.contains("fit_kind")) {
+            std::fs::copy(format!("{src}/{name}"), old.join(name)).unwrap();
         }
         let db = Db::connect(&url).await;
         db.migrate(&old).await;

@@ -237,7 +237,7 @@ async fn a_missing_database_is_built_once_by_racing_workers_and_replicas() {
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn replicas_starting_together_migrate_once() {
+async fn replicas_starting_together_migrate_once_and_compress_the_series() {
     let Some(pg) = postgres_db().await else {
         return;
     };
@@ -264,6 +264,21 @@ async fn replicas_starting_together_migrate_once() {
     .unwrap()
     .count() as i64;
     assert_eq!(applied, files, "each PostgreSQL migration applied once");
+    // The series of a finished job are stored lz4-compressed where the server has lz4
+    // (migration 0005), and still served as computed (the tests of results read them back).
+    let has_lz4 = sqlx::query("SET default_toast_compression = lz4")
+        .execute(&mut conn)
+        .await
+        .is_ok();
+    let compression: Option<String> =
+        sqlx::query_scalar("SELECT pg_column_compression(series) FROM results WHERE job_id = $1")
+            .bind(&id)
+            .fetch_one(&mut conn)
+            .await
+            .unwrap();
+    if has_lz4 {
+        assert_eq!(compression.as_deref(), Some("lz4"), "series of {id}");
+    }
     drop(conn);
     for s in [a, b, c] {
         s.shutdown().await.unwrap();

@@ -41,6 +41,18 @@ fn simulated_database_is_independent_of_thread_count() {
 /// correctly rounded in IEEE 754; the step-size controller's exp and ln come from the
 /// platform's libm, so another libm may move a step). A change here means
 /// the numerics changed: check why before updating the hash.
+/// A result names the normalized spec it came from, on both paths through `simulate` (a
+/// motion job and a path job, whose database rows run unhashed jobs of their own).
+#[test]
+fn a_result_carries_the_hash_of_its_normalized_spec() {
+    for name in ["utorque_forward_cycle.json", "thesis_triangle_coulomb.json"] {
+        let spec = JobSpec::from_json(&example(name)).unwrap();
+        let expected = spec.clone().normalize().unwrap().hash();
+        assert_eq!(expected.len(), 64, "{name}: a SHA-256 in hex");
+        assert_eq!(simulate(&spec).unwrap().spec_hash, expected, "{name}");
+    }
+}
+
 #[test]
 fn golden_result_hash() {
     let spec = JobSpec::from_json(&example("utorque_forward_cycle.json")).unwrap();
