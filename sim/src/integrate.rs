@@ -1496,6 +1496,49 @@ fn check_finite(t: f64, y: &State, y1: &State) -> Result<()> {
 mod tests {
     use super::*;
 
+    /// The trace bound that lets `auto` skip the power iteration never exceeds the spectral
+    /// radius (nalgebra's eigenvalues, an independent computation), for random stiff
+    /// non-symmetric blocks of every size, so a step it calls stiff is stiff.
+    #[test]
+    fn the_trace_bound_is_below_the_spectral_radius() {
+        let mut seed = 0x9e37_79b9_7f4a_7c15_u64;
+        let mut next = || {
+            seed ^= seed << 13;
+            seed ^= seed >> 7;
+            seed ^= seed << 17;
+            (seed >> 11) as f64 / (1u64 << 53) as f64 * 2.0 - 1.0
+        };
+        let mut tight = 0;
+        for trial in 0..400 {
+            let n_read = 1 + trial % N;
+            let mut lin = Linearization::zero();
+            lin.n_read = n_read;
+            for a in 0..n_read {
+                lin.read[a] = a;
+                for b in 0..n_read {
+                    lin.jrr[a][b] = 1e3 * next();
+                }
+                // A dominant decaying diagonal in half the trials, as a sliding bristle's.
+                if trial % 2 == 0 {
+                    lin.jrr[a][a] -= 1e5 * next().abs();
+                }
+            }
+            let m = nalgebra::DMatrix::<f64>::from_fn(n_read, n_read, |a, b| lin.jrr[a][b]);
+            let rho = m
+                .complex_eigenvalues()
+                .iter()
+                .map(|l| l.norm())
+                .fold(0.0, f64::max);
+            let bound = trace_bound(&lin);
+            assert!(bound <= rho * (1.0 + 1e-9), "{n_read}: {bound} > {rho}");
+            if bound > 0.5 * rho {
+                tight += 1;
+            }
+        }
+        // Not vacuous: on the stiff half the bound is within a factor 2 of rho most times.
+        assert!(tight > 100, "{tight}");
+    }
+
     /// The block solve over the read states equals a dense LU solve of the whole 8 x 8
     /// W = I / (gamma h) - J (nalgebra, an independent computation), for every count of read
     /// states, with the unread columns of J zero as `linearize` leaves them.
