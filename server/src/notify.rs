@@ -122,6 +122,7 @@ async fn listen_loop(state: AppState, pool: PgPool) {
                     // fallbacks cover it. Wake the workers in case a job was queued.
                     tracing::warn!(error = %e, "listener connection lost");
                     state.wake.notify_waiters();
+                    state.wake.notify_one();
                     tokio::time::sleep(Duration::from_millis(200)).await;
                     break;
                 }

@@ -378,6 +378,10 @@ pub struct Swept {
 pub struct Claimed {
     pub job: JobRow,
     pub spec_json: String,
+    /// Whether another job was ready to claim when this one was claimed: a worker claims
+    /// again right after its job only then, and otherwise waits for a wake-up (an empty claim
+    /// after every job was half the claims of sequential submissions).
+    pub more: bool,
 }
 
 #[derive(Debug, Clone, Serialize, sqlx::FromRow)]
@@ -742,7 +746,8 @@ impl Store {
              started_at = COALESCE(started_at, $3), attempts = attempts + 1 \
              WHERE id = (SELECT id FROM jobs WHERE state = 'queued' AND not_before <= $3 \
                          ORDER BY priority DESC, created_at, id LIMIT 1{}) \
-             RETURNING {JOB_COLUMNS}, spec",
+             RETURNING {JOB_COLUMNS}, spec, EXISTS (SELECT 1 FROM jobs AS q WHERE q.state = 'queued' \
+                         AND q.not_before <= $3 AND q.id <> jobs.id) AS more",
                 self.dialect.claim_lock
             );
             let row = sqlx::query(sqlx::AssertSqlSafe(q))
@@ -755,7 +760,12 @@ impl Store {
             use sqlx::{FromRow, Row};
             let job = JobRow::from_row(&row)?;
             let spec_json: String = row.try_get("spec")?;
-            Ok(Some(Claimed { job, spec_json }))
+            let more: bool = row.try_get("more")?;
+            Ok(Some(Claimed {
+                job,
+                spec_json,
+                more,
+            }))
         })
     }
 

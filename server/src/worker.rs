@@ -109,12 +109,30 @@ async fn worker_loop(
     } else {
         Duration::from_millis(250)
     };
+    // Claim at once after a job only when the claim saw another ready job; else wait for a
+    // wake-up (a submission's notify_one leaves a permit when every worker is busy) or the poll.
+    let mut claim_now = true;
     loop {
         if *stop.borrow() {
             return;
         }
+        if !claim_now {
+            tokio::select! {
+                _ = state.wake.notified() => {}
+                _ = tokio::time::sleep(idle_poll) => {}
+                _ = stop.changed() => {}
+            }
+            claim_now = true;
+            continue;
+        }
         match state.store.claim(&owner, lease_ms).await {
             Ok(Some(claimed)) => {
+                claim_now = claimed.more;
+                if claimed.more {
+                    // Pass the baton: another idle worker (here, or the next to finish) takes
+                    // the next ready job instead of sleeping until its poll.
+                    state.wake.notify_one();
+                }
                 let span = tracing::info_span!("job", id = %claimed.job.id, attempt = claimed.job.attempts, worker = %owner);
                 let (claimed, outcome, secs) = run_job(&state, &owner, claimed)
                     .instrument(span.clone())
@@ -134,13 +152,7 @@ async fn worker_loop(
                     return;
                 }
             }
-            Ok(None) => {
-                tokio::select! {
-                    _ = state.wake.notified() => {}
-                    _ = tokio::time::sleep(idle_poll) => {}
-                    _ = stop.changed() => {}
-                }
-            }
+            Ok(None) => claim_now = false,
             Err(e) => {
                 tracing::error!(error = %e, "claim failed");
                 tokio::time::sleep(Duration::from_secs(1)).await;

@@ -42,19 +42,23 @@ fn new_job(n: u32, priority: i64) -> NewJob {
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn claims_go_by_priority_then_age_and_spend_attempts() {
+async fn claims_go_by_priority_then_age_spend_attempts_and_tell_whether_more_wait() {
     on_each_backend(|store, be| async move {
         for (n, p) in [(0, 0), (1, 5), (2, 0), (3, 5)] {
             store.insert_job(&new_job(n, p), 100).await.unwrap();
         }
         let mut order = Vec::new();
+        let mut more = Vec::new();
         while let Some(c) = store.claim("w", 10_000).await.unwrap() {
             assert_eq!(c.job.state, JobState::Running, "{be}");
             assert_eq!(c.job.attempts, 1, "{be}");
             assert_eq!(c.job.worker.as_deref(), Some("w"), "{be}");
             order.push(c.job.name);
+            more.push(c.more);
         }
         assert_eq!(order, ["job 1", "job 3", "job 0", "job 2"], "{be}");
+        // Each claim tells whether another job was ready: the worker claims again only then.
+        assert_eq!(more, [true, true, true, false], "{be}");
     })
     .await;
 }
