@@ -1496,18 +1496,22 @@ fn check_finite(t: f64, y: &State, y1: &State) -> Result<()> {
 mod tests {
     use super::*;
 
+    /// Uniform numbers in [-1, 1) from an xorshift generator: fixed test data, no dependency.
+    fn uniform(mut seed: u64) -> impl FnMut() -> f64 {
+        move || {
+            seed ^= seed << 13;
+            seed ^= seed >> 7;
+            seed ^= seed << 17;
+            (seed >> 11) as f64 / (1u64 << 53) as f64 * 2.0 - 1.0
+        }
+    }
+
     /// The trace bound that lets `auto` skip the power iteration never exceeds the spectral
     /// radius (nalgebra's eigenvalues, an independent computation), for random stiff
     /// non-symmetric blocks of every size, so a step it calls stiff is stiff.
     #[test]
     fn the_trace_bound_is_below_the_spectral_radius() {
-        let mut seed = 0x9e37_79b9_7f4a_7c15_u64;
-        let mut next = || {
-            seed ^= seed << 13;
-            seed ^= seed >> 7;
-            seed ^= seed << 17;
-            (seed >> 11) as f64 / (1u64 << 53) as f64 * 2.0 - 1.0
-        };
+        let mut next = uniform(0x9e37_79b9_7f4a_7c15);
         let mut tight = 0;
         for trial in 0..400 {
             let n_read = 1 + trial % N;
@@ -1545,13 +1549,7 @@ mod tests {
     #[test]
     fn the_block_solve_equals_a_dense_solve_of_w() {
         let h = 1e-3;
-        let mut seed = 0x2545_f491_4f6c_dd1d_u64;
-        let mut next = || {
-            seed ^= seed << 13;
-            seed ^= seed >> 7;
-            seed ^= seed << 17;
-            (seed >> 11) as f64 / (1u64 << 53) as f64 * 2.0 - 1.0
-        };
+        let mut next = uniform(0x2545_f491_4f6c_dd1d);
         for n_read in 0..=N {
             // Read states: every other index first, so that the read set is not a prefix.
             let order = [1, 3, 5, 7, 0, 2, 4, 6];
