@@ -293,7 +293,8 @@ fn submit_options(headers: &HeaderMap, q: SubmitQuery) -> ApiResult<SubmitOption
     })
 }
 
-/// A finished job (waited for, or found by key or dedupe) is 200; a queued one 202.
+/// A finished job (waited for, or found by key or dedupe) is 200; a queued one (or one handed
+/// straight to an idle worker, already running) 202.
 fn submitted(job: JobView, existing: bool) -> ApiResult<Response> {
     let status = if existing || job.state.is_terminal() {
         StatusCode::OK
@@ -710,9 +711,12 @@ pub(crate) async fn readyz(State(state): State<AppState>) -> Response {
 pub(crate) async fn metrics(State(state): State<AppState>) -> ApiResult<Response> {
     let counts = state.store.counts_by_state().await?;
     let running = state.running.lock().expect("running lock").len();
-    let text = state
-        .metrics
-        .render(&counts, state.config.worker_count(), running);
+    let text = state.metrics.render(
+        &counts,
+        state.config.worker_count(),
+        running,
+        state.idle.count(),
+    );
     Ok(([(header::CONTENT_TYPE, crate::metrics::CONTENT_TYPE)], text).into_response())
 }
 

@@ -7,6 +7,7 @@ pub mod dashboard;
 pub mod error;
 pub mod grpc;
 pub mod guard;
+mod handoff;
 pub mod http;
 pub mod hub;
 pub mod job;
@@ -135,6 +136,7 @@ pub async fn start(config: Config) -> anyhow::Result<RunningServer> {
         metrics: metrics::Metrics::default(),
         instance: uuid::Uuid::now_v7().simple().to_string()[20..].to_string(),
         wake: Notify::new(),
+        idle: handoff::IdleWorkers::default(),
         running: Mutex::new(HashMap::new()),
         build_locks: Mutex::new(HashMap::new()),
         shutting_down: AtomicBool::new(false),

@@ -76,6 +76,7 @@ pub struct Metrics {
     registry: Registry,
     pub submitted: Counter,
     pub deduplicated: Counter,
+    pub handed_over: Counter,
     pub rejected_queue_full: Counter,
     pub rejected_limits: Counter,
     pub databases_built: Counter,
@@ -87,6 +88,7 @@ pub struct Metrics {
     jobs: Family<StateLabel, Gauge>,
     queue_depth: Gauge,
     workers: Gauge,
+    workers_parked: Gauge,
     running_here: Gauge,
     job_duration: Family<OutcomeLabel, Histogram, Buckets>,
     http_requests: Family<HttpLabels, Counter>,
@@ -120,6 +122,11 @@ impl Default for Metrics {
             r,
             "jobs_deduplicated",
             "Submissions answered with an existing job",
+        );
+        let handed_over = counter(
+            r,
+            "jobs_handed_over",
+            "Submissions handed straight to an idle worker of this server (inserted running, not claimed)",
         );
         let rejected_queue_full = counter(
             r,
@@ -157,6 +164,11 @@ impl Default for Metrics {
         r.register("jobs", "Jobs in the store by state", jobs.clone());
         let queue_depth = gauge(r, "queue_depth", "Queued jobs");
         let workers = gauge(r, "workers", "Simulation workers of this server");
+        let workers_parked = gauge(
+            r,
+            "workers_parked",
+            "Idle workers of this server waiting for a job to be handed to them",
+        );
         let running_here = gauge(r, "jobs_running_here", "Jobs this server is running");
         let job_duration = Family::new_with_constructor(Buckets(&JOB_BUCKETS));
         r.register_with_unit(
@@ -195,6 +207,7 @@ impl Default for Metrics {
             registry,
             submitted,
             deduplicated,
+            handed_over,
             rejected_queue_full,
             rejected_limits,
             databases_built,
@@ -206,6 +219,7 @@ impl Default for Metrics {
             jobs,
             queue_depth,
             workers,
+            workers_parked,
             running_here,
             job_duration,
             http_requests,
@@ -264,6 +278,7 @@ impl Metrics {
         states: &[(JobState, i64)],
         workers: usize,
         running_here: usize,
+        parked: usize,
     ) -> String {
         for st in JobState::ALL {
             let n = states.iter().find(|(k, _)| *k == st).map_or(0, |(_, n)| *n);
@@ -277,6 +292,8 @@ impl Metrics {
         self.workers.set(i64::try_from(workers).unwrap_or(i64::MAX));
         self.running_here
             .set(i64::try_from(running_here).unwrap_or(i64::MAX));
+        self.workers_parked
+            .set(i64::try_from(parked).unwrap_or(i64::MAX));
         let mut text = String::new();
         // Writing to a String cannot fail.
         let _ = prometheus_client::encoding::text::encode(&mut text, &self.registry);

@@ -41,6 +41,8 @@ pub struct Shared {
     pub instance: String,
     /// Wakes idle workers when a job is queued.
     pub wake: Notify,
+    /// Idle workers a plain submission can hand its job to.
+    pub(crate) idle: crate::handoff::IdleWorkers,
     /// Stop flags of the jobs this server runs, by job id.
     pub running: Mutex<HashMap<String, Arc<AtomicU8>>>,
     /// One lock per database key: workers of this replica that need the same missing
@@ -498,12 +500,67 @@ impl Shared {
         Ok(())
     }
 
-    /// Inserts a validated job (or finds the existing one) and wakes a worker.
+    /// Inserts a validated job (or finds the existing one) and wakes a worker; a plain job
+    /// (no key to look up) goes straight to an idle worker of this server when one is parked.
     async fn enqueue(&self, new: NewJob) -> ApiResult<(JobView, bool)> {
+        if new.idempotency_key.is_none()
+            && !new.dedupe
+            && let Some(taken) = self.idle.take()
+        {
+            return self.hand_over(new, taken).await;
+        }
         self.insert(std::slice::from_ref(&new))
             .await?
             .pop()
             .ok_or_else(|| ApiError::Internal("insert returned nothing".into()))?
+    }
+
+    /// Inserts a job for the worker `taken`: running under its lease when that keeps the
+    /// queue's order, else queued (the worker, its channel closed, claims then).
+    async fn hand_over(
+        &self,
+        new: NewJob,
+        taken: crate::handoff::Taken,
+    ) -> ApiResult<(JobView, bool)> {
+        let store = self.store.clone();
+        let (limit, lease_ms) = (
+            self.config.queue_limit,
+            self.config.lease().as_millis() as i64,
+        );
+        // On a task of its own: the request's future may be dropped (the client went away),
+        // but a job inserted as running must reach its worker (the invariant in handoff.rs).
+        let inserted = tokio::spawn(async move {
+            let inserted = store.insert_handed(&new, limit, &taken.owner, lease_ms).await;
+            match inserted {
+                Ok((row, Some(claimed))) => {
+                    if !taken.hand(claimed) {
+                        tracing::warn!(job = %row.id, "the worker handed a job is gone; the job runs again when its lease expires");
+                    }
+                    Ok((row, true))
+                }
+                Ok((row, None)) => Ok((row, false)),
+                Err(e) => Err(e),
+            }
+        })
+        .await
+        .map_err(|e| ApiError::Internal(format!("handing a job over: {e}")))?;
+        let (row, handed) = match inserted {
+            Err(e @ ApiError::QueueFull { .. }) => {
+                self.metrics.rejected_queue_full.inc();
+                return Err(e);
+            }
+            other => other?,
+        };
+        self.metrics.submitted.inc();
+        tracing::debug!(job = %row.id, handed, "submitted");
+        if handed {
+            self.metrics.handed_over.inc();
+        } else {
+            // The taken worker claims when its channel closes: no wake-up here.
+            self.hub
+                .tell_replicas(crate::notify::Outgoing::Queued { n: 1 });
+        }
+        Ok((JobView::from(row), false))
     }
 
     /// Inserts validated jobs in one transaction, counts them and wakes the workers.

@@ -696,6 +696,57 @@ impl Store {
         })
     }
 
+    /// A plain new job for an idle worker of this replica (see [`crate::handoff`]): inserted
+    /// already running under `owner`'s lease, its first attempt begun, when no ready queued
+    /// job would be claimed before it (none of at least its priority); else queued, as
+    /// [`Store::insert_jobs`] would. One statement either way; the queue limit is checked by
+    /// it as for any new job. Returns the row and, when it runs, the job as claimed.
+    pub async fn insert_handed(
+        &self,
+        new: &NewJob,
+        queue_limit: u64,
+        owner: &str,
+        lease_ms: i64,
+    ) -> ApiResult<(JobRow, Option<Claimed>)> {
+        let row = on_pools!(self, |w, r| {
+            let q = format!(
+                "INSERT INTO jobs (id, name, state, priority, spec, spec_hash, idempotency_key, ground_friction, \
+                 inner_friction, created_at, max_attempts, kind, lease_owner, worker, lease_expires_at, started_at, attempts) \
+                 SELECT $1, $2, CASE WHEN h.free THEN 'running' ELSE 'queued' END, $3, $4, $5, NULL, $6, $7, $8, $9, $10, \
+                 CASE WHEN h.free THEN $12 END, CASE WHEN h.free THEN $12 END, CASE WHEN h.free THEN $13 END, \
+                 CASE WHEN h.free THEN $8 END, CASE WHEN h.free THEN 1 ELSE 0 END \
+                 FROM (SELECT NOT EXISTS (SELECT 1 FROM jobs WHERE state = 'queued' AND not_before <= $8 \
+                       AND priority >= $3) AS free) AS h \
+                 WHERE (SELECT COUNT(*) FROM jobs WHERE state = 'queued') < $11 RETURNING {JOB_COLUMNS}"
+            );
+            let row = bind_new_job!(sqlx::query_as::<_, JobRow>(sqlx::AssertSqlSafe(q)), new)
+                .bind(i64::try_from(queue_limit).unwrap_or(i64::MAX))
+                .bind(owner)
+                .bind(new.created_at + lease_ms)
+                .fetch_optional(&mut *w)
+                .await?;
+            match row {
+                Some(row) => Ok(row),
+                None => {
+                    let queued: i64 =
+                        sqlx::query_scalar("SELECT COUNT(*) FROM jobs WHERE state = 'queued'")
+                            .fetch_one(r)
+                            .await?;
+                    Err(ApiError::QueueFull {
+                        queued: queued as u64,
+                        limit: queue_limit,
+                    })
+                }
+            }
+        })?;
+        let claimed = (row.state == JobState::Running).then(|| Claimed {
+            job: row.clone(),
+            spec_json: new.spec_json.clone(),
+            more: false,
+        });
+        Ok((row, claimed))
+    }
+
     pub async fn get_job(&self, id: &str) -> ApiResult<JobRow> {
         on_reader!(self, |r| {
             job_by_id!(r, id)?.ok_or_else(|| ApiError::NotFound(format!("job {id}")))

@@ -117,12 +117,36 @@ async fn worker_loop(
             return;
         }
         if !claim_now {
-            tokio::select! {
-                _ = state.wake.notified() => {}
-                _ = tokio::time::sleep(idle_poll) => {}
-                _ = stop.changed() => {}
+            // Parked: a submission may hand its job over, else a wake-up or the poll ends
+            // the wait and the worker claims.
+            let (ticket, mut handed) = state.idle.park(&owner);
+            let (resolved, woken) = tokio::select! {
+                job = &mut handed => (Some(job.ok()), false),
+                _ = state.wake.notified() => (None, true),
+                _ = tokio::time::sleep(idle_poll) => (None, false),
+                _ = stop.changed() => (None, false),
+            };
+            let job = match resolved {
+                Some(job) => job,
+                None if state.idle.unpark(ticket) => None,
+                // Taken by a submission: its job arrives, or the channel closes (queued).
+                None => {
+                    let job = handed.await.ok();
+                    if woken && job.is_some() {
+                        // The wake-up was meant for a queued job: pass it on.
+                        state.wake.notify_one();
+                    }
+                    job
+                }
+            };
+            match job {
+                Some(claimed) => {
+                    if !work(&state, &owner, claimed, &record).await {
+                        return;
+                    }
+                }
+                None => claim_now = true,
             }
-            claim_now = true;
             continue;
         }
         match state.store.claim(&owner, lease_ms).await {
@@ -133,22 +157,7 @@ async fn worker_loop(
                     // the next ready job instead of sleeping until its poll.
                     state.wake.notify_one();
                 }
-                let span = tracing::info_span!("job", id = %claimed.job.id, attempt = claimed.job.attempts, worker = %owner);
-                let (claimed, outcome, secs) = run_job(&state, &owner, claimed)
-                    .instrument(span.clone())
-                    .await;
-                let outcome = span.in_scope(|| Ready::of(&state, outcome, secs));
-                let r = Record {
-                    claimed,
-                    owner: owner.clone(),
-                    outcome,
-                    secs,
-                    span,
-                };
-                if record.send(r).await.is_err() {
-                    tracing::error!(
-                        "the recorder is gone; the job runs again when its lease expires"
-                    );
+                if !work(&state, &owner, claimed, &record).await {
                     return;
                 }
             }
@@ -159,6 +168,32 @@ async fn worker_loop(
             }
         }
     }
+}
+
+/// Runs a claimed job and hands its outcome to the recorder; false when the recorder is gone.
+async fn work(
+    state: &AppState,
+    owner: &str,
+    claimed: Claimed,
+    record: &mpsc::Sender<Record>,
+) -> bool {
+    let span = tracing::info_span!("job", id = %claimed.job.id, attempt = claimed.job.attempts, worker = %owner);
+    let (claimed, outcome, secs) = run_job(state, owner, claimed)
+        .instrument(span.clone())
+        .await;
+    let outcome = span.in_scope(|| Ready::of(state, outcome, secs));
+    let r = Record {
+        claimed,
+        owner: owner.to_string(),
+        outcome,
+        secs,
+        span,
+    };
+    if record.send(r).await.is_err() {
+        tracing::error!("the recorder is gone; the job runs again when its lease expires");
+        return false;
+    }
+    true
 }
 
 /// Writes the workers' outcomes while they claim and run the next jobs, so the store's round

@@ -168,9 +168,10 @@ async fn submit_jobs_over_grpc() {
 /// `wait_seconds` does the same.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_waited_submission_returns_the_finished_job() {
-    let s = start().await;
+    let s = start_with(|c| c.workers = Some(2)).await;
     let base = format!("http://{}", s.addr);
     for i in 0..5 {
+        parked(&base, 2).await;
         let r = post_body(
             format!("{base}/v1/jobs?wait=30"),
             tiny(&format!("w{i}")).to_string(),
@@ -187,6 +188,9 @@ async fn a_waited_submission_returns_the_finished_job() {
             stored
         });
     }
+    // Each of them found both workers idle: it was handed to one (inserted running, never
+    // claimed), as the parked workers and the counter tell.
+    assert_eq!(metric(&base, "capsubot_jobs_handed_over_total").await, 5.0);
     let mut c = SimulationClient::connect(base.clone()).await.unwrap();
     let r = c
         .submit_job(pb::SubmitJobRequest {
@@ -199,4 +203,23 @@ async fn a_waited_submission_returns_the_finished_job() {
         .into_inner();
     assert_eq!(r.job.unwrap().state(), pb::JobState::Succeeded);
     s.shutdown().await.unwrap();
+}
+
+/// A sample's value in the server's metrics.
+async fn metric(base: &str, name: &str) -> f64 {
+    let text = get(format!("{base}/metrics")).await.text().await.unwrap();
+    text.lines()
+        .find_map(|l| l.strip_prefix(name)?.strip_prefix(' ')?.parse().ok())
+        .unwrap_or_else(|| panic!("no {name} in\n{text}"))
+}
+
+/// Waits until `n` workers are parked (idle, ready to be handed a job).
+async fn parked(base: &str, n: usize) {
+    for _ in 0..500 {
+        if metric(base, "capsubot_workers_parked").await == n as f64 {
+            return;
+        }
+        tokio::time::sleep(std::time::Duration::from_millis(10)).await;
+    }
+    panic!("{n} workers never parked");
 }

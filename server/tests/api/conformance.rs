@@ -64,6 +64,73 @@ async fn claims_go_by_priority_then_age_spend_attempts_and_tell_whether_more_wai
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_handed_job_runs_at_once_only_when_no_ready_job_would_be_claimed_before_it() {
+    on_each_backend(|store, be| async move {
+        // An empty queue: the job is inserted running under the worker's lease.
+        let (row, claimed) = store
+            .insert_handed(&new_job(0, 0), 100, "w", 10_000)
+            .await
+            .unwrap();
+        let claimed = claimed.expect("handed over");
+        assert_eq!(row.state, JobState::Running, "{be}");
+        assert_eq!(
+            (row.attempts, row.worker.as_deref()),
+            (1, Some("w")),
+            "{be}"
+        );
+        assert_eq!(row.started_at, Some(row.created_at), "{be}");
+        assert_eq!(claimed.job, store.get_job(&row.id).await.unwrap(), "{be}");
+        assert!(!claimed.more, "{be}");
+        // Its lease fences it as a claim's would.
+        assert!(store.heartbeat(&row.id, "w", 10_000).await.unwrap(), "{be}");
+        assert!(
+            !store.heartbeat(&row.id, "x", 10_000).await.unwrap(),
+            "{be}"
+        );
+        assert!(store.claim("x", 10_000).await.unwrap().is_none(), "{be}");
+
+        // A ready queued job of the same priority goes first: the new one is queued behind it.
+        let first = new_job(1, 3);
+        store.insert_job(&first, 100).await.unwrap();
+        let (row, claimed) = store
+            .insert_handed(&new_job(2, 3), 100, "w", 10_000)
+            .await
+            .unwrap();
+        assert!(claimed.is_none(), "{be}");
+        assert_eq!((row.state, row.attempts), (JobState::Queued, 0), "{be}");
+        assert_eq!((row.worker, row.started_at), (None, None), "{be}");
+        // A job of a higher priority is claimed before them: it may run at once.
+        let (row, claimed) = store
+            .insert_handed(&new_job(3, 4), 100, "w", 10_000)
+            .await
+            .unwrap();
+        assert!(claimed.is_some(), "{be}");
+        assert_eq!(row.state, JobState::Running, "{be}");
+        let c = store.claim("x", 10_000).await.unwrap().unwrap();
+        assert_eq!(c.job.id, first.id, "{be}: the queue's order is kept");
+
+        // The queue limit holds for a hand-over as for any insert, and nothing is stored.
+        let over = new_job(4, 9);
+        let err = store
+            .insert_handed(&over, 1, "w", 10_000)
+            .await
+            .unwrap_err();
+        assert!(
+            matches!(
+                err,
+                ApiError::QueueFull {
+                    queued: 1,
+                    limit: 1
+                }
+            ),
+            "{be}: {err:?}"
+        );
+        assert!(store.get_job(&over.id).await.is_err(), "{be}");
+    })
+    .await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn every_worker_update_is_fenced_by_the_lease_owner() {
     on_each_backend(|store, be| async move {
         store.insert_job(&new_job(0, 0), 100).await.unwrap();

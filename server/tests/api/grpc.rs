@@ -45,10 +45,15 @@ async fn submit_watch_and_fetch_over_grpc() {
         .into_inner();
     let job = resp.job.unwrap();
     assert!(!resp.existing);
-    assert_eq!(job.state(), pb::JobState::Queued);
+    // Queued, or already running when an idle worker was handed it (then with its start and
+    // worker).
+    let running = job.state() == pb::JobState::Running;
+    assert!(running || job.state() == pb::JobState::Queued, "{job:?}");
     assert_eq!(job.kind(), pb::JobKind::Simulation);
-    assert!(job.create_time.is_some() && job.start_time.is_none() && job.finish_time.is_none());
-    assert_eq!((job.worker.as_deref(), job.error.as_deref()), (None, None));
+    assert!(job.create_time.is_some() && job.finish_time.is_none());
+    assert_eq!(job.start_time.is_some(), running, "{job:?}");
+    assert_eq!(job.worker.is_some(), running, "{job:?}");
+    assert_eq!(job.error.as_deref(), None);
     let mut stream = c
         .watch_job(pb::WatchJobRequest { id: job.id.clone() })
         .await

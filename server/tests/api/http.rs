@@ -58,7 +58,11 @@ async fn submit_watch_over_sse_and_fetch_the_same_result_as_the_core() {
     let base = format!("http://{}", s.addr);
     let spec = slow_spec("sse");
     let job = submit(&base, &spec).await;
-    assert_eq!(job["state"], "queued");
+    // Queued, or already running when an idle worker was handed it.
+    assert!(
+        ["queued", "running"].contains(&job["state"].as_str().unwrap()),
+        "{job}"
+    );
     assert_eq!(job["spec_hash"].as_str().unwrap().len(), 64);
     let id = job["id"].as_str().unwrap().to_string();
     let events = sse(&format!("{base}/v1/jobs/{id}/events")).await;
