@@ -216,50 +216,34 @@ macro_rules! finish_stored_on {
         let finish = end_running_sql(SUCCEEDED, "");
         let upsert = "ON CONFLICT (job_id) DO UPDATE SET result = excluded.result, document = excluded.document, \
              series_columns = excluded.series_columns, series_len = excluded.series_len, series = excluded.series";
-        if !$sqlite {
-            let q = format!(
+        let q = if !$sqlite {
+            format!(
                 "WITH done AS ({finish}), stored AS (INSERT INTO results (job_id, result, document, series_columns, \
                  series_len, series) SELECT id, '', $5, $6, $7, $8 FROM done {upsert}) SELECT * FROM done"
-            );
-            sqlx::query_as::<_, JobRow>(sqlx::AssertSqlSafe(q))
-                .bind($now)
-                .bind(&s.summary)
-                .bind($id)
-                .bind($owner)
-                .bind(&s.document)
-                .bind(&s.columns)
-                .bind(s.len as i64)
-                .bind(&s.blob)
-                .fetch_optional($e)
-                .await
-                .map_err(ApiError::from)
+            )
         } else {
-            let q = format!(
+            // Two statements in one call (one hop to sqlx's connection thread, not two; each
+            // binds its numbered parameters from the one list): the result, fenced by the
+            // lease, then the state, whose row the call returns.
+            format!(
                 "INSERT INTO results (job_id, result, document, series_columns, series_len, series) \
-                 SELECT $1, '', $2, $3, $4, $5 \
-                 WHERE EXISTS (SELECT 1 FROM jobs WHERE id = $1 AND lease_owner = $6 AND state = 'running') {upsert}"
-            );
-            match sqlx::query(sqlx::AssertSqlSafe(q))
-                .bind($id)
-                .bind(&s.document)
-                .bind(&s.columns)
-                .bind(s.len as i64)
-                .bind(&s.blob)
-                .bind($owner)
-                .execute(&mut *$e)
-                .await
-            {
-                Err(e) => Err(ApiError::from(e)),
-                Ok(_) => sqlx::query_as::<_, JobRow>(sqlx::AssertSqlSafe(finish))
-                    .bind($now)
-                    .bind(&s.summary)
-                    .bind($id)
-                    .bind($owner)
-                    .fetch_optional($e)
-                    .await
-                    .map_err(ApiError::from),
-            }
-        }
+                 SELECT $3, '', $5, $6, $7, $8 \
+                 WHERE EXISTS (SELECT 1 FROM jobs WHERE id = $3 AND lease_owner = $4 AND state = 'running') {upsert}; \
+                 {finish}"
+            )
+        };
+        sqlx::query_as::<_, JobRow>(sqlx::AssertSqlSafe(q))
+            .bind($now)
+            .bind(&s.summary)
+            .bind($id)
+            .bind($owner)
+            .bind(&s.document)
+            .bind(&s.columns)
+            .bind(s.len as i64)
+            .bind(&s.blob)
+            .fetch_optional($e)
+            .await
+            .map_err(ApiError::from)
     }};
 }
 
