@@ -130,11 +130,14 @@ pub async fn start(config: Config) -> anyhow::Result<RunningServer> {
     } else {
         0
     };
+    let instance = uuid::Uuid::now_v7().simple().to_string()[20..].to_string();
+    // On PostgreSQL the replicas hear of a success from its finishing statement itself.
+    let store = store.notifying_finishes(notify::CHANNEL, &instance);
     let state: AppState = Arc::new(Shared {
         store,
         hub: hub::Hub::default(),
         metrics: metrics::Metrics::default(),
-        instance: uuid::Uuid::now_v7().simple().to_string()[20..].to_string(),
+        instance,
         wake: Notify::new(),
         idle: handoff::IdleWorkers::default(),
         running: Mutex::new(HashMap::new()),

@@ -211,15 +211,24 @@ macro_rules! job_by_id {
 /// crash between the two leaves a result row of a running job, which nobody serves (only
 /// succeeded jobs have results) and whose next attempt overwrites it with the same bytes.
 macro_rules! finish_stored_on {
-    ($sqlite:expr, $e:expr, $now:expr, $id:expr, $owner:expr, $stored:expr) => {{
+    ($store:expr, $e:expr, $now:expr, $id:expr, $owner:expr, $stored:expr) => {{
         let s: &EncodedResult = $stored;
+        let notice = $store.finish_notice.as_deref();
         let finish = end_running_sql(SUCCEEDED, "");
         let upsert = "ON CONFLICT (job_id) DO UPDATE SET result = excluded.result, document = excluded.document, \
              series_columns = excluded.series_columns, series_len = excluded.series_len, series = excluded.series";
-        let q = if !$sqlite {
+        let q = if !$store.dialect.sqlite {
+            // The notice (the replicas' `finished` message, notify.rs's wire form) is joined
+            // in so that it is evaluated, once, only when the job finished here.
+            let told = if notice.is_some() {
+                " CROSS JOIN (SELECT count(pg_notify($9, json_build_object('o', $10::text, 'k', 'finished', \
+                 'job', id)::text)) FROM done) AS told"
+            } else {
+                ""
+            };
             format!(
                 "WITH done AS ({finish}), stored AS (INSERT INTO results (job_id, result, document, series_columns, \
-                 series_len, series) SELECT id, '', $5, $6, $7, $8 FROM done {upsert}) SELECT * FROM done"
+                 series_len, series) SELECT id, '', $5, $6, $7, $8 FROM done {upsert}) SELECT done.* FROM done{told}"
             )
         } else {
             // Two statements in one call (one hop to sqlx's connection thread, not two; each
@@ -232,7 +241,7 @@ macro_rules! finish_stored_on {
                  {finish}"
             )
         };
-        sqlx::query_as::<_, JobRow>(sqlx::AssertSqlSafe(q))
+        let mut query = sqlx::query_as::<_, JobRow>(sqlx::AssertSqlSafe(q))
             .bind($now)
             .bind(&s.summary)
             .bind($id)
@@ -240,10 +249,11 @@ macro_rules! finish_stored_on {
             .bind(&s.document)
             .bind(&s.columns)
             .bind(s.len as i64)
-            .bind(&s.blob)
-            .fetch_optional($e)
-            .await
-            .map_err(ApiError::from)
+            .bind(&s.blob);
+        if let Some((channel, origin)) = notice {
+            query = query.bind(channel).bind(origin);
+        }
+        query.fetch_optional($e).await.map_err(ApiError::from)
     }};
 }
 
@@ -380,6 +390,9 @@ pub struct DatabaseInfo {
 pub struct Store {
     pools: Pools,
     dialect: &'static Dialect,
+    /// On PostgreSQL with replicas: the channel and this replica's origin with which a
+    /// success's finishing statement notifies the others itself (see `finish_stored_on!`).
+    finish_notice: Option<std::sync::Arc<(String, String)>>,
 }
 
 /// A lock taken by [`Store::lock_key`].
@@ -448,6 +461,7 @@ impl Store {
             return Ok(Store {
                 pools: Pools::Postgres(pool),
                 dialect: &POSTGRES,
+                finish_notice: None,
             });
         }
         let opts = SqliteConnectOptions::from_str(url)?
@@ -488,7 +502,24 @@ impl Store {
                 checkpointer,
             },
             dialect: &SQLITE,
+            finish_notice: None,
         })
+    }
+
+    /// On PostgreSQL: a success's finishing statement also sends the replicas' `finished`
+    /// message (channel `channel`, sender `origin`), in its own transaction: one statement
+    /// and one commit fewer a job, and the message goes out exactly when the state commits.
+    /// No effect on SQLite (one process, no replicas).
+    pub fn notifying_finishes(mut self, channel: &str, origin: &str) -> Store {
+        if !self.dialect.sqlite {
+            self.finish_notice = Some(std::sync::Arc::new((channel.into(), origin.into())));
+        }
+        self
+    }
+
+    /// Whether successes' finishing statements tell the replicas themselves.
+    pub fn notifies_finishes(&self) -> bool {
+        self.finish_notice.is_some()
     }
 
     /// The PostgreSQL pool, for LISTEN/NOTIFY (None on SQLite).
@@ -852,7 +883,7 @@ impl Store {
     ) -> ApiResult<Option<JobRow>> {
         let now = now_ms();
         on_pools!(self, |w, r| {
-            finish_stored_on!(self.dialect.sqlite, &mut *w, now, id, owner, stored)
+            finish_stored_on!(self, &mut *w, now, id, owner, stored)
         })
     }
 
@@ -872,14 +903,7 @@ impl Store {
             let mut tx = sqlx::Connection::begin(&mut *w).await?;
             let mut rows = Vec::with_capacity(items.len());
             for (id, owner, stored) in items {
-                rows.push(finish_stored_on!(
-                    self.dialect.sqlite,
-                    &mut *tx,
-                    now,
-                    id,
-                    owner,
-                    stored
-                )?);
+                rows.push(finish_stored_on!(self, &mut *tx, now, id, owner, stored)?);
             }
             tx.commit().await?;
             Ok(rows)

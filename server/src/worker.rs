@@ -241,7 +241,7 @@ async fn record_successes(
                 let row = record_success(state, owner, claimed, stored)
                     .instrument(span.clone())
                     .await;
-                published(state, row, *secs, span);
+                published_success(state, row, *secs, span);
             }
             return;
         }
@@ -250,12 +250,12 @@ async fn record_successes(
             let row = settle_store_error(state, owner, claimed, e)
                 .instrument(span.clone())
                 .await;
-            published(state, row, *secs, span);
+            published(state, row, *secs, span, false);
             return;
         }
     };
     for ((.., secs, span), row) in successes.iter().zip(rows) {
-        published(state, row, *secs, span);
+        published_success(state, row, *secs, span);
     }
 }
 
@@ -688,17 +688,45 @@ async fn finish(state: &AppState, owner: &str, claimed: &Claimed, outcome: Outco
             None
         }
     };
-    published(state, finished, secs, &tracing::Span::current());
+    published(state, finished, secs, &tracing::Span::current(), false);
 }
 
 /// Publishes a job's end: the row the finishing statement returned is its final view (no
 /// second read). None: nothing was recorded (lease lost, requeued, store error).
-fn published(state: &AppState, finished: Option<store::JobRow>, secs: f64, span: &tracing::Span) {
+/// Publishes a row written by the recorder's success path: a succeeded row's finishing
+/// statement has told the replicas already when the store does that (PostgreSQL); a row it
+/// fell back to (a failure to store the result) has not.
+fn published_success(
+    state: &AppState,
+    finished: Option<store::JobRow>,
+    secs: f64,
+    span: &tracing::Span,
+) {
+    let told = state.store.notifies_finishes()
+        && finished
+            .as_ref()
+            .is_some_and(|r| r.state == crate::job::JobState::Succeeded);
+    published(state, finished, secs, span, told);
+}
+
+/// Publishes a finished row to this replica's watchers, and to the replicas unless `told`.
+fn published(
+    state: &AppState,
+    finished: Option<store::JobRow>,
+    secs: f64,
+    span: &tracing::Span,
+    told: bool,
+) {
     let Some(row) = finished else { return };
     let _in_job = span.enter();
     let job = crate::service::JobView::from(row);
     tracing::info!(state = %job.state, seconds = secs, "finished");
-    state.hub.publish(&job.id, JobEvent::finished_from(&job));
+    let event = JobEvent::finished_from(&job);
+    if told {
+        state.hub.publish_local(&job.id, event);
+    } else {
+        state.hub.publish(&job.id, event);
+    }
     state.hub.close(&job.id);
 }
 

@@ -285,3 +285,77 @@ async fn replicas_starting_together_migrate_once_and_compress_the_series() {
     }
     pg.drop_db().await;
 }
+
+/// A success's finishing statement itself sends the replicas' `finished` message (in the
+/// wire form the listeners read), and a finish refused by the lease sends nothing.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_success_tells_the_replicas_in_its_finishing_statement() {
+    use capsubot_server::notify::{CHANNEL, Outgoing};
+    use capsubot_server::store::{EncodedResult, NewJob, Store, now_ms};
+    let Some(pg) = postgres_db().await else {
+        return;
+    };
+    let store = Store::open(&pg.url)
+        .await
+        .unwrap()
+        .notifying_finishes(CHANNEL, "replica-a");
+    assert!(store.notifies_finishes());
+    let mut listener = sqlx::postgres::PgListener::connect(&pg.url).await.unwrap();
+    listener.listen(CHANNEL).await.unwrap();
+    let spec = capsubot_sim::JobSpec::from_json(&example("utorque_forward_cycle.json")).unwrap();
+    let result = capsubot_sim::simulate(&spec).unwrap();
+    let mut ids = Vec::new();
+    for n in 0..2 {
+        let new = NewJob {
+            id: format!("{:020}-{n}", now_ms()),
+            kind: capsubot_server::job::JobKind::Simulation,
+            name: format!("job {n}"),
+            priority: 0,
+            spec_json: "{}".into(),
+            spec_hash: format!("hash-{n}"),
+            idempotency_key: None,
+            dedupe: false,
+            ground_friction: "coulomb".into(),
+            inner_friction: "none".into(),
+            created_at: now_ms() + i64::from(n),
+            max_attempts: 3,
+        };
+        store.insert_job(&new, 100).await.unwrap();
+        ids.push(store.claim("a/w0", 10_000).await.unwrap().unwrap().job.id);
+    }
+    let stored = EncodedResult::encode(result).unwrap();
+    // Refused (not this lease's owner): no row, and no message.
+    assert!(
+        store
+            .finish_stored(&ids[0], "b/w0", &stored)
+            .await
+            .unwrap()
+            .is_none()
+    );
+    let row = store
+        .finish_stored(&ids[1], "a/w0", &stored)
+        .await
+        .unwrap()
+        .expect("finished");
+    assert_eq!(row.state, capsubot_server::job::JobState::Succeeded);
+    let n = tokio::time::timeout(Duration::from_secs(5), listener.recv())
+        .await
+        .expect("a notification within 5 s")
+        .unwrap();
+    let got: Value = serde_json::from_str(n.payload()).unwrap();
+    let mut want = serde_json::to_value(Outgoing::Finished {
+        job: ids[1].clone(),
+    })
+    .unwrap();
+    want["o"] = Value::from("replica-a");
+    assert_eq!(got, want, "the only message is job 1's");
+    assert!(
+        tokio::time::timeout(Duration::from_millis(300), listener.recv())
+            .await
+            .is_err(),
+        "the refused finish sent nothing"
+    );
+    drop(listener);
+    drop(store);
+    pg.drop_db().await;
+}
