@@ -684,31 +684,40 @@ impl Store {
     /// A plain new job (no key to look up) in one statement: the queue limit is checked by
     /// the INSERT itself.
     async fn insert_one(&self, new: &NewJob, queue_limit: u64) -> ApiResult<(JobRow, bool)> {
-        on_pools!(self, |w, r| {
+        let row: Option<JobRow> = on_pools!(self, |w, r| {
             let q = format!(
                 "INSERT INTO jobs (id, name, state, priority, spec, spec_hash, idempotency_key, ground_friction, \
                  inner_friction, created_at, max_attempts, kind) \
                  SELECT $1, $2, 'queued', $3, $4, $5, NULL, $6, $7, $8, $9, $10 \
                  WHERE (SELECT COUNT(*) FROM jobs WHERE state = 'queued') < $11 RETURNING {JOB_COLUMNS}"
             );
-            let row = bind_new_job!(sqlx::query_as::<_, JobRow>(sqlx::AssertSqlSafe(q)), new)
-                .bind(i64::try_from(queue_limit).unwrap_or(i64::MAX))
-                .fetch_optional(&mut *w)
-                .await?;
-            match row {
-                Some(row) => Ok((row, false)),
-                None => {
-                    let queued: i64 =
-                        sqlx::query_scalar("SELECT COUNT(*) FROM jobs WHERE state = 'queued'")
-                            .fetch_one(r)
-                            .await?;
-                    Err(ApiError::QueueFull {
-                        queued: queued as u64,
-                        limit: queue_limit,
-                    })
-                }
-            }
-        })
+            Ok::<_, ApiError>(
+                bind_new_job!(sqlx::query_as::<_, JobRow>(sqlx::AssertSqlSafe(q)), new)
+                    .bind(i64::try_from(queue_limit).unwrap_or(i64::MAX))
+                    .fetch_optional(&mut *w)
+                    .await?,
+            )
+        })?;
+        match row {
+            Some(row) => Ok((row, false)),
+            None => Err(self.queue_full(queue_limit).await),
+        }
+    }
+
+    /// The error of an insert the queue limit refused, with the queued count now.
+    async fn queue_full(&self, limit: u64) -> ApiError {
+        let queued: Result<i64, sqlx::Error> = on_reader!(self, |r| {
+            sqlx::query_scalar("SELECT COUNT(*) FROM jobs WHERE state = 'queued'")
+                .fetch_one(r)
+                .await
+        });
+        match queued {
+            Ok(n) => ApiError::QueueFull {
+                queued: n as u64,
+                limit,
+            },
+            Err(e) => e.into(),
+        }
     }
 
     /// A plain new job for an idle worker of this replica (see [`crate::handoff`]): inserted
@@ -723,7 +732,7 @@ impl Store {
         owner: &str,
         lease_ms: i64,
     ) -> ApiResult<(JobRow, Option<Claimed>)> {
-        let row = on_pools!(self, |w, r| {
+        let row: Option<JobRow> = on_pools!(self, |w, r| {
             let q = format!(
                 "INSERT INTO jobs (id, name, state, priority, spec, spec_hash, idempotency_key, ground_friction, \
                  inner_friction, created_at, max_attempts, kind, lease_owner, worker, lease_expires_at, started_at, attempts) \
@@ -734,26 +743,18 @@ impl Store {
                        AND priority >= $3) AS free) AS h \
                  WHERE (SELECT COUNT(*) FROM jobs WHERE state = 'queued') < $11 RETURNING {JOB_COLUMNS}"
             );
-            let row = bind_new_job!(sqlx::query_as::<_, JobRow>(sqlx::AssertSqlSafe(q)), new)
-                .bind(i64::try_from(queue_limit).unwrap_or(i64::MAX))
-                .bind(owner)
-                .bind(new.created_at + lease_ms)
-                .fetch_optional(&mut *w)
-                .await?;
-            match row {
-                Some(row) => Ok(row),
-                None => {
-                    let queued: i64 =
-                        sqlx::query_scalar("SELECT COUNT(*) FROM jobs WHERE state = 'queued'")
-                            .fetch_one(r)
-                            .await?;
-                    Err(ApiError::QueueFull {
-                        queued: queued as u64,
-                        limit: queue_limit,
-                    })
-                }
-            }
+            Ok::<_, ApiError>(
+                bind_new_job!(sqlx::query_as::<_, JobRow>(sqlx::AssertSqlSafe(q)), new)
+                    .bind(i64::try_from(queue_limit).unwrap_or(i64::MAX))
+                    .bind(owner)
+                    .bind(new.created_at + lease_ms)
+                    .fetch_optional(&mut *w)
+                    .await?,
+            )
         })?;
+        let Some(row) = row else {
+            return Err(self.queue_full(queue_limit).await);
+        };
         let claimed = (row.state == JobState::Running).then(|| Claimed {
             job: row.clone(),
             spec_json: new.spec_json.clone(),

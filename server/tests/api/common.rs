@@ -215,3 +215,21 @@ pub async fn job_count(base: &str) -> usize {
         .unwrap()
         .len()
 }
+
+/// A plain queued job for the store tests: job `n` (ids and creation times in order).
+pub fn new_job(n: u32, priority: i64) -> capsubot_server::store::NewJob {
+    capsubot_server::store::NewJob {
+        id: format!("{:020}-{n:04}", capsubot_server::store::now_ms()),
+        kind: capsubot_server::job::JobKind::Simulation,
+        name: format!("job {n}"),
+        priority,
+        spec_json: "{}".into(),
+        spec_hash: format!("hash-{n}"),
+        idempotency_key: None,
+        dedupe: false,
+        ground_friction: "coulomb".into(),
+        inner_friction: "none".into(),
+        created_at: capsubot_server::store::now_ms() + i64::from(n),
+        max_attempts: 3,
+    }
+}

@@ -4,7 +4,7 @@
 use std::time::Duration;
 
 use capsubot_server::error::ApiError;
-use capsubot_server::job::{JobKind, JobState};
+use capsubot_server::job::JobState;
 use capsubot_server::store::{EncodedResult, NewJob, Store, now_ms};
 
 use crate::common::*;
@@ -21,23 +21,6 @@ where
     if let Some(pg) = postgres_db().await {
         test(Store::open(&pg.url).await.unwrap(), "postgres").await;
         pg.drop_db().await;
-    }
-}
-
-fn new_job(n: u32, priority: i64) -> NewJob {
-    NewJob {
-        id: format!("{:020}-{n:04}", now_ms()),
-        kind: JobKind::Simulation,
-        name: format!("job {n}"),
-        priority,
-        spec_json: "{}".into(),
-        spec_hash: format!("hash-{n}"),
-        idempotency_key: None,
-        dedupe: false,
-        ground_friction: "coulomb".into(),
-        inner_friction: "none".into(),
-        created_at: now_ms() + i64::from(n),
-        max_attempts: 3,
     }
 }
 

@@ -291,7 +291,7 @@ async fn replicas_starting_together_migrate_once_and_compress_the_series() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_success_tells_the_replicas_in_its_finishing_statement() {
     use capsubot_server::notify::{CHANNEL, Outgoing};
-    use capsubot_server::store::{EncodedResult, NewJob, Store, now_ms};
+    use capsubot_server::store::{EncodedResult, Store};
     let Some(pg) = postgres_db().await else {
         return;
     };
@@ -306,20 +306,7 @@ async fn a_success_tells_the_replicas_in_its_finishing_statement() {
     let result = capsubot_sim::simulate(&spec).unwrap();
     let mut ids = Vec::new();
     for n in 0..2 {
-        let new = NewJob {
-            id: format!("{:020}-{n}", now_ms()),
-            kind: capsubot_server::job::JobKind::Simulation,
-            name: format!("job {n}"),
-            priority: 0,
-            spec_json: "{}".into(),
-            spec_hash: format!("hash-{n}"),
-            idempotency_key: None,
-            dedupe: false,
-            ground_friction: "coulomb".into(),
-            inner_friction: "none".into(),
-            created_at: now_ms() + i64::from(n),
-            max_attempts: 3,
-        };
+        let new = new_job(n, 0);
         store.insert_job(&new, 100).await.unwrap();
         ids.push(store.claim("a/w0", 10_000).await.unwrap().unwrap().job.id);
     }
