@@ -733,13 +733,16 @@ impl Store {
         lease_ms: i64,
     ) -> ApiResult<(JobRow, Option<Claimed>)> {
         let row: Option<JobRow> = on_pools!(self, |w, r| {
+            // The lease runs from the insert (as a claim's does), however long the submission
+            // waited for the writer.
+            let now = now_ms();
             let q = format!(
                 "INSERT INTO jobs (id, name, state, priority, spec, spec_hash, idempotency_key, ground_friction, \
                  inner_friction, created_at, max_attempts, kind, lease_owner, worker, lease_expires_at, started_at, attempts) \
                  SELECT $1, $2, CASE WHEN h.free THEN 'running' ELSE 'queued' END, $3, $4, $5, NULL, $6, $7, $8, $9, $10, \
                  CASE WHEN h.free THEN $12 END, CASE WHEN h.free THEN $12 END, CASE WHEN h.free THEN $13 END, \
-                 CASE WHEN h.free THEN $8 END, CASE WHEN h.free THEN 1 ELSE 0 END \
-                 FROM (SELECT NOT EXISTS (SELECT 1 FROM jobs WHERE state = 'queued' AND not_before <= $8 \
+                 CASE WHEN h.free THEN $14 END, CASE WHEN h.free THEN 1 ELSE 0 END \
+                 FROM (SELECT NOT EXISTS (SELECT 1 FROM jobs WHERE state = 'queued' AND not_before <= $14 \
                        AND priority >= $3) AS free) AS h \
                  WHERE (SELECT COUNT(*) FROM jobs WHERE state = 'queued') < $11 RETURNING {JOB_COLUMNS}"
             );
@@ -747,7 +750,8 @@ impl Store {
                 bind_new_job!(sqlx::query_as::<_, JobRow>(sqlx::AssertSqlSafe(q)), new)
                     .bind(i64::try_from(queue_limit).unwrap_or(i64::MAX))
                     .bind(owner)
-                    .bind(new.created_at + lease_ms)
+                    .bind(now + lease_ms)
+                    .bind(now)
                     .fetch_optional(&mut *w)
                     .await?,
             )

@@ -61,7 +61,7 @@ async fn a_handed_job_runs_at_once_only_when_no_ready_job_would_be_claimed_befor
             (1, Some("w")),
             "{be}"
         );
-        assert_eq!(row.started_at, Some(row.created_at), "{be}");
+        assert!(row.started_at.is_some_and(|t| t >= row.created_at), "{be}");
         assert_eq!(claimed.job, store.get_job(&row.id).await.unwrap(), "{be}");
         assert!(!claimed.more, "{be}");
         // Its lease fences it as a claim's would.
