@@ -157,7 +157,9 @@ def main():
         spec["integrator"] = {"method": "rk4", "dt": 2e-6, "output_dt": 1e-3}
         spec_text = json.dumps(spec)
         job = stub.SubmitJob(pb.SubmitJobRequest(spec_json=spec_text, priority=1)).job
-        assert job.state == pb.JOB_STATE_QUEUED, job
+        # Queued, or already running when an idle worker was handed it (then with its start).
+        assert job.state in (pb.JOB_STATE_QUEUED, pb.JOB_STATE_RUNNING), job
+        assert job.HasField("start_time") == (job.state == pb.JOB_STATE_RUNNING), job
         assert job.kind == pb.JOB_KIND_SIMULATION, job
         assert abs(job.create_time.ToDatetime().timestamp() - time.time()) < 60, job.create_time
         assert not job.HasField("finish_time") and not job.HasField("error"), job
