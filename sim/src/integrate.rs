@@ -104,9 +104,16 @@ const NONSTIFF_RESET: u32 = 6;
 const NONSTIFF_H_LAMBDA: f64 = 6.0;
 /// Consecutive such RODAS4 steps.
 const NONSTIFF_STEPS: u32 = 5;
+/// A RODAS4 step's cost in Dormand-Prince steps (wall time on the unscaled LuGre triangle:
+/// 1.41 us against 0.52 us a step, 2.7x; docs/integrator.md).
+const IMPLICIT_COST: f64 = 3.0;
+/// A Dormand-Prince step with h |lambda| above this is shaped by the stiff mode, not by
+/// accuracy alone (the error estimate grows well before the boundary at 3.3): the second
+/// stiffness test counts it when RODAS4 took steps more than `IMPLICIT_COST` times longer.
+const NEAR_STIFF_H_LAMBDA: f64 = 2.0;
 
 /// `Auto`'s choice and the counts it is decided from (a pure function of the steps taken).
-#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
 struct Switch {
     stiff: bool,
     /// Stability-bound steps counted towards switching to RODAS4.
@@ -114,6 +121,9 @@ struct Switch {
     /// Steps since the last stability-bound one (Dormand-Prince) or consecutive steps well
     /// inside the explicit stability region (RODAS4).
     calm_steps: u32,
+    /// The step RODAS4 proposed when `Auto` last switched back to Dormand-Prince [s]: what the
+    /// implicit method achieved in the last stiff stretch, the yardstick of the cost test.
+    implicit_h: Option<f64>,
 }
 
 /// Work counters of one run.
@@ -309,9 +319,17 @@ impl Integrator {
         let sw = &mut self.switch;
         match step.dense {
             Dense::Dopri5 => {
-                if dopri5_h_lambda(step.h, &step.y1, &self.stage6_arg, &self.stages)
-                    > STIFF_H_LAMBDA
-                {
+                // Two tests. Hairer's: the step is at the stability boundary. And the cost
+                // test: the stiff mode shapes the step (h |lambda| > 2) and the last stiff
+                // stretch's RODAS4 steps were longer by more than a RODAS4 step costs. Without
+                // it, a contact that stiffens gradually (LuGre's bristle rate grows with the
+                // sliding speed) holds Dormand-Prince just inside its boundary, its step
+                // shrinking, for hundreds of steps (the unscaled triangle: 112 000 steps of
+                // its 134 000 explicit ones at under a third of RODAS4's step).
+                let h_lambda = dopri5_h_lambda(step.h, &step.y1, &self.stage6_arg, &self.stages);
+                let implicit_cheaper = h_lambda > NEAR_STIFF_H_LAMBDA
+                    && sw.implicit_h.is_some_and(|hr| step.h * IMPLICIT_COST < hr);
+                if h_lambda > STIFF_H_LAMBDA || implicit_cheaper {
                     sw.calm_steps = 0;
                     sw.stiff_steps += 1;
                     if sw.stiff_steps < STIFF_STEPS {
@@ -343,6 +361,7 @@ impl Integrator {
                     sw.calm_steps = 0;
                     return;
                 }
+                sw.implicit_h = Some(self.h);
             }
             Dense::None => return,
         }

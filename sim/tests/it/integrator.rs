@@ -439,3 +439,39 @@ fn auto_switches_to_rodas4_while_stiff_and_back() {
         "auto costs Dormand-Prince's evaluations while it is explicit"
     );
 }
+
+/// `auto`'s cost test on a contact that stiffens gradually, again and again:
+/// y' = -L(t) (y - sin t) + cos t with L = 4e4 sin^2(pi t) (y = sin t for every L). In the
+/// first period only Hairer's test can switch, after Dormand-Prince has ridden its shrinking
+/// stable step up to the boundary; from the second on, the steps RODAS4 reached in the first
+/// stiff stretch are the yardstick, and Dormand-Prince hands over as soon as its step falls
+/// below a third of them. The same stiffness, period after period, so the later periods must
+/// take far fewer explicit steps than the first, at the closed form's accuracy.
+#[test]
+fn auto_hands_a_stiffening_contact_to_rodas4_by_cost_after_its_first_stiff_stretch() {
+    let ode = Scalar(|t: f64, y: f64| {
+        let s = (std::f64::consts::PI * t).sin();
+        -4e4 * s * s * (y - t.sin()) + t.cos()
+    });
+    let mut integ = auto(1e-8);
+    let (mut t, mut y) = (0.0, [0.0; 8]);
+    let mut explicit = Vec::new();
+    for period in 1..=3 {
+        let before = integ.stats;
+        integ
+            .advance(&ode, &mut t, &mut y, f64::from(period), None)
+            .unwrap();
+        let d = |a: u64, b: u64| a - b;
+        explicit.push(
+            d(integ.stats.steps, before.steps)
+                - d(integ.stats.implicit_steps, before.implicit_steps),
+        );
+        let err = (y[0] - t.sin()).abs();
+        assert!(err < 1e-7, "period {period}: error {err:e}");
+    }
+    assert!(integ.stats.switches >= 5, "{:?}", integ.stats);
+    assert!(
+        explicit[1] * 2 < explicit[0] && explicit[2] * 2 < explicit[0],
+        "explicit steps per period {explicit:?}"
+    );
+}
