@@ -1071,6 +1071,42 @@ fn spectral_radius_of<const M: usize>(j: &[State; N]) -> f64 {
     growth_product.powf(1.0 / ITERATIONS as f64)
 }
 
+/// Column C of the LU factorization with partial pivoting of an M x M array (rows below
+/// the pivot eliminated, the row swap recorded in `perm`); false at a zero or non-finite
+/// pivot. C is a constant so that the pivot search and the updates have fixed lengths and
+/// unroll (as loops of run-time length they were half of the LU's instructions: 66 M of the
+/// unscaled triangle's run, now 30 M). Nothing for C >= M.
+#[inline(always)]
+fn eliminate<const M: usize, const C: usize>(
+    lu: &mut [[f64; M]; M],
+    perm: &mut [usize; M],
+) -> bool {
+    if C >= M {
+        return true;
+    }
+    let c = C.min(M - 1);
+    let mut p = c;
+    for a in c + 1..M {
+        if lu[a][c].abs() > lu[p][c].abs() {
+            p = a;
+        }
+    }
+    if lu[p][c] == 0.0 || !lu[p][c].is_finite() {
+        return false;
+    }
+    lu.swap(c, p);
+    perm.swap(c, p);
+    let inv = 1.0 / lu[c][c];
+    for a in c + 1..M {
+        let l = lu[a][c] * inv;
+        lu[a][c] = l;
+        for b in c + 1..M {
+            lu[a][b] -= l * lu[c][b];
+        }
+    }
+    true
+}
+
 /// W = I / (gamma h) - J factored for the RODAS4 stages. Only the read states need an LU:
 /// their block W_RR couples them; a state nobody reads has a zero column in J, so its
 /// component follows from the others, x_u = gamma h (b_u + J_uR x_R). For the ideal drive
@@ -1123,26 +1159,16 @@ impl Factored {
         for (a, p) in perm.iter_mut().enumerate() {
             *p = a;
         }
-        for c in 0..M {
-            let mut p = c;
-            for a in c + 1..M {
-                if lu[a][c].abs() > lu[p][c].abs() {
-                    p = a;
-                }
-            }
-            if lu[p][c] == 0.0 || !lu[p][c].is_finite() {
-                return false;
-            }
-            lu.swap(c, p);
-            perm.swap(c, p);
-            let inv = 1.0 / lu[c][c];
-            for a in c + 1..M {
-                let l = lu[a][c] * inv;
-                lu[a][c] = l;
-                for b in c + 1..M {
-                    lu[a][b] -= l * lu[c][b];
-                }
-            }
+        let pivots = eliminate::<M, 0>(&mut lu, &mut perm)
+            && eliminate::<M, 1>(&mut lu, &mut perm)
+            && eliminate::<M, 2>(&mut lu, &mut perm)
+            && eliminate::<M, 3>(&mut lu, &mut perm)
+            && eliminate::<M, 4>(&mut lu, &mut perm)
+            && eliminate::<M, 5>(&mut lu, &mut perm)
+            && eliminate::<M, 6>(&mut lu, &mut perm)
+            && eliminate::<M, 7>(&mut lu, &mut perm);
+        if !pivots {
+            return false;
         }
         for a in 0..M {
             self.lu[a][..M].copy_from_slice(&lu[a]);
