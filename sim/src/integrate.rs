@@ -223,6 +223,9 @@ pub struct Integrator {
     /// RODAS4: the Jacobian and time derivative of the right-hand side at the current step's
     /// start, reused by every trial and root-finding step from that point.
     jacobian: Option<Linearization>,
+    /// RODAS4: W of the last step tried, factored in place (half a kilobyte: built and
+    /// returned by value it was a copy a step).
+    w: Factored,
     switch: Switch,
 }
 
@@ -266,6 +269,7 @@ impl Integrator {
             stage6_arg: [0.0; N],
             rodas: [[0.0; N]; 6],
             jacobian: None,
+            w: Factored::zero(),
             switch: Switch::default(),
         }
     }
@@ -612,7 +616,7 @@ impl Integrator {
                         (hp, t + hp)
                     };
                     let lin = self.jacobian.as_ref().expect("set above");
-                    let step = rodas4_step(ode, t, y, lin, h, &mut self.rodas);
+                    let step = rodas4_step(ode, t, y, lin, &mut self.w, h, &mut self.rodas);
                     self.stats.evaluations += 5;
                     let err = match &step {
                         Some(y1) => rodas4_error(y, y1, &self.rodas[5], rtol, atol),
@@ -684,7 +688,7 @@ impl Integrator {
             Active::Rodas4(Control { rtol, atol, .. }) => {
                 let lin = self.jacobian.as_ref().expect("set by the step");
                 self.stats.evaluations += 5;
-                let y1 = rodas4_step(ode, t, y, lin, s, &mut self.rodas)?;
+                let y1 = rodas4_step(ode, t, y, lin, &mut self.w, s, &mut self.rodas)?;
                 Some((y1, rodas4_error(y, &y1, &self.rodas[5], rtol, atol)))
             }
         }
@@ -774,7 +778,8 @@ impl Integrator {
             // Its own stages: the accepted step's are still needed for the dense output.
             let mut scratch = [[0.0; N]; 6];
             self.stats.evaluations += 5;
-            return rodas4_step(ode, t, y, lin, h, &mut scratch).unwrap_or([f64::NAN; N]);
+            return rodas4_step(ode, t, y, lin, &mut self.w, h, &mut scratch)
+                .unwrap_or([f64::NAN; N]);
         }
         match (self.active(), self.k1) {
             (Active::Dopri5(_), Some(k1)) => {
@@ -1111,6 +1116,7 @@ fn eliminate<const M: usize, const C: usize>(
 /// their block W_RR couples them; a state nobody reads has a zero column in J, so its
 /// component follows from the others, x_u = gamma h (b_u + J_uR x_R). For the ideal drive
 /// that is 3 of the 8 states, for a force drive on two LuGre contacts 5.
+#[derive(Debug, Clone)]
 struct Factored {
     /// LU factors of W_RR in place (unit lower triangle below the diagonal), rows permuted.
     lu: [State; N],
@@ -1122,25 +1128,35 @@ struct Factored {
 }
 
 impl Factored {
-    /// None when W_RR is singular (a zero pivot).
-    fn new(lin: &Linearization, h: f64) -> Option<Factored> {
-        let mut w = Factored {
+    fn zero() -> Factored {
+        Factored {
             lu: [[0.0; N]; N],
             src: [0; N],
-            gh: R_GAMMA * h,
-        };
-        let factored = match lin.n_read {
+            gh: 0.0,
+        }
+    }
+
+    #[cfg(test)]
+    fn new(lin: &Linearization, h: f64) -> Option<Factored> {
+        let mut w = Factored::zero();
+        w.refactor(lin, h).then_some(w)
+    }
+
+    /// Factors W for a step of length `h` [s] in place; false when W_RR is singular (a zero
+    /// pivot).
+    fn refactor(&mut self, lin: &Linearization, h: f64) -> bool {
+        self.gh = R_GAMMA * h;
+        match lin.n_read {
             0 => true,
-            1 => w.factor::<1>(lin),
-            2 => w.factor::<2>(lin),
-            3 => w.factor::<3>(lin),
-            4 => w.factor::<4>(lin),
-            5 => w.factor::<5>(lin),
-            6 => w.factor::<6>(lin),
-            7 => w.factor::<7>(lin),
-            _ => w.factor::<N>(lin),
-        };
-        factored.then_some(w)
+            1 => self.factor::<1>(lin),
+            2 => self.factor::<2>(lin),
+            3 => self.factor::<3>(lin),
+            4 => self.factor::<4>(lin),
+            5 => self.factor::<5>(lin),
+            6 => self.factor::<6>(lin),
+            7 => self.factor::<7>(lin),
+            _ => self.factor::<N>(lin),
+        }
     }
 
     /// LU factors with partial pivoting of W_RR = I / gh - J_RR (the leading M x M block
@@ -1438,16 +1454,20 @@ fn rodas4_step(
     t: f64,
     y: &State,
     lin: &Linearization,
+    w: &mut Factored,
     h: f64,
     k: &mut [State; 6],
 ) -> Option<State> {
-    let w = Factored::new(lin, h)?;
-    rodas4_stage::<0>(ode, t, y, lin, &w, h, k);
-    rodas4_stage::<1>(ode, t, y, lin, &w, h, k);
-    rodas4_stage::<2>(ode, t, y, lin, &w, h, k);
-    rodas4_stage::<3>(ode, t, y, lin, &w, h, k);
-    rodas4_stage::<4>(ode, t, y, lin, &w, h, k);
-    rodas4_stage::<5>(ode, t, y, lin, &w, h, k);
+    if !w.refactor(lin, h) {
+        return None;
+    }
+    let w = &*w;
+    rodas4_stage::<0>(ode, t, y, lin, w, h, k);
+    rodas4_stage::<1>(ode, t, y, lin, w, h, k);
+    rodas4_stage::<2>(ode, t, y, lin, w, h, k);
+    rodas4_stage::<3>(ode, t, y, lin, w, h, k);
+    rodas4_stage::<4>(ode, t, y, lin, w, h, k);
+    rodas4_stage::<5>(ode, t, y, lin, w, h, k);
     // Stiffly accurate: y1 is the last stage's argument plus K6.
     let mut y1 = stage_argument::<5, N>(y, k);
     for i in 0..N {
