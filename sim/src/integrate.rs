@@ -108,8 +108,8 @@ const NONSTIFF_STEPS: u32 = 5;
 /// 1.41 us against 0.52 us a step, 2.7x; docs/integrator.md).
 const IMPLICIT_COST: f64 = 3.0;
 /// A Dormand-Prince step with h |lambda| above this is shaped by the stiff mode, not by
-/// accuracy alone (the error estimate grows well before the boundary at 3.3): the second
-/// stiffness test counts it when RODAS4 took steps more than `IMPLICIT_COST` times longer.
+/// accuracy alone (the error estimate grows well before the boundary at 3.3): the cost test
+/// counts it when RODAS4 took steps more than `IMPLICIT_COST` times longer.
 const NEAR_STIFF_H_LAMBDA: f64 = 2.0;
 
 /// `Auto`'s choice and the counts it is decided from (a pure function of the steps taken).
@@ -123,6 +123,8 @@ struct Switch {
     calm_steps: u32,
     /// The step RODAS4 proposed when `Auto` last switched back to Dormand-Prince [s]: what the
     /// implicit method achieved in the last stiff stretch, the yardstick of the cost test.
+    /// Renewed at every switch back, so a stretch where RODAS4 too took short steps lowers
+    /// it, and the test stops handing such stretches over.
     implicit_h: Option<f64>,
 }
 
@@ -1089,7 +1091,7 @@ fn eliminate<const M: usize, const C: usize>(
     if C >= M {
         return true;
     }
-    let c = C.min(M - 1);
+    let c = C;
     let mut p = c;
     for a in c + 1..M {
         if lu[a][c].abs() > lu[p][c].abs() {
