@@ -356,6 +356,7 @@ impl Integrator {
                 // not needed (it was 5 % of the unscaled LuGre triangle's instructions).
                 let calm = self.jacobian.as_ref().is_some_and(|lin| {
                     self.h * trace_bound(lin) < NONSTIFF_H_LAMBDA
+                        && self.h * trace2_bound(lin) < NONSTIFF_H_LAMBDA
                         && self.h * spectral_radius(lin) < NONSTIFF_H_LAMBDA
                 });
                 if calm {
@@ -1042,6 +1043,25 @@ fn trace_bound(lin: &Linearization) -> f64 {
     }
     let trace: f64 = (0..lin.n_read).map(|a| lin.jrr[a][a]).sum();
     trace.abs() / lin.n_read as f64
+}
+
+/// sqrt(|tr J^2| / M) [1/s] over the M read states, a second lower bound of J's spectral
+/// radius: tr J^2 is the sum of the squared eigenvalues, |sum lambda^2| <= M rho^2. Unlike
+/// |tr J| / M it is not cancelled by eigenvalues of both signs' real parts, nor diluted by
+/// the small ones when one is large: a stiff bristle (lambda ~ -2e5 1/s beside four of
+/// ~1e3) gives 9e4 1/s, where |tr J| / M gives 4e4.
+fn trace2_bound(lin: &Linearization) -> f64 {
+    let m = lin.n_read;
+    if m == 0 {
+        return 0.0;
+    }
+    let mut tr2 = 0.0;
+    for a in 0..m {
+        for b in 0..m {
+            tr2 += lin.jrr[a][b] * lin.jrr[b][a];
+        }
+    }
+    (tr2.abs() / m as f64).sqrt()
 }
 
 /// [`spectral_radius`] of the leading M x M block (M known at compile time: the loops
