@@ -1597,9 +1597,9 @@ mod tests {
     /// radius (nalgebra's eigenvalues, an independent computation), for random stiff
     /// non-symmetric blocks of every size, so a step it calls stiff is stiff.
     #[test]
-    fn the_trace_bound_is_below_the_spectral_radius() {
+    fn the_trace_bounds_are_below_the_spectral_radius() {
         let mut next = uniform(0x9e37_79b9_7f4a_7c15);
-        let mut tight = 0;
+        let (mut tight, mut tight2) = (0, 0);
         for trial in 0..400 {
             let n_read = 1 + trial % N;
             let mut lin = Linearization::zero();
@@ -1625,9 +1625,16 @@ mod tests {
             if bound > 0.5 * rho {
                 tight += 1;
             }
+            let bound2 = trace2_bound(&lin);
+            assert!(bound2 <= rho * (1.0 + 1e-9), "{n_read}: {bound2} > {rho}");
+            if bound2 > 0.5 * rho {
+                tight2 += 1;
+            }
         }
-        // Not vacuous: on the stiff half the bound is within a factor 2 of rho most times.
+        // Not vacuous: on the stiff half the bounds are within a factor 2 of rho most times
+        // (the squared trace's more often: it is not diluted by M).
         assert!(tight > 100, "{tight}");
+        assert!(tight2 > tight, "{tight2} vs {tight}");
     }
 
     /// The block solve over the read states equals a dense LU solve of the whole 8 x 8
