@@ -2,7 +2,7 @@
 //! output and first-same-as-last stage, RODAS4's order, stiffness, dense output and Jacobian
 //! columns, and `auto`'s switching between the two.
 
-use capsubot_sim::integrate::{Advance, Grid, Integrator, Method, Ode};
+use capsubot_sim::integrate::{Advance, Grid, Integrator, Method, Ode, Stats};
 use capsubot_sim::model::{Guards, NG, Reads, State};
 use capsubot_sim::{JobSpec, simulate};
 
@@ -461,11 +461,8 @@ fn auto_hands_a_stiffening_contact_to_rodas4_by_cost_after_its_first_stiff_stret
         integ
             .advance(&ode, &mut t, &mut y, f64::from(period), None)
             .unwrap();
-        let d = |a: u64, b: u64| a - b;
-        explicit.push(
-            d(integ.stats.steps, before.steps)
-                - d(integ.stats.implicit_steps, before.implicit_steps),
-        );
+        let explicit_so_far = |st: Stats| st.steps - st.implicit_steps;
+        explicit.push(explicit_so_far(integ.stats) - explicit_so_far(before));
         let err = (y[0] - t.sin()).abs();
         assert!(err < 1e-7, "period {period}: error {err:e}");
     }
