@@ -16,7 +16,8 @@
 //! * on PostgreSQL, the WAL written and the result bytes stored per job of the batch.
 //!
 //! PostgreSQL runs two replicas (one worker each, then four each) on one queue; SQLite one
-//! server with two.
+//! server with two. `CAPSUBOT_BENCH_ROWS=sqlite,pg,pg4` picks rows (default all), and
+//! `CAPSUBOT_BENCH_SERVER` another server build to measure.
 
 use std::net::SocketAddr;
 use std::process::{Child, Command, Stdio};
@@ -96,6 +97,28 @@ fn clock_ticks() -> f64 {
     String::from_utf8_lossy(&out.stdout).trim().parse().unwrap()
 }
 
+/// CPU time of every PostgreSQL process on this machine so far [s], with that of the
+/// backends that have exited (the postmaster's children's time): the server runs here and
+/// only the bench uses it.
+fn postgres_cpu_seconds() -> f64 {
+    let mut ticks = 0.0;
+    for entry in std::fs::read_dir("/proc").unwrap().flatten() {
+        let path = entry.path();
+        if std::fs::read_to_string(path.join("comm")).is_ok_and(|c| c.trim() == "postgres")
+            && let Ok(stat) = std::fs::read_to_string(path.join("stat"))
+        {
+            let rest = &stat[stat.rfind(')').unwrap() + 2..];
+            let f: Vec<&str> = rest.split_whitespace().collect();
+            // utime, stime, cutime, cstime.
+            ticks += f[11..15]
+                .iter()
+                .map(|v| v.parse::<f64>().unwrap())
+                .sum::<f64>();
+        }
+    }
+    ticks / clock_ticks()
+}
+
 fn quantile(sorted: &[f64], q: f64) -> f64 {
     sorted[((sorted.len() - 1) as f64 * q).round() as usize]
 }
@@ -159,6 +182,27 @@ fn unix_ms(rfc3339: &str) -> f64 {
         .unwrap()
         .as_secs_f64()
         * 1e3
+}
+
+/// The sum over `servers` of a counter of their /metrics (its name without the prefix).
+async fn counter_sum(c: &reqwest::Client, servers: &[Server], name: &str) -> f64 {
+    let mut sum = 0.0;
+    for s in servers {
+        let m = c
+            .get(format!("{}/metrics", s.base()))
+            .send()
+            .await
+            .unwrap()
+            .text()
+            .await
+            .unwrap();
+        let line = format!("capsubot_{name}_total ");
+        sum += m
+            .lines()
+            .find_map(|l| l.strip_prefix(&line))
+            .map_or(0.0, |v| v.parse::<f64>().unwrap());
+    }
+    sum
 }
 
 /// Submits BATCH_JOBS jobs in batches and waits for all; jobs/s from the stored times.
@@ -234,9 +278,13 @@ struct Row {
     cpu_seq_ms: f64,
     jobs_per_s: f64,
     cpu_batch_ms: f64,
-    /// PostgreSQL: WAL written a job in the batch [bytes] (the whole server's WAL: nothing
-    /// else runs meanwhile), and the results table with its TOAST and index a job [bytes].
-    storage: Option<(f64, f64)>,
+    /// Jobs claimed per claim statement in the batch (workers that ask at once share one).
+    claims_per_statement: f64,
+    /// PostgreSQL, per job of the batch: the database's own CPU [ms], the write transactions
+    /// (a statement outside a transaction is one), the WAL written
+    /// [bytes] (the whole server's WAL: nothing else runs meanwhile), and the results table
+    /// with its TOAST and index [bytes].
+    storage: Option<(f64, f64, f64, f64)>,
 }
 
 /// PostgreSQL's current WAL position [bytes].
@@ -244,6 +292,17 @@ async fn wal_position(url: &str) -> i64 {
     use sqlx::Connection;
     let mut conn = sqlx::PgConnection::connect(url).await.unwrap();
     sqlx::query_scalar("SELECT pg_wal_lsn_diff(pg_current_wal_lsn(), '0/0')::bigint")
+        .fetch_one(&mut conn)
+        .await
+        .unwrap()
+}
+
+/// The next transaction id of the PostgreSQL server (read without taking one): the write
+/// transactions so far, a NOTIFY's included (nothing else uses the server meanwhile).
+async fn write_transactions(url: &str) -> i64 {
+    use sqlx::Connection;
+    let mut conn = sqlx::PgConnection::connect(url).await.unwrap();
+    sqlx::query_scalar("SELECT pg_snapshot_xmax(pg_current_snapshot())::text::bigint")
         .fetch_one(&mut conn)
         .await
         .unwrap()
@@ -295,14 +354,22 @@ async fn measure(backend: &'static str, urls: &[String], workers: usize, spec: &
     let spec_value: Value = serde_json::from_str(spec).unwrap();
     let pg = urls[0].starts_with("postgres").then_some(urls[0].as_str());
     let c0 = cpu(&servers);
-    let wal0 = match pg {
-        Some(url) => wal_position(url).await,
-        None => 0,
+    let (wal0, xid0) = match pg {
+        Some(url) => (wal_position(url).await, write_transactions(url).await),
+        None => (0, 0),
     };
+    let pg_cpu0 = postgres_cpu_seconds();
+    let claims0 = counter_sum(&http, &servers, "jobs_claimed").await;
+    let statements0 = counter_sum(&http, &servers, "claim_statements").await;
     let jobs_per_s = batch_phase(&http, &base, &spec_value).await;
     let cpu_batch_ms = (cpu(&servers) - c0) / BATCH_JOBS as f64 * 1e3;
+    let pg_cpu_ms = (postgres_cpu_seconds() - pg_cpu0) / BATCH_JOBS as f64 * 1e3;
+    let claims_per_statement = (counter_sum(&http, &servers, "jobs_claimed").await - claims0)
+        / (counter_sum(&http, &servers, "claim_statements").await - statements0).max(1.0);
     let storage = match pg {
         Some(url) => Some((
+            pg_cpu_ms,
+            (write_transactions(url).await - xid0) as f64 / BATCH_JOBS as f64,
             (wal_position(url).await - wal0) as f64 / BATCH_JOBS as f64,
             stored_result_bytes(url).await,
         )),
@@ -315,6 +382,7 @@ async fn measure(backend: &'static str, urls: &[String], workers: usize, spec: &
         cpu_seq_ms,
         jobs_per_s,
         cpu_batch_ms,
+        claims_per_statement,
         storage,
     }
 }
@@ -352,39 +420,54 @@ async fn main() {
     let (core_ms, _) = ms(&mut core);
     let dir = std::env::temp_dir().join(format!("capsubot-throughput-{}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
-    let mut rows = vec![
-        measure(
-            "SQLite",
-            &[format!("sqlite://{}/bench.db", dir.display())],
-            2,
-            &spec,
-        )
-        .await,
-    ];
+    // CAPSUBOT_BENCH_ROWS: which rows to measure (comma-separated `sqlite`, `pg`, `pg4`;
+    // default all), for A/B runs of one backend.
+    let only = std::env::var("CAPSUBOT_BENCH_ROWS").ok();
+    let wanted = |row: &str| {
+        only.as_deref()
+            .is_none_or(|o| o.split(',').any(|r| r == row))
+    };
+    let mut rows = Vec::new();
+    if wanted("sqlite") {
+        rows.push(
+            measure(
+                "SQLite",
+                &[format!("sqlite://{}/bench.db", dir.display())],
+                2,
+                &spec,
+            )
+            .await,
+        );
+    }
     let pg_db = format!("capsubot_throughput_{}", std::process::id());
     let pg = std::env::var("CAPSUBOT_TEST_POSTGRES_URL").ok();
     if let Some(admin) = &pg {
-        let url = fresh_pg(admin, &pg_db).await;
-        rows.push(
-            measure(
-                "PostgreSQL, 2 replicas",
-                &[url.clone(), url.clone()],
-                1,
-                &spec,
-            )
-            .await,
-        );
-        // Four workers per replica: outcomes that finish together are written in one commit.
-        let url = fresh_pg(admin, &format!("{pg_db}_4")).await;
-        rows.push(
-            measure(
-                "PostgreSQL, 2 replicas x 4 workers",
-                &[url.clone(), url],
-                4,
-                &spec,
-            )
-            .await,
-        );
+        if wanted("pg") {
+            let url = fresh_pg(admin, &pg_db).await;
+            rows.push(
+                measure(
+                    "PostgreSQL, 2 replicas",
+                    &[url.clone(), url.clone()],
+                    1,
+                    &spec,
+                )
+                .await,
+            );
+        }
+        // Four workers per replica: outcomes that finish together are written in one
+        // statement, and claims made together too.
+        if wanted("pg4") {
+            let url = fresh_pg(admin, &format!("{pg_db}_4")).await;
+            rows.push(
+                measure(
+                    "PostgreSQL, 2 replicas x 4 workers",
+                    &[url.clone(), url],
+                    4,
+                    &spec,
+                )
+                .await,
+            );
+        }
     }
     println!(
         "tiny job: one utorque cycle, core time {core_ms:.3} ms (median of 1000 in this process)"
@@ -392,15 +475,21 @@ async fn main() {
     println!(
         "| backend | HTTP POST ?wait + result: median / p99 [ms] | gRPC SubmitJob wait + GetResult: median / p99 [ms] \
          | server CPU per job, sequential [ms] (beyond the simulation) | batch: jobs/s (3000 jobs) | server CPU per job, batch [ms] (beyond) \
-         | batch: WAL per job / results stored per job [kB] |"
+         | batch: jobs per claim statement | batch, per job: PostgreSQL's CPU [ms] / write transactions / WAL [kB] / results stored [kB] |"
     );
-    println!("|---|---|---|---|---|---|---|");
+    println!("|---|---|---|---|---|---|---|---|");
     for r in &rows {
-        let storage = r.storage.map_or("-".to_string(), |(wal, stored)| {
-            format!("{:.1} / {:.1}", wal / 1e3, stored / 1e3)
-        });
+        let storage = r
+            .storage
+            .map_or("-".to_string(), |(cpu, commits, wal, stored)| {
+                format!(
+                    "{cpu:.2} / {commits:.2} / {:.1} / {:.1}",
+                    wal / 1e3,
+                    stored / 1e3
+                )
+            });
         println!(
-            "| {} | {:.2} / {:.2} | {:.2} / {:.2} | {:.2} ({:.2}) | {:.0} | {:.2} ({:.2}) | {storage} |",
+            "| {} | {:.2} / {:.2} | {:.2} / {:.2} | {:.2} ({:.2}) | {:.0} | {:.2} ({:.2}) | {:.2} | {storage} |",
             r.backend,
             r.http.0,
             r.http.1,
@@ -410,7 +499,8 @@ async fn main() {
             r.cpu_seq_ms - core_ms,
             r.jobs_per_s,
             r.cpu_batch_ms,
-            r.cpu_batch_ms - core_ms
+            r.cpu_batch_ms - core_ms,
+            r.claims_per_statement
         );
     }
     if pg.is_none() {

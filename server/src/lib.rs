@@ -1,6 +1,7 @@
 //! capsubot-server: the job service around capsubot-sim. HTTP/JSON (axum) and gRPC (tonic)
 //! share one port, routed by content type; jobs are queued in SQLite and run by a worker pool.
 
+mod claims;
 mod columns;
 pub mod config;
 pub mod dashboard;
@@ -132,7 +133,7 @@ pub async fn start(config: Config) -> anyhow::Result<RunningServer> {
     };
     let instance = uuid::Uuid::now_v7().simple().to_string()[20..].to_string();
     // On PostgreSQL the replicas hear of a success from its finishing statement itself.
-    let store = store.notifying_finishes(notify::CHANNEL, &instance);
+    let store = store.notifying_replicas(notify::CHANNEL, &instance);
     let state: AppState = Arc::new(Shared {
         store,
         hub: hub::Hub::default(),
@@ -140,6 +141,7 @@ pub async fn start(config: Config) -> anyhow::Result<RunningServer> {
         instance,
         wake: Notify::new(),
         idle: handoff::IdleWorkers::default(),
+        claims: claims::ClaimGroups::default(),
         running: Mutex::new(HashMap::new()),
         build_locks: Mutex::new(HashMap::new()),
         shutting_down: AtomicBool::new(false),

@@ -77,6 +77,8 @@ pub struct Metrics {
     pub submitted: Counter,
     pub deduplicated: Counter,
     pub handed_over: Counter,
+    pub claim_statements: Counter,
+    pub jobs_claimed: Counter,
     pub rejected_queue_full: Counter,
     pub rejected_limits: Counter,
     pub databases_built: Counter,
@@ -127,6 +129,16 @@ impl Default for Metrics {
             r,
             "jobs_handed_over",
             "Submissions handed straight to an idle worker of this server (inserted running, not claimed)",
+        );
+        let claim_statements = counter(
+            r,
+            "claim_statements",
+            "Claim statements this server's workers made (one serves every worker that asked at once)",
+        );
+        let jobs_claimed = counter(
+            r,
+            "jobs_claimed",
+            "Jobs this server's workers claimed from the queue (not counting hand-overs)",
         );
         let rejected_queue_full = counter(
             r,
@@ -208,6 +220,8 @@ impl Default for Metrics {
             submitted,
             deduplicated,
             handed_over,
+            claim_statements,
+            jobs_claimed,
             rejected_queue_full,
             rejected_limits,
             databases_built,

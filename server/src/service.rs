@@ -43,6 +43,8 @@ pub struct Shared {
     pub wake: Notify,
     /// Idle workers a plain submission can hand its job to.
     pub(crate) idle: crate::handoff::IdleWorkers,
+    /// Claims of this server's workers that ask at once, made in one statement.
+    pub(crate) claims: crate::claims::ClaimGroups,
     /// Stop flags of the jobs this server runs, by job id.
     pub running: Mutex<HashMap<String, Arc<AtomicU8>>>,
     /// One lock per database key: workers of this replica that need the same missing

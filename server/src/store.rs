@@ -213,10 +213,9 @@ macro_rules! job_by_id {
 macro_rules! finish_stored_on {
     ($store:expr, $e:expr, $now:expr, $id:expr, $owner:expr, $stored:expr) => {{
         let s: &EncodedResult = $stored;
-        let notice = $store.finish_notice.as_deref();
+        let notice = $store.replica_notice.as_deref();
         let finish = end_running_sql(SUCCEEDED, "");
-        let upsert = "ON CONFLICT (job_id) DO UPDATE SET result = excluded.result, document = excluded.document, \
-             series_columns = excluded.series_columns, series_len = excluded.series_len, series = excluded.series";
+        let upsert = RESULT_UPSERT;
         let q = if !$store.dialect.sqlite {
             // The notice (the replicas' `finished` message, notify.rs's wire form) is joined
             // in so that it is evaluated, once, only when the job finished here.
@@ -376,6 +375,9 @@ pub struct Claimed {
     /// again right after its job only then, and otherwise waits for a wake-up (an empty claim
     /// after every job was half the claims of sequential submissions).
     pub more: bool,
+    /// Whether the claiming statement told the replicas the job started (PostgreSQL); if
+    /// not, the worker does.
+    pub told: bool,
 }
 
 #[derive(Debug, Clone, Serialize, sqlx::FromRow)]
@@ -392,7 +394,7 @@ pub struct Store {
     dialect: &'static Dialect,
     /// On PostgreSQL with replicas: the channel and this replica's origin with which a
     /// success's finishing statement notifies the others itself (see `finish_stored_on!`).
-    finish_notice: Option<std::sync::Arc<(String, String)>>,
+    replica_notice: Option<std::sync::Arc<(String, String)>>,
 }
 
 /// A lock taken by [`Store::lock_key`].
@@ -461,7 +463,7 @@ impl Store {
             return Ok(Store {
                 pools: Pools::Postgres(pool),
                 dialect: &POSTGRES,
-                finish_notice: None,
+                replica_notice: None,
             });
         }
         let opts = SqliteConnectOptions::from_str(url)?
@@ -502,24 +504,25 @@ impl Store {
                 checkpointer,
             },
             dialect: &SQLITE,
-            finish_notice: None,
+            replica_notice: None,
         })
     }
 
-    /// On PostgreSQL: a success's finishing statement also sends the replicas' `finished`
-    /// message (channel `channel`, sender `origin`), in its own transaction: one statement
-    /// and one commit fewer a job, and the message goes out exactly when the state commits.
-    /// No effect on SQLite (one process, no replicas).
-    pub fn notifying_finishes(mut self, channel: &str, origin: &str) -> Store {
+    /// On PostgreSQL: the statements that start a job (a claim, a handed-over insert) and a
+    /// success's finishing statement also send the replicas' `started` and `finished`
+    /// messages (channel `channel`, sender `origin`) in their own transaction: a statement
+    /// and a commit fewer for each, and each message goes out exactly when its state
+    /// commits. No effect on SQLite (one process, no replicas).
+    pub fn notifying_replicas(mut self, channel: &str, origin: &str) -> Store {
         if !self.dialect.sqlite {
-            self.finish_notice = Some(std::sync::Arc::new((channel.into(), origin.into())));
+            self.replica_notice = Some(std::sync::Arc::new((channel.into(), origin.into())));
         }
         self
     }
 
-    /// Whether successes' finishing statements tell the replicas themselves.
-    pub fn notifies_finishes(&self) -> bool {
-        self.finish_notice.is_some()
+    /// Whether the starting and succeeding statements tell the replicas themselves.
+    pub fn notifies_replicas(&self) -> bool {
+        self.replica_notice.is_some()
     }
 
     /// The PostgreSQL pool, for LISTEN/NOTIFY (None on SQLite).
@@ -732,6 +735,7 @@ impl Store {
         owner: &str,
         lease_ms: i64,
     ) -> ApiResult<(JobRow, Option<Claimed>)> {
+        let notice = self.replica_notice.as_deref();
         let row: Option<JobRow> = on_pools!(self, |w, r| {
             // The lease runs from the insert (as a claim's does), however long the submission
             // waited for the writer.
@@ -746,15 +750,22 @@ impl Store {
                        AND priority >= $3) AS free) AS h \
                  WHERE (SELECT COUNT(*) FROM jobs WHERE state = 'queued') < $11 RETURNING {JOB_COLUMNS}"
             );
-            Ok::<_, ApiError>(
-                bind_new_job!(sqlx::query_as::<_, JobRow>(sqlx::AssertSqlSafe(q)), new)
-                    .bind(i64::try_from(queue_limit).unwrap_or(i64::MAX))
-                    .bind(owner)
-                    .bind(now + lease_ms)
-                    .bind(now)
-                    .fetch_optional(&mut *w)
-                    .await?,
-            )
+            let q = match notice {
+                Some(_) => format!(
+                    "WITH inserted AS ({q}) SELECT inserted.* FROM inserted{}",
+                    started_notice_sql("inserted WHERE state = 'running'", "$15", "$16")
+                ),
+                None => q,
+            };
+            let mut query = bind_new_job!(sqlx::query_as::<_, JobRow>(sqlx::AssertSqlSafe(q)), new)
+                .bind(i64::try_from(queue_limit).unwrap_or(i64::MAX))
+                .bind(owner)
+                .bind(now + lease_ms)
+                .bind(now);
+            if let Some((channel, origin)) = notice {
+                query = query.bind(channel).bind(origin);
+            }
+            Ok::<_, ApiError>(query.fetch_optional(&mut *w).await?)
         })?;
         let Some(row) = row else {
             return Err(self.queue_full(queue_limit).await);
@@ -763,6 +774,7 @@ impl Store {
             job: row.clone(),
             spec_json: new.spec_json.clone(),
             more: false,
+            told: notice.is_some(),
         });
         Ok((row, claimed))
     }
@@ -812,7 +824,7 @@ impl Store {
     pub async fn claim(&self, owner: &str, lease_ms: i64) -> ApiResult<Option<Claimed>> {
         on_pools!(self, |w, r| {
             let now = now_ms();
-            let q = format!(
+            let update = format!(
                 "UPDATE jobs SET state = 'running', lease_owner = $1, worker = $1, lease_expires_at = $2, \
              started_at = COALESCE(started_at, $3), attempts = attempts + 1 \
              WHERE id = (SELECT id FROM jobs WHERE state = 'queued' AND not_before <= $3 \
@@ -821,12 +833,22 @@ impl Store {
                          AND q.not_before <= $3 AND q.id <> jobs.id) AS more",
                 self.dialect.claim_lock
             );
-            let row = sqlx::query(sqlx::AssertSqlSafe(q))
+            let notice = self.replica_notice.as_deref();
+            let q = match notice {
+                Some(_) => format!(
+                    "WITH claimed AS ({update}) SELECT claimed.* FROM claimed{}",
+                    started_notice_sql("claimed", "$4", "$5")
+                ),
+                None => update,
+            };
+            let mut query = sqlx::query(sqlx::AssertSqlSafe(q))
                 .bind(owner)
                 .bind(now + lease_ms)
-                .bind(now)
-                .fetch_optional(&mut *w)
-                .await?;
+                .bind(now);
+            if let Some((channel, origin)) = notice {
+                query = query.bind(channel).bind(origin);
+            }
+            let row = query.fetch_optional(&mut *w).await?;
             let Some(row) = row else { return Ok(None) };
             use sqlx::{FromRow, Row};
             let job = JobRow::from_row(&row)?;
@@ -836,7 +858,84 @@ impl Store {
                 job,
                 spec_json,
                 more,
+                told: notice.is_some(),
             }))
+        })
+    }
+
+    /// Claims up to one job for each of `owners` in one statement: the best queued jobs in
+    /// claim order, the first to the first owner, each under its owner's lease as
+    /// [`Store::claim`] would; fewer when fewer are ready. `more` (the same on every claim)
+    /// tells whether another ready job remains beyond them. One statement serves a replica's
+    /// workers that ask at once: the database's CPU per statement bounds a batch on
+    /// PostgreSQL, and each statement is a hop to the writer's thread on SQLite.
+    pub async fn claim_group(&self, owners: &[&str], lease_ms: i64) -> ApiResult<Vec<Claimed>> {
+        if let [owner] = owners {
+            return Ok(self.claim(owner, lease_ms).await?.into_iter().collect());
+        }
+        on_pools!(self, |w, r| {
+            let now = now_ms();
+            // The owners travel as one JSON array, numbered from 1 in its order.
+            let owned = if self.dialect.sqlite {
+                "SELECT value AS o, key + 1 AS n FROM json_each($1)"
+            } else {
+                "SELECT o, n FROM json_array_elements_text($1::json) WITH ORDINALITY AS t(o, n)"
+            };
+            let lock = self.dialect.claim_lock;
+            // `picked` is materialized: the `more` test must see the jobs chosen before the
+            // update, not a second evaluation after it.
+            let ctes = format!(
+                "WITH owners AS ({owned}), \
+                 picked AS MATERIALIZED (SELECT id AS p_id, row_number() OVER (ORDER BY priority DESC, created_at, id) AS n \
+                 FROM (SELECT id, priority, created_at FROM jobs WHERE state = 'queued' AND not_before <= $3 \
+                       ORDER BY priority DESC, created_at, id LIMIT $4{lock}) AS ready)"
+            );
+            let update = format!(
+                "UPDATE jobs SET state = 'running', lease_owner = owners.o, worker = owners.o, \
+                 lease_expires_at = $2, started_at = COALESCE(started_at, $3), attempts = attempts + 1 \
+                 FROM picked JOIN owners ON owners.n = picked.n WHERE jobs.id = picked.p_id \
+                 RETURNING {JOB_COLUMNS}, spec, EXISTS (SELECT 1 FROM jobs AS q WHERE q.state = 'queued' \
+                 AND q.not_before <= $3 AND q.id NOT IN (SELECT p_id FROM picked)) AS more"
+            );
+            // SQLite has no data-modifying CTE; only PostgreSQL has a notice to join in.
+            let notice = self.replica_notice.as_deref();
+            let q = match notice {
+                Some(_) => format!(
+                    "{ctes}, claimed AS ({update}) SELECT claimed.* FROM claimed{}",
+                    started_notice_sql("claimed", "$5", "$6")
+                ),
+                None => format!("{ctes} {update}"),
+            };
+            let mut query = sqlx::query(sqlx::AssertSqlSafe(q))
+                .bind(serde_json::to_string(owners)?)
+                .bind(now + lease_ms)
+                .bind(now)
+                .bind(owners.len() as i64);
+            if let Some((channel, origin)) = notice {
+                query = query.bind(channel).bind(origin);
+            }
+            let rows = query.fetch_all(&mut *w).await?;
+            use sqlx::{FromRow, Row};
+            let mut claims = rows
+                .iter()
+                .map(|row| {
+                    Ok(Claimed {
+                        job: JobRow::from_row(row)?,
+                        spec_json: row.try_get("spec")?,
+                        more: row.try_get("more")?,
+                        told: notice.is_some(),
+                    })
+                })
+                .collect::<Result<Vec<_>, sqlx::Error>>()?;
+            // RETURNING has no order: put the claims in the owners' order.
+            let rank = |c: &Claimed| {
+                owners
+                    .iter()
+                    .position(|o| c.job.worker.as_deref() == Some(*o))
+                    .unwrap_or(usize::MAX)
+            };
+            claims.sort_by_key(rank);
+            Ok(claims)
         })
     }
 
@@ -904,15 +1003,89 @@ impl Store {
             return Ok(vec![self.finish_stored(id, owner, stored).await?]);
         }
         let now = now_ms();
-        on_pools!(self, |w, r| {
-            let mut tx = sqlx::Connection::begin(&mut *w).await?;
-            let mut rows = Vec::with_capacity(items.len());
-            for (id, owner, stored) in items {
-                rows.push(finish_stored_on!(self, &mut *tx, now, id, owner, stored)?);
+        match &self.pools {
+            Pools::Postgres(pool) => self.finish_group_postgres(pool, now, items).await,
+            Pools::Sqlite { write, .. } => {
+                let mut w = write.lock().await;
+                let mut tx = sqlx::Connection::begin(&mut *w).await?;
+                let mut rows = Vec::with_capacity(items.len());
+                for (id, owner, stored) in items {
+                    rows.push(finish_stored_on!(self, &mut *tx, now, id, owner, stored)?);
+                }
+                tx.commit().await?;
+                Ok(rows)
             }
-            tx.commit().await?;
-            Ok(rows)
-        })
+        }
+    }
+
+    /// PostgreSQL's group commit is one statement, not one per item: the items travel as
+    /// parallel arrays, the fenced UPDATE joins them by id and lease owner, and only the jobs
+    /// it finished get a result row (and, with a notice, a `finished` message). The
+    /// database's CPU per statement, not its rows, bounds a batch of tiny jobs.
+    async fn finish_group_postgres(
+        &self,
+        pool: &PgPool,
+        now: i64,
+        items: &[(&str, &str, &EncodedResult)],
+    ) -> ApiResult<Vec<Option<JobRow>>> {
+        let told = if self.replica_notice.is_some() {
+            " CROSS JOIN (SELECT count(pg_notify($9, json_build_object('o', $10::text, 'k', 'finished', \
+             'job', id)::text)) FROM done) AS told"
+        } else {
+            ""
+        };
+        let q = format!(
+            "WITH items AS (SELECT * FROM unnest($2::text[], $3::text[], $4::text[], $5::bytea[], $6::text[], \
+             $7::bigint[], $8::bytea[]) AS i(i_id, i_owner, i_summary, i_document, i_columns, i_len, i_series)), \
+             done AS (UPDATE jobs SET state = 'succeeded', finished_at = $1, summary = items.i_summary, error = NULL, \
+             lease_owner = NULL, lease_expires_at = NULL FROM items \
+             WHERE jobs.id = items.i_id AND jobs.lease_owner = items.i_owner AND jobs.state = 'running' \
+             RETURNING {JOB_COLUMNS}), \
+             stored AS (INSERT INTO results (job_id, result, document, series_columns, series_len, series) \
+             SELECT i_id, '', i_document, i_columns, i_len, i_series FROM items JOIN done ON done.id = items.i_id \
+             {RESULT_UPSERT}) \
+             SELECT done.* FROM done{told}"
+        );
+        let mut query = sqlx::query_as::<_, JobRow>(sqlx::AssertSqlSafe(q))
+            .bind(now)
+            .bind(items.iter().map(|i| i.0).collect::<Vec<_>>())
+            .bind(items.iter().map(|i| i.1).collect::<Vec<_>>())
+            .bind(
+                items
+                    .iter()
+                    .map(|i| i.2.summary.as_str())
+                    .collect::<Vec<_>>(),
+            )
+            .bind(
+                items
+                    .iter()
+                    .map(|i| i.2.document.as_slice())
+                    .collect::<Vec<_>>(),
+            )
+            .bind(
+                items
+                    .iter()
+                    .map(|i| i.2.columns.as_str())
+                    .collect::<Vec<_>>(),
+            )
+            .bind(items.iter().map(|i| i.2.len as i64).collect::<Vec<_>>())
+            .bind(
+                items
+                    .iter()
+                    .map(|i| i.2.blob.as_slice())
+                    .collect::<Vec<_>>(),
+            );
+        if let Some((channel, origin)) = self.replica_notice.as_deref() {
+            query = query.bind(channel).bind(origin);
+        }
+        let mut done = query.fetch_all(pool).await?;
+        Ok(items
+            .iter()
+            .map(|(id, ..)| {
+                let at = done.iter().position(|row| row.id == *id)?;
+                Some(done.swap_remove(at))
+            })
+            .collect())
     }
 
     /// Marks a database job succeeded (its database is stored under its spec_hash), if the
@@ -1211,11 +1384,28 @@ impl Store {
 }
 
 /// The columns a succeeded job ends with ($1 = now [unix ms], $2 = its summary JSON).
+/// A job's result row replaces an earlier attempt's (the same bytes: encoding is
+/// deterministic), left by a crash between SQLite's two finishing statements.
+const RESULT_UPSERT: &str = "ON CONFLICT (job_id) DO UPDATE SET result = excluded.result, document = excluded.document, \
+     series_columns = excluded.series_columns, series_len = excluded.series_len, series = excluded.series";
+
 const SUCCEEDED: &str = "state = 'succeeded', finished_at = $1, summary = $2, error = NULL";
 
 /// The statement that ends a running job: `set` assigns columns from `$1` (now [unix ms]) and
 /// `$2` (a text), fenced by the job's id (`$3`) and lease owner (`$4`) and narrowed by `also`;
 /// it returns the final row.
+/// SQL: a CROSS JOIN that sends the replicas' `started` message (notify.rs's wire form of
+/// `Outgoing::Event` with `JobEvent::Started`) for every row of `rows` (a CTE with `id`,
+/// `worker` and `attempts`, and a WHERE clause if only some rows started), on channel
+/// `channel` from sender `origin` (parameters).
+fn started_notice_sql(rows: &str, channel: &str, origin: &str) -> String {
+    format!(
+        " CROSS JOIN (SELECT count(pg_notify({channel}, json_build_object('o', {origin}::text, 'k', 'event', \
+         'job', id, 'event', json_build_object('started', json_build_object('worker', worker, 'attempt', attempts)))::text)) \
+         FROM {rows}) AS told"
+    )
+}
+
 fn end_running_sql(set: &str, also: &str) -> String {
     format!(
         "UPDATE jobs SET {set}, lease_owner = NULL, lease_expires_at = NULL \

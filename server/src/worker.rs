@@ -149,7 +149,11 @@ async fn worker_loop(
             }
             continue;
         }
-        match state.store.claim(&owner, lease_ms).await {
+        match state
+            .claims
+            .claim(&state.store, &state.metrics, &owner, lease_ms)
+            .await
+        {
             Ok(Some(claimed)) => {
                 claim_now = claimed.more;
                 if claimed.more {
@@ -380,13 +384,16 @@ async fn run_job(state: &AppState, owner: &str, claimed: Claimed) -> (Claimed, O
         .lock()
         .expect("running lock")
         .insert(id.clone(), flag.clone());
-    state.hub.publish(
-        &id,
-        JobEvent::Started {
-            worker: owner.to_string(),
-            attempt: claimed.job.attempts,
-        },
-    );
+    let event = JobEvent::Started {
+        worker: owner.to_string(),
+        attempt: claimed.job.attempts,
+    };
+    // The claiming statement may have told the replicas already.
+    if claimed.told {
+        state.hub.publish_local(&id, event);
+    } else {
+        state.hub.publish(&id, event);
+    }
     tracing::debug!("started");
     let started = Instant::now();
 
@@ -702,7 +709,7 @@ fn published_success(
     secs: f64,
     span: &tracing::Span,
 ) {
-    let told = state.store.notifies_finishes()
+    let told = state.store.notifies_replicas()
         && finished
             .as_ref()
             .is_some_and(|r| r.state == crate::job::JobState::Succeeded);

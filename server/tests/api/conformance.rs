@@ -47,6 +47,80 @@ async fn claims_go_by_priority_then_age_spend_attempts_and_tell_whether_more_wai
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_group_claim_gives_the_best_jobs_to_the_owners_in_order_each_under_its_own_lease() {
+    on_each_backend(|store, be| async move {
+        for (n, p) in [(0, 0), (1, 5), (2, 0), (3, 5), (4, 0)] {
+            store.insert_job(&new_job(n, p), 100).await.unwrap();
+        }
+        // Three owners, five ready jobs: the three best in claim order, and more remain.
+        let claims = store.claim_group(&["a", "b", "c"], 10_000).await.unwrap();
+        let got: Vec<_> = claims
+            .iter()
+            .map(|c| {
+                (
+                    c.job.worker.as_deref().unwrap(),
+                    c.job.name.as_str(),
+                    c.more,
+                )
+            })
+            .collect();
+        assert_eq!(
+            got,
+            [
+                ("a", "job 1", true),
+                ("b", "job 3", true),
+                ("c", "job 0", true)
+            ],
+            "{be}"
+        );
+        for c in &claims {
+            assert_eq!(
+                (c.job.state, c.job.attempts),
+                (JobState::Running, 1),
+                "{be}"
+            );
+            assert_eq!(c.job, store.get_job(&c.job.id).await.unwrap(), "{be}");
+            assert_eq!(c.spec_json, "{}", "{be}");
+            // Each lease is its owner's alone.
+            let owner = c.job.worker.as_deref().unwrap();
+            assert!(
+                store.heartbeat(&c.job.id, owner, 10_000).await.unwrap(),
+                "{be}"
+            );
+            for other in ["a", "b", "c"].into_iter().filter(|o| *o != owner) {
+                assert!(
+                    !store.heartbeat(&c.job.id, other, 10_000).await.unwrap(),
+                    "{be}"
+                );
+            }
+        }
+        // Three owners, two ready jobs: the first two owners get them, and none remains.
+        let claims = store.claim_group(&["d", "e", "f"], 10_000).await.unwrap();
+        let got: Vec<_> = claims
+            .iter()
+            .map(|c| {
+                (
+                    c.job.worker.as_deref().unwrap(),
+                    c.job.name.as_str(),
+                    c.more,
+                )
+            })
+            .collect();
+        assert_eq!(got, [("d", "job 2", false), ("e", "job 4", false)], "{be}");
+        assert!(
+            store
+                .claim_group(&["g", "h"], 10_000)
+                .await
+                .unwrap()
+                .is_empty(),
+            "{be}"
+        );
+        assert!(store.claim("i", 10_000).await.unwrap().is_none(), "{be}");
+    })
+    .await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_handed_job_runs_at_once_only_when_no_ready_job_would_be_claimed_before_it() {
     on_each_backend(|store, be| async move {
         // An empty queue: the job is inserted running under the worker's lease.

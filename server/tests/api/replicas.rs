@@ -288,9 +288,45 @@ async fn replicas_starting_together_migrate_once_and_compress_the_series() {
 
 /// A success's finishing statement itself sends the replicas' `finished` message (in the
 /// wire form the listeners read), and a finish refused by the lease sends nothing.
+/// The messages that arrive until the channel has been quiet for 300 ms.
+async fn drain(listener: &mut sqlx::postgres::PgListener) -> Vec<Value> {
+    let mut got = Vec::new();
+    while let Ok(n) = tokio::time::timeout(Duration::from_millis(300), listener.recv()).await {
+        got.push(serde_json::from_str(n.unwrap().payload()).unwrap());
+    }
+    got
+}
+
+/// notify.rs's wire form of a message from "replica-a".
+fn wire(m: capsubot_server::notify::Outgoing) -> Value {
+    let mut v = serde_json::to_value(m).unwrap();
+    v["o"] = Value::from("replica-a");
+    v
+}
+
+fn started(job: &str, worker: &str) -> Value {
+    use capsubot_server::hub::JobEvent;
+    wire(capsubot_server::notify::Outgoing::Event {
+        job: job.into(),
+        event: JobEvent::Started {
+            worker: worker.into(),
+            attempt: 1,
+        },
+    })
+}
+
+fn finished(job: &str) -> Value {
+    wire(capsubot_server::notify::Outgoing::Finished { job: job.into() })
+}
+
+fn sorted(mut v: Vec<Value>) -> Vec<Value> {
+    v.sort_by_key(|m| m.to_string());
+    v
+}
+
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn a_success_tells_the_replicas_in_its_finishing_statement() {
-    use capsubot_server::notify::{CHANNEL, Outgoing};
+async fn starts_and_successes_tell_the_replicas_in_their_own_statements() {
+    use capsubot_server::notify::CHANNEL;
     use capsubot_server::store::{EncodedResult, Store};
     let Some(pg) = postgres_db().await else {
         return;
@@ -298,20 +334,27 @@ async fn a_success_tells_the_replicas_in_its_finishing_statement() {
     let store = Store::open(&pg.url)
         .await
         .unwrap()
-        .notifying_finishes(CHANNEL, "replica-a");
-    assert!(store.notifies_finishes());
+        .notifying_replicas(CHANNEL, "replica-a");
+    assert!(store.notifies_replicas());
     let mut listener = sqlx::postgres::PgListener::connect(&pg.url).await.unwrap();
     listener.listen(CHANNEL).await.unwrap();
     let spec = capsubot_sim::JobSpec::from_json(&example("utorque_forward_cycle.json")).unwrap();
     let result = capsubot_sim::simulate(&spec).unwrap();
+    let stored = EncodedResult::encode(result).unwrap();
+
+    // A claim: its statement sends the job's `started`.
     let mut ids = Vec::new();
     for n in 0..2 {
-        let new = new_job(n, 0);
-        store.insert_job(&new, 100).await.unwrap();
-        ids.push(store.claim("a/w0", 10_000).await.unwrap().unwrap().job.id);
+        store.insert_job(&new_job(n, 0), 100).await.unwrap();
+        let claimed = store.claim("a/w0", 10_000).await.unwrap().unwrap();
+        assert!(claimed.told, "the claim told the replicas");
+        ids.push(claimed.job.id);
     }
-    let stored = EncodedResult::encode(result).unwrap();
-    // Refused (not this lease's owner): no row, and no message.
+    assert_eq!(
+        drain(&mut listener).await,
+        [started(&ids[0], "a/w0"), started(&ids[1], "a/w0")]
+    );
+    // A finish refused (not this lease's owner) sends nothing; a success its `finished`.
     assert!(
         store
             .finish_stored(&ids[0], "b/w0", &stored)
@@ -325,23 +368,61 @@ async fn a_success_tells_the_replicas_in_its_finishing_statement() {
         .unwrap()
         .expect("finished");
     assert_eq!(row.state, capsubot_server::job::JobState::Succeeded);
-    let n = tokio::time::timeout(Duration::from_secs(5), listener.recv())
-        .await
-        .expect("a notification within 5 s")
-        .unwrap();
-    let got: Value = serde_json::from_str(n.payload()).unwrap();
-    let mut want = serde_json::to_value(Outgoing::Finished {
-        job: ids[1].clone(),
-    })
-    .unwrap();
-    want["o"] = Value::from("replica-a");
-    assert_eq!(got, want, "the only message is job 1's");
-    assert!(
-        tokio::time::timeout(Duration::from_millis(300), listener.recv())
-            .await
-            .is_err(),
-        "the refused finish sent nothing"
+    assert_eq!(drain(&mut listener).await, [finished(&ids[1])]);
+
+    // A group claim: one `started` for each job it claimed, with that job's worker.
+    for n in 2..5 {
+        store.insert_job(&new_job(n, 0), 100).await.unwrap();
+    }
+    let owners = ["a/w1", "a/w2", "a/w3", "a/w4"];
+    let group = store.claim_group(&owners, 10_000).await.unwrap();
+    assert_eq!(group.len(), 3);
+    assert!(group.iter().all(|c| c.told));
+    let want: Vec<_> = group
+        .iter()
+        .map(|c| started(&c.job.id, c.job.worker.as_deref().unwrap()))
+        .collect();
+    assert_eq!(sorted(drain(&mut listener).await), sorted(want));
+    // A group finish (one statement): one `finished` for each job it finished, none for the
+    // item whose lease is not its owner's.
+    let items = [
+        (group[0].job.id.as_str(), owners[0], &stored),
+        (group[1].job.id.as_str(), "b/w0", &stored),
+        (group[2].job.id.as_str(), owners[2], &stored),
+    ];
+    let rows = store.finish_stored_group(&items).await.unwrap();
+    let done: Vec<_> = rows
+        .iter()
+        .map(|r| r.as_ref().map(|r| r.id.clone()))
+        .collect();
+    assert_eq!(
+        done,
+        [
+            Some(group[0].job.id.clone()),
+            None,
+            Some(group[2].job.id.clone())
+        ]
     );
+    assert_eq!(
+        sorted(drain(&mut listener).await),
+        sorted(vec![finished(&group[0].job.id), finished(&group[2].job.id)])
+    );
+
+    // A hand-over starts its job in the insert: `started` from that statement; a job the
+    // same statement queues instead (a ready job waits before it) sends nothing.
+    let (row, claimed) = store
+        .insert_handed(&new_job(5, 0), 100, "a/w5", 10_000)
+        .await
+        .unwrap();
+    assert!(claimed.expect("handed over").told);
+    assert_eq!(drain(&mut listener).await, [started(&row.id, "a/w5")]);
+    store.insert_job(&new_job(6, 9), 100).await.unwrap();
+    let (_, claimed) = store
+        .insert_handed(&new_job(7, 0), 100, "a/w6", 10_000)
+        .await
+        .unwrap();
+    assert!(claimed.is_none(), "queued behind job 6");
+    assert_eq!(drain(&mut listener).await, Vec::<Value>::new());
     drop(listener);
     drop(store);
     pg.drop_db().await;
