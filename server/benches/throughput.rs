@@ -287,25 +287,33 @@ struct Row {
     storage: Option<(f64, f64, f64, f64)>,
 }
 
-/// PostgreSQL's current WAL position [bytes].
-async fn wal_position(url: &str) -> i64 {
+/// One BIGINT that `query` reads from the PostgreSQL server at `url`.
+async fn pg_scalar(url: &str, query: &'static str) -> i64 {
     use sqlx::Connection;
     let mut conn = sqlx::PgConnection::connect(url).await.unwrap();
-    sqlx::query_scalar("SELECT pg_wal_lsn_diff(pg_current_wal_lsn(), '0/0')::bigint")
+    sqlx::query_scalar(query)
         .fetch_one(&mut conn)
         .await
         .unwrap()
 }
 
+/// PostgreSQL's current WAL position [bytes].
+async fn wal_position(url: &str) -> i64 {
+    pg_scalar(
+        url,
+        "SELECT pg_wal_lsn_diff(pg_current_wal_lsn(), '0/0')::bigint",
+    )
+    .await
+}
+
 /// The next transaction id of the PostgreSQL server (read without taking one): the write
 /// transactions so far, a NOTIFY's included (nothing else uses the server meanwhile).
 async fn write_transactions(url: &str) -> i64 {
-    use sqlx::Connection;
-    let mut conn = sqlx::PgConnection::connect(url).await.unwrap();
-    sqlx::query_scalar("SELECT pg_snapshot_xmax(pg_current_snapshot())::text::bigint")
-        .fetch_one(&mut conn)
-        .await
-        .unwrap()
+    pg_scalar(
+        url,
+        "SELECT pg_snapshot_xmax(pg_current_snapshot())::text::bigint",
+    )
+    .await
 }
 
 /// Bytes of the results table (heap, TOAST, index) per stored result.

@@ -126,28 +126,49 @@ mod tests {
         (store, dir)
     }
 
-    /// Waits until `n` workers are in the waiting list.
-    async fn until_waiting(groups: &ClaimGroups, n: usize) {
-        while groups.waiting.lock().unwrap().len() < n {
+    /// Waits until `n` workers are in the waiting list; their owners in the list's order.
+    async fn until_waiting(groups: &ClaimGroups, n: usize) -> Vec<String> {
+        loop {
+            let owners: Vec<_> = groups
+                .waiting
+                .lock()
+                .unwrap()
+                .iter()
+                .map(|(o, _)| o.clone())
+                .collect();
+            if owners.len() >= n {
+                return owners;
+            }
             tokio::time::sleep(Duration::from_millis(1)).await;
         }
     }
 
+    type Shared = (Arc<ClaimGroups>, Arc<Store>, Arc<Metrics>);
+
+    /// A worker asking for a job on a task of its own.
+    fn ask(shared: &Shared, owner: &'static str) -> tokio::task::JoinHandle<Answer> {
+        let (groups, store, metrics) = shared.clone();
+        tokio::spawn(async move { groups.claim(&store, &metrics, owner, 10_000).await })
+    }
+
+    async fn shared_with_jobs(n: u32) -> (Shared, std::path::PathBuf) {
+        let (store, dir) = store_with_jobs(n).await;
+        let shared = (
+            Arc::new(ClaimGroups::default()),
+            Arc::new(store),
+            Arc::new(Metrics::default()),
+        );
+        (shared, dir)
+    }
+
     #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
     async fn workers_that_ask_during_a_claim_share_the_next_statement() {
-        let (store, dir) = store_with_jobs(4).await;
-        let (store, metrics) = (Arc::new(store), Arc::new(Metrics::default()));
-        let groups = Arc::new(ClaimGroups::default());
+        let (shared, dir) = shared_with_jobs(4).await;
+        let (groups, store, metrics) = &shared;
         // A claim in flight: the turn is taken.
         let turn = groups.turn.lock().await;
-        let asks: Vec<_> = ["a", "b", "c"]
-            .into_iter()
-            .map(|owner| {
-                let (groups, store, metrics) = (groups.clone(), store.clone(), metrics.clone());
-                tokio::spawn(async move { groups.claim(&store, &metrics, owner, 10_000).await })
-            })
-            .collect();
-        until_waiting(&groups, 3).await;
+        let asks: Vec<_> = ["a", "b", "c"].map(|owner| ask(&shared, owner)).into();
+        let order = until_waiting(groups, 3).await;
         drop(turn);
         let mut got = Vec::new();
         for ask in asks {
@@ -156,12 +177,10 @@ mod tests {
             assert!(claimed.more, "job 3 is still ready");
             got.push((claimed.job.worker.unwrap(), claimed.job.id));
         }
-        got.sort();
+        // The best job to the first to ask, and so on.
+        got.sort_by_key(|(worker, _)| order.iter().position(|o| o == worker));
         let ids: Vec<_> = got.iter().map(|(_, id)| id.as_str()).collect();
-        let mut sorted = ids.clone();
-        sorted.sort();
-        sorted.dedup();
-        assert_eq!(sorted, ["job-0", "job-1", "job-2"], "three distinct jobs");
+        assert_eq!(ids, ["job-0", "job-1", "job-2"]);
         assert_eq!(
             metrics.claim_statements.get(),
             1,
@@ -169,33 +188,23 @@ mod tests {
         );
         assert_eq!(metrics.jobs_claimed.get(), 3);
         // A worker asking alone makes a claim of its own; an empty queue answers None.
-        let last = groups.claim(&store, &metrics, "d", 10_000).await.unwrap();
+        let last = groups.claim(store, metrics, "d", 10_000).await.unwrap();
         assert_eq!(last.map(|c| c.job.id).as_deref(), Some("job-3"));
-        assert!(
-            groups
-                .claim(&store, &metrics, "e", 10_000)
-                .await
-                .unwrap()
-                .is_none()
-        );
+        let none = groups.claim(store, metrics, "e", 10_000).await.unwrap();
+        assert!(none.is_none());
         assert_eq!(metrics.claim_statements.get(), 3);
         let _ = std::fs::remove_dir_all(dir);
     }
 
     #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
     async fn a_job_claimed_for_a_worker_that_stopped_waiting_goes_back_to_the_queue() {
-        let (store, dir) = store_with_jobs(2).await;
-        let (store, metrics) = (Arc::new(store), Arc::new(Metrics::default()));
-        let groups = Arc::new(ClaimGroups::default());
+        let (shared, dir) = shared_with_jobs(2).await;
+        let (groups, store, metrics) = &shared;
         let turn = groups.turn.lock().await;
-        let spawn_ask = |owner: &'static str| {
-            let (groups, store, metrics) = (groups.clone(), store.clone(), metrics.clone());
-            tokio::spawn(async move { groups.claim(&store, &metrics, owner, 10_000).await })
-        };
-        let a = spawn_ask("a");
-        until_waiting(&groups, 1).await;
-        let b = spawn_ask("b");
-        until_waiting(&groups, 2).await;
+        let a = ask(&shared, "a");
+        until_waiting(groups, 1).await;
+        let b = ask(&shared, "b");
+        until_waiting(groups, 2).await;
         // b gives up while waiting for its turn: its answer has no receiver.
         b.abort();
         assert!(b.await.unwrap_err().is_cancelled());
@@ -210,7 +219,7 @@ mod tests {
         let unwanted = store.get_job("job-1").await.unwrap();
         assert_eq!(unwanted.state, JobState::Queued, "b's job is queued again");
         assert_eq!(unwanted.attempts, 0, "its attempt unspent");
-        let next = groups.claim(&store, &metrics, "c", 10_000).await.unwrap();
+        let next = groups.claim(store, metrics, "c", 10_000).await.unwrap();
         assert_eq!(next.map(|c| c.job.id).as_deref(), Some("job-1"));
         let _ = std::fs::remove_dir_all(dir);
     }

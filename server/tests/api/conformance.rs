@@ -52,25 +52,23 @@ async fn a_group_claim_gives_the_best_jobs_to_the_owners_in_order_each_under_its
         for (n, p) in [(0, 0), (1, 5), (2, 0), (3, 5), (4, 0)] {
             store.insert_job(&new_job(n, p), 100).await.unwrap();
         }
+        // (worker, job, more) of each claim.
+        let seen = |claims: &[capsubot_server::store::Claimed]| -> Vec<(String, String, bool)> {
+            claims
+                .iter()
+                .map(|c| (c.job.worker.clone().unwrap(), c.job.name.clone(), c.more))
+                .collect()
+        };
         // Three owners, five ready jobs: the three best in claim order, and more remain.
         let claims = store.claim_group(&["a", "b", "c"], 10_000).await.unwrap();
-        let got: Vec<_> = claims
-            .iter()
-            .map(|c| {
-                (
-                    c.job.worker.as_deref().unwrap(),
-                    c.job.name.as_str(),
-                    c.more,
-                )
-            })
-            .collect();
         assert_eq!(
-            got,
+            seen(&claims),
             [
                 ("a", "job 1", true),
                 ("b", "job 3", true),
                 ("c", "job 0", true)
-            ],
+            ]
+            .map(|(w, j, m)| (w.into(), j.into(), m)),
             "{be}"
         );
         for c in &claims {
@@ -96,17 +94,11 @@ async fn a_group_claim_gives_the_best_jobs_to_the_owners_in_order_each_under_its
         }
         // Three owners, two ready jobs: the first two owners get them, and none remains.
         let claims = store.claim_group(&["d", "e", "f"], 10_000).await.unwrap();
-        let got: Vec<_> = claims
-            .iter()
-            .map(|c| {
-                (
-                    c.job.worker.as_deref().unwrap(),
-                    c.job.name.as_str(),
-                    c.more,
-                )
-            })
-            .collect();
-        assert_eq!(got, [("d", "job 2", false), ("e", "job 4", false)], "{be}");
+        assert_eq!(
+            seen(&claims),
+            [("d", "job 2", false), ("e", "job 4", false)].map(|(w, j, m)| (w.into(), j.into(), m)),
+            "{be}"
+        );
         assert!(
             store
                 .claim_group(&["g", "h"], 10_000)
