@@ -184,18 +184,22 @@ fn unix_ms(rfc3339: &str) -> f64 {
         * 1e3
 }
 
+/// The Prometheus text of a server's /metrics.
+async fn metrics_text(c: &reqwest::Client, base: &str) -> String {
+    c.get(format!("{base}/metrics"))
+        .send()
+        .await
+        .unwrap()
+        .text()
+        .await
+        .unwrap()
+}
+
 /// The sum over `servers` of a counter of their /metrics (its name without the prefix).
 async fn counter_sum(c: &reqwest::Client, servers: &[Server], name: &str) -> f64 {
     let mut sum = 0.0;
     for s in servers {
-        let m = c
-            .get(format!("{}/metrics", s.base()))
-            .send()
-            .await
-            .unwrap()
-            .text()
-            .await
-            .unwrap();
+        let m = metrics_text(c, &s.base()).await;
         let line = format!("capsubot_{name}_total ");
         sum += m
             .lines()
@@ -225,14 +229,7 @@ async fn batch_phase(c: &reqwest::Client, base: &str, spec: &Value) -> f64 {
     }
     let deadline = Instant::now() + Duration::from_secs(600);
     loop {
-        let m = c
-            .get(format!("{base}/metrics"))
-            .send()
-            .await
-            .unwrap()
-            .text()
-            .await
-            .unwrap();
+        let m = metrics_text(c, base).await;
         let count = |state: &str| -> f64 {
             m.lines()
                 .find_map(|l| l.strip_prefix(&format!("capsubot_jobs{{state=\"{state}\"}} ")))
