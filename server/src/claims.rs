@@ -2,14 +2,16 @@
 //!
 //! In a busy queue every worker claims again as soon as its job is done, and with several
 //! workers a replica those claims come together: on PostgreSQL each was a statement and a
-//! commit of its own, and the database's CPU per statement bounded a batch of tiny jobs; on
-//! SQLite each was a hop to the writer's thread. As in a group commit, the worker that asks
-//! while no claim of this replica is in flight makes one [`Store::claim_group`] for every
-//! worker waiting then, and those that ask meanwhile wait for the next one. A worker that
-//! asks alone makes the same single claim as before.
+//! commit of its own, on SQLite a hop to the writer's thread. As in a group commit, the
+//! worker that asks while no claim of this replica is in flight makes one
+//! [`Store::claim_group`] for every worker waiting then, and those that ask meanwhile wait
+//! for the next one. A worker that asks alone makes the same single claim as before.
 //!
 //! Invariant: every job a group statement claimed reaches the worker it was claimed for,
 //! or goes back to the queue at once, its attempt unspent, when that worker stopped waiting.
+//! The worker that makes the statement is never cancelled during it (worker loops await
+//! their claims to the end); were it, the jobs would wait for their leases to expire, as a
+//! single claim's would.
 
 use std::sync::Mutex;
 

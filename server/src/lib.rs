@@ -132,7 +132,7 @@ pub async fn start(config: Config) -> anyhow::Result<RunningServer> {
         0
     };
     let instance = uuid::Uuid::now_v7().simple().to_string()[20..].to_string();
-    // On PostgreSQL the replicas hear of a success from its finishing statement itself.
+    // On PostgreSQL the replicas hear of a start and a success from their statements.
     let store = store.notifying_replicas(notify::CHANNEL, &instance);
     let state: AppState = Arc::new(Shared {
         store,

@@ -215,19 +215,11 @@ macro_rules! finish_stored_on {
         let s: &EncodedResult = $stored;
         let notice = $store.replica_notice.as_deref();
         let finish = end_running_sql(SUCCEEDED, "");
-        let upsert = RESULT_UPSERT;
         let q = if !$store.dialect.sqlite {
-            // The notice (the replicas' `finished` message, notify.rs's wire form) is joined
-            // in so that it is evaluated, once, only when the job finished here.
-            let told = if notice.is_some() {
-                " CROSS JOIN (SELECT count(pg_notify($9, json_build_object('o', $10::text, 'k', 'finished', \
-                 'job', id)::text)) FROM done) AS told"
-            } else {
-                ""
-            };
+            let told = if notice.is_some() { FINISHED_NOTICE } else { "" };
             format!(
                 "WITH done AS ({finish}), stored AS (INSERT INTO results (job_id, result, document, series_columns, \
-                 series_len, series) SELECT id, '', $5, $6, $7, $8 FROM done {upsert}) SELECT done.* FROM done{told}"
+                 series_len, series) SELECT id, '', $5, $6, $7, $8 FROM done {RESULT_UPSERT}) SELECT done.* FROM done{told}"
             )
         } else {
             // Two statements in one call (one hop to sqlx's connection thread, not two; each
@@ -236,7 +228,7 @@ macro_rules! finish_stored_on {
             format!(
                 "INSERT INTO results (job_id, result, document, series_columns, series_len, series) \
                  SELECT $3, '', $5, $6, $7, $8 \
-                 WHERE EXISTS (SELECT 1 FROM jobs WHERE id = $3 AND lease_owner = $4 AND state = 'running') {upsert}; \
+                 WHERE EXISTS (SELECT 1 FROM jobs WHERE id = $3 AND lease_owner = $4 AND state = 'running') {RESULT_UPSERT}; \
                  {finish}"
             )
         };
@@ -392,8 +384,8 @@ pub struct DatabaseInfo {
 pub struct Store {
     pools: Pools,
     dialect: &'static Dialect,
-    /// On PostgreSQL with replicas: the channel and this replica's origin with which a
-    /// success's finishing statement notifies the others itself (see `finish_stored_on!`).
+    /// On PostgreSQL with replicas: the channel and this replica's origin with which the
+    /// statements that start or succeed a job notify the others themselves.
     replica_notice: Option<std::sync::Arc<(String, String)>>,
 }
 
@@ -867,8 +859,8 @@ impl Store {
     /// claim order, the first to the first owner, each under its owner's lease as
     /// [`Store::claim`] would; fewer when fewer are ready. `more` (the same on every claim)
     /// tells whether another ready job remains beyond them. One statement serves a replica's
-    /// workers that ask at once: the database's CPU per statement bounds a batch on
-    /// PostgreSQL, and each statement is a hop to the writer's thread on SQLite.
+    /// workers that ask at once: on PostgreSQL one commit (and one parse, plan and executor
+    /// start) instead of one each, on SQLite one hop to the writer's thread.
     pub async fn claim_group(&self, owners: &[&str], lease_ms: i64) -> ApiResult<Vec<Claimed>> {
         if let [owner] = owners {
             return Ok(self.claim(owner, lease_ms).await?.into_iter().collect());
@@ -1020,8 +1012,7 @@ impl Store {
 
     /// PostgreSQL's group commit is one statement, not one per item: the items travel as
     /// parallel arrays, the fenced UPDATE joins them by id and lease owner, and only the jobs
-    /// it finished get a result row (and, with a notice, a `finished` message). The
-    /// database's CPU per statement, not its rows, bounds a batch of tiny jobs.
+    /// it finished get a result row (and, with a notice, a `finished` message).
     async fn finish_group_postgres(
         &self,
         pool: &PgPool,
@@ -1029,8 +1020,7 @@ impl Store {
         items: &[(&str, &str, &EncodedResult)],
     ) -> ApiResult<Vec<Option<JobRow>>> {
         let told = if self.replica_notice.is_some() {
-            " CROSS JOIN (SELECT count(pg_notify($9, json_build_object('o', $10::text, 'k', 'finished', \
-             'job', id)::text)) FROM done) AS told"
+            FINISHED_NOTICE
         } else {
             ""
         };
@@ -1383,17 +1373,20 @@ impl Store {
     }
 }
 
-/// The columns a succeeded job ends with ($1 = now [unix ms], $2 = its summary JSON).
 /// A job's result row replaces an earlier attempt's (the same bytes: encoding is
 /// deterministic), left by a crash between SQLite's two finishing statements.
 const RESULT_UPSERT: &str = "ON CONFLICT (job_id) DO UPDATE SET result = excluded.result, document = excluded.document, \
      series_columns = excluded.series_columns, series_len = excluded.series_len, series = excluded.series";
 
+/// The columns a succeeded job ends with ($1 = now [unix ms], $2 = its summary JSON).
 const SUCCEEDED: &str = "state = 'succeeded', finished_at = $1, summary = $2, error = NULL";
 
-/// The statement that ends a running job: `set` assigns columns from `$1` (now [unix ms]) and
-/// `$2` (a text), fenced by the job's id (`$3`) and lease owner (`$4`) and narrowed by `also`;
-/// it returns the final row.
+/// SQL: a CROSS JOIN that sends the replicas' `finished` message (notify.rs's wire form) for
+/// every row of the CTE `done` (the jobs a finishing statement finished), on channel `$9`
+/// from sender `$10`; joined in so that it is evaluated once, and only for jobs finished here.
+const FINISHED_NOTICE: &str = " CROSS JOIN (SELECT count(pg_notify($9, json_build_object('o', $10::text, 'k', 'finished', \
+     'job', id)::text)) FROM done) AS told";
+
 /// SQL: a CROSS JOIN that sends the replicas' `started` message (notify.rs's wire form of
 /// `Outgoing::Event` with `JobEvent::Started`) for every row of `rows` (a CTE with `id`,
 /// `worker` and `attempts`, and a WHERE clause if only some rows started), on channel
@@ -1406,6 +1399,9 @@ fn started_notice_sql(rows: &str, channel: &str, origin: &str) -> String {
     )
 }
 
+/// The statement that ends a running job: `set` assigns columns from `$1` (now [unix ms]) and
+/// `$2` (a text), fenced by the job's id (`$3`) and lease owner (`$4`) and narrowed by `also`;
+/// it returns the final row.
 fn end_running_sql(set: &str, also: &str) -> String {
     format!(
         "UPDATE jobs SET {set}, lease_owner = NULL, lease_expires_at = NULL \
