@@ -73,11 +73,7 @@ impl Server {
     /// User + system CPU time of the server process so far [s].
     fn cpu_seconds(&self) -> f64 {
         let stat = std::fs::read_to_string(format!("/proc/{}/stat", self.child.id())).unwrap();
-        // Fields after the command name (which is in parentheses): utime is the 14th field.
-        let rest = &stat[stat.rfind(')').unwrap() + 2..];
-        let f: Vec<&str> = rest.split_whitespace().collect();
-        let ticks: f64 = f[11].parse::<f64>().unwrap() + f[12].parse::<f64>().unwrap();
-        ticks / clock_ticks()
+        cpu_ticks(&stat, false) / clock_ticks()
     }
 
     fn base(&self) -> String {
@@ -97,6 +93,16 @@ fn clock_ticks() -> f64 {
     String::from_utf8_lossy(&out.stdout).trim().parse().unwrap()
 }
 
+/// A process's user + system CPU ticks from its /proc/<pid>/stat text, with its waited-for
+/// children's when `children`. The fields after the command name (in parentheses, which may
+/// hold spaces): utime, stime, cutime, cstime are the 14th to 17th fields.
+fn cpu_ticks(stat: &str, children: bool) -> f64 {
+    let rest = &stat[stat.rfind(')').unwrap() + 2..];
+    let f: Vec<&str> = rest.split_whitespace().collect();
+    let end = if children { 15 } else { 13 };
+    f[11..end].iter().map(|v| v.parse::<f64>().unwrap()).sum()
+}
+
 /// CPU time of every PostgreSQL process on this machine so far [s], with that of the
 /// backends that have exited (the postmaster's children's time): the server runs here and
 /// only the bench uses it.
@@ -107,13 +113,7 @@ fn postgres_cpu_seconds() -> f64 {
         if std::fs::read_to_string(path.join("comm")).is_ok_and(|c| c.trim() == "postgres")
             && let Ok(stat) = std::fs::read_to_string(path.join("stat"))
         {
-            let rest = &stat[stat.rfind(')').unwrap() + 2..];
-            let f: Vec<&str> = rest.split_whitespace().collect();
-            // utime, stime, cutime, cstime.
-            ticks += f[11..15]
-                .iter()
-                .map(|v| v.parse::<f64>().unwrap())
-                .sum::<f64>();
+            ticks += cpu_ticks(&stat, true);
         }
     }
     ticks / clock_ticks()
@@ -277,11 +277,20 @@ struct Row {
     cpu_batch_ms: f64,
     /// Jobs claimed per claim statement in the batch (workers that ask at once share one).
     claims_per_statement: f64,
-    /// PostgreSQL, per job of the batch: the database's own CPU [ms], the write transactions
-    /// (a statement outside a transaction is one), the WAL written
-    /// [bytes] (the whole server's WAL: nothing else runs meanwhile), and the results table
-    /// with its TOAST and index [bytes].
-    storage: Option<(f64, f64, f64, f64)>,
+    /// PostgreSQL only.
+    storage: Option<PgCost>,
+}
+
+/// What PostgreSQL spent per job of the batch.
+struct PgCost {
+    /// The database's own CPU [ms].
+    cpu_ms: f64,
+    /// Write transactions (a statement outside a transaction is one).
+    write_transactions: f64,
+    /// WAL written [bytes] (the whole server's WAL: nothing else runs meanwhile).
+    wal: f64,
+    /// The results table with its TOAST and index [bytes].
+    stored: f64,
 }
 
 /// One BIGINT that `query` reads from the PostgreSQL server at `url`.
@@ -372,12 +381,12 @@ async fn measure(backend: &'static str, urls: &[String], workers: usize, spec: &
     let claims_per_statement = (counter_sum(&http, &servers, "jobs_claimed").await - claims0)
         / (counter_sum(&http, &servers, "claim_statements").await - statements0).max(1.0);
     let storage = match pg {
-        Some(url) => Some((
-            pg_cpu_ms,
-            (write_transactions(url).await - xid0) as f64 / BATCH_JOBS as f64,
-            (wal_position(url).await - wal0) as f64 / BATCH_JOBS as f64,
-            stored_result_bytes(url).await,
-        )),
+        Some(url) => Some(PgCost {
+            cpu_ms: pg_cpu_ms,
+            write_transactions: (write_transactions(url).await - xid0) as f64 / BATCH_JOBS as f64,
+            wal: (wal_position(url).await - wal0) as f64 / BATCH_JOBS as f64,
+            stored: stored_result_bytes(url).await,
+        }),
         None => None,
     };
     Row {
@@ -484,15 +493,15 @@ async fn main() {
     );
     println!("|---|---|---|---|---|---|---|---|");
     for r in &rows {
-        let storage = r
-            .storage
-            .map_or("-".to_string(), |(cpu, commits, wal, stored)| {
-                format!(
-                    "{cpu:.2} / {commits:.2} / {:.1} / {:.1}",
-                    wal / 1e3,
-                    stored / 1e3
-                )
-            });
+        let storage = r.storage.as_ref().map_or("-".to_string(), |c| {
+            format!(
+                "{:.2} / {:.2} / {:.1} / {:.1}",
+                c.cpu_ms,
+                c.write_transactions,
+                c.wal / 1e3,
+                c.stored / 1e3
+            )
+        });
         println!(
             "| {} | {:.2} / {:.2} | {:.2} / {:.2} | {:.2} ({:.2}) | {:.0} | {:.2} ({:.2}) | {:.2} | {storage} |",
             r.backend,
