@@ -34,10 +34,16 @@ pub trait Ode {
     fn reads(&self) -> Reads {
         Reads::ALL
     }
-    /// `rhs` in jets whose K directions the caller seeds (the read states, then the time):
-    /// the exact columns of df/dy and df/dt in one evaluation. `None`, the default: RODAS4
-    /// takes forward differences instead.
-    fn rhs_jet<const K: usize>(&self, _t: Jet<K>, _y: &[Jet<K>; N]) -> Option<[Jet<K>; N]> {
+    /// `rhs` in jets whose K directions the caller seeds (the read states, then the time),
+    /// into `dy`: the exact columns of df/dy and df/dt in one evaluation; returns the guards
+    /// at the point (from its value parts, which are the plain evaluation). `None`, the
+    /// default: RODAS4 takes forward differences instead.
+    fn rhs_jet<const K: usize>(
+        &self,
+        _t: Jet<K>,
+        _y: &[Jet<K>; N],
+        _dy: &mut [Jet<K>; N],
+    ) -> Option<Guards> {
         None
     }
 }
@@ -223,8 +229,17 @@ pub struct Integrator {
     /// The six stages K of the last RODAS4 step tried.
     rodas: [State; 6],
     /// RODAS4: the Jacobian and time derivative of the right-hand side at the current step's
-    /// start, reused by every trial and root-finding step from that point.
-    jacobian: Option<Linearization>,
+    /// start (`lins[cur]`), reused by every trial and root-finding step from that point, and
+    /// a second buffer for the one at the next step's start. Both in place (1.4 kB each).
+    lins: [Linearization; 2],
+    cur: usize,
+    /// Whether `lins[cur]` has been computed (a RODAS4 step was taken).
+    linearized: bool,
+    /// `lins[1 - cur]` holds the linearization at the current point of this `advance` call:
+    /// made with the guards there, in one evaluation in jets, at the start of the call or at
+    /// the end of the last RODAS4 step (where the guards are needed anyway), so a RODAS4
+    /// step spends no plain evaluation at its end. Taken by the next step, whichever method.
+    ready: bool,
     /// RODAS4: W of the last step tried, factored in place (half a kilobyte: built and
     /// returned by value it was a copy a step).
     w: Factored,
@@ -270,7 +285,10 @@ impl Integrator {
             stages: [[0.0; N]; 7],
             stage6_arg: [0.0; N],
             rodas: [[0.0; N]; 6],
-            jacobian: None,
+            lins: [Linearization::zero(), Linearization::zero()],
+            cur: 0,
+            linearized: false,
+            ready: false,
             w: Factored::zero(),
             switch: Switch::default(),
         }
@@ -354,11 +372,11 @@ impl Integrator {
                 // trace is the sum of the eigenvalues, so rho >= |tr J| / M: where that alone
                 // puts the step beyond the bound (most stiff steps), the power iteration is
                 // not needed (it was 5 % of the unscaled LuGre triangle's instructions).
-                let calm = self.jacobian.as_ref().is_some_and(|lin| {
-                    self.h * trace_bound(lin) < NONSTIFF_H_LAMBDA
-                        && self.h * trace2_bound(lin) < NONSTIFF_H_LAMBDA
-                        && self.h * spectral_radius(lin) < NONSTIFF_H_LAMBDA
-                });
+                let lin = &self.lins[self.cur];
+                let calm = self.linearized
+                    && self.h * trace_bound(lin) < NONSTIFF_H_LAMBDA
+                    && self.h * trace2_bound(lin) < NONSTIFF_H_LAMBDA
+                    && self.h * spectral_radius(lin) < NONSTIFF_H_LAMBDA;
                 if calm {
                     sw.calm_steps += 1;
                     if sw.calm_steps < NONSTIFF_STEPS {
@@ -392,6 +410,7 @@ impl Integrator {
         t_end: f64,
         mut grid: Option<&mut Grid>,
     ) -> Result<Advance> {
+        self.ready = false;
         let g0 = match self.active() {
             Active::Dopri5(_) => {
                 let (k1, g0) = ode.rhs_guards(*t, y);
@@ -400,8 +419,7 @@ impl Integrator {
                 g0
             }
             Active::Rodas4(_) => {
-                let (f0, g0) = ode.rhs_guards(*t, y);
-                self.stats.evaluations += 1;
+                let (f0, g0) = self.linearize_ahead(ode, *t, y);
                 self.k1 = Some(f0);
                 g0
             }
@@ -440,6 +458,8 @@ impl Integrator {
             // an event is taken again below.
             let (mut dense_h, mut dense_y1) = (h, y1);
             if let Some((s, ys, _)) = &mut hit {
+                // The linearization made at the full step's end is not at the event.
+                self.ready = false;
                 // The state at an event comes from a step of length s, which the full step's
                 // error estimate does not vouch for: a narrow feature just before the event
                 // (the Stribeck bump of a contact coming to rest) can sit between the full
@@ -519,6 +539,7 @@ impl Integrator {
     /// hair of the proposed step).
     fn step_accepted(&mut self, ode: &impl Ode, t: f64, y: &State, t_end: f64) -> Result<Accepted> {
         let remaining = t_end - t;
+        let ready = std::mem::take(&mut self.ready);
         match self.active() {
             Active::Rk4 { dt } => {
                 // Take the remainder whole when it is within a hair of one step.
@@ -606,9 +627,13 @@ impl Integrator {
                 atol,
                 max_step,
             }) => {
-                // In place: the record is a kilobyte, rebuilt every implicit step.
-                let lin = self.jacobian.get_or_insert_with(Linearization::zero);
-                self.stats.evaluations += linearize(ode, t, y, self.k1, lin);
+                if ready {
+                    self.cur = 1 - self.cur;
+                } else {
+                    let lin = &mut self.lins[self.cur];
+                    self.stats.evaluations += linearize(ode, t, y, self.k1, lin);
+                }
+                self.linearized = true;
                 let mut rejected_last = false;
                 loop {
                     let hp = self.h.min(max_step);
@@ -618,7 +643,7 @@ impl Integrator {
                     } else {
                         (hp, t + hp)
                     };
-                    let lin = self.jacobian.as_ref().expect("set above");
+                    let lin = &self.lins[self.cur];
                     let step = rodas4_step(ode, t, y, lin, &mut self.w, h, &mut self.rodas);
                     self.stats.evaluations += 5;
                     let err = match &step {
@@ -628,7 +653,7 @@ impl Integrator {
                     let factor = if err == 0.0 {
                         6.0
                     } else {
-                        (0.9 * err.powf(-0.25)).clamp(0.2, 6.0)
+                        (0.9 * inverse_fourth_root(err)).clamp(0.2, 6.0)
                     };
                     if !err.is_finite() || err > 1.0 {
                         self.stats.rejected += 1;
@@ -662,9 +687,15 @@ impl Integrator {
                         h * factor
                     };
                     self.stats.implicit_steps += 1;
-                    // The guards' plant evaluation gives the next step's f(t, y) too.
-                    let (f1, g1) = ode.rhs_guards(t1, &y1);
-                    self.stats.evaluations += 1;
+                    // The guards' evaluation gives the next step's f(t, y) too, and its
+                    // Jacobian unless this call ends here (the next has another
+                    // right-hand side).
+                    let (f1, g1) = if truncated {
+                        self.stats.evaluations += 1;
+                        ode.rhs_guards(t1, &y1)
+                    } else {
+                        self.linearize_ahead(ode, t1, &y1)
+                    };
                     return Ok(Accepted {
                         h,
                         t1,
@@ -678,6 +709,16 @@ impl Integrator {
         }
     }
 
+    /// The linearization at (t, y) into the spare buffer (`ready`): f(t, y) and the guards
+    /// there.
+    fn linearize_ahead(&mut self, ode: &impl Ode, t: f64, y: &State) -> (State, Guards) {
+        let lin = &mut self.lins[1 - self.cur];
+        let (evaluations, g) = linearize_with_guards(ode, t, y, lin);
+        self.stats.evaluations += evaluations;
+        self.ready = true;
+        (lin.f0, g)
+    }
+
     /// The adaptive method's step of length `s` from (t, y) again, with its stages kept for
     /// the dense output and its own error estimate: (state, error norm). None for RK4.
     fn restep(&mut self, ode: &impl Ode, t: f64, y: &State, s: f64) -> Option<(State, f64)> {
@@ -689,7 +730,7 @@ impl Integrator {
                 Some((y1, err))
             }
             Active::Rodas4(Control { rtol, atol, .. }) => {
-                let lin = self.jacobian.as_ref().expect("set by the step");
+                let lin = &self.lins[self.cur];
                 self.stats.evaluations += 5;
                 let y1 = rodas4_step(ode, t, y, lin, &mut self.w, s, &mut self.rodas)?;
                 Some((y1, rodas4_error(y, &y1, &self.rodas[5], rtol, atol)))
@@ -702,12 +743,12 @@ impl Integrator {
     fn reject_event_step(&mut self, t: f64, y: &State, s: f64, err: f64) -> Result<()> {
         self.stats.rejected += 1;
         self.rejected_last = true;
-        let order_exponent = match self.active() {
-            Active::Rodas4(_) => -0.25,
-            _ => -0.2,
+        let growth = match self.active() {
+            Active::Rodas4(_) => inverse_fourth_root(err),
+            _ => err.powf(-0.2),
         };
         let factor = if err.is_finite() {
-            (0.9 * err.powf(order_exponent)).clamp(0.1, 0.9)
+            (0.9 * growth).clamp(0.1, 0.9)
         } else {
             0.1
         };
@@ -777,7 +818,8 @@ impl Integrator {
     /// One step of the method without error control (used inside root finding): for
     /// Dormand-Prince the 5th-order solution from the step's first stage (five evaluations).
     fn single_step(&mut self, ode: &impl Ode, t: f64, y: &State, h: f64) -> State {
-        if let (Active::Rodas4(_), Some(lin)) = (self.active(), self.jacobian.as_ref()) {
+        if matches!(self.active(), Active::Rodas4(_)) && self.linearized {
+            let lin = &self.lins[self.cur];
             // Its own stages: the accepted step's are still needed for the dense output.
             let mut scratch = [[0.0; N]; 6];
             self.stats.evaluations += 5;
@@ -1093,9 +1135,19 @@ fn spectral_radius_of<const M: usize>(j: &[State; N]) -> f64 {
             x[a] = next[a] / growth;
         }
     }
-    // One root instead of a logarithm per iteration; a product beyond f64 (growths of
-    // 1e38 a step) reads as infinitely stiff.
-    growth_product.powf(1.0 / ITERATIONS as f64)
+    // One root instead of a logarithm per iteration (the 8th, as three square roots: see
+    // `inverse_fourth_root`); a product beyond f64 (growths of 1e38 a step) reads as
+    // infinitely stiff.
+    const _: () = assert!(ITERATIONS == 8);
+    growth_product.sqrt().sqrt().sqrt()
+}
+
+/// err^(-1/4), RODAS4's step-size factor, from two square roots: operations that IEEE 754
+/// rounds correctly on every platform, where a libm's `pow` need not (so RODAS4's steps do
+/// not depend on the libm); `pow` took ~290 instructions (11 M of the unscaled LuGre
+/// triangle's 656 M).
+fn inverse_fourth_root(err: f64) -> f64 {
+    1.0 / err.sqrt().sqrt()
 }
 
 /// Column C of the LU factorization with partial pivoting of an M x M array (rows below
@@ -1270,6 +1322,31 @@ impl Factored {
 /// evaluation for f(t, y) unless `f0` is it (the previous step's evaluation at its end) plus
 /// one per argument the right-hand side reads. The other columns are exactly zero.
 fn linearize(ode: &impl Ode, t: f64, y: &State, f0: Option<State>, lin: &mut Linearization) -> u64 {
+    let time = set_reads(ode, lin);
+    if linearize_in_jets(ode, t, y, f0, time, lin).is_some() {
+        return 1;
+    }
+    differences(ode, t, y, f0, time, lin)
+}
+
+/// [`linearize`] where f(t, y) is not at hand, with the guards at (t, y): (evaluations,
+/// guards). The jets' value parts give both; else one plain evaluation does.
+fn linearize_with_guards(
+    ode: &impl Ode,
+    t: f64,
+    y: &State,
+    lin: &mut Linearization,
+) -> (u64, Guards) {
+    let time = set_reads(ode, lin);
+    if let Some(g) = linearize_in_jets(ode, t, y, None, time, lin) {
+        return (1, g);
+    }
+    let (f0, g) = ode.rhs_guards(t, y);
+    (1 + differences(ode, t, y, Some(f0), time, lin), g)
+}
+
+/// The read and unread states of `lin` from `ode.reads()`; whether the time is read.
+fn set_reads(ode: &impl Ode, lin: &mut Linearization) -> bool {
     let reads = ode.reads();
     let (mut n_read, mut n_unread) = (0, 0);
     for j in 0..N {
@@ -1282,9 +1359,19 @@ fn linearize(ode: &impl Ode, t: f64, y: &State, f0: Option<State>, lin: &mut Lin
         }
     }
     lin.n_read = n_read;
-    if let Some(evaluations) = linearize_in_jets(ode, t, y, f0, reads.time, lin) {
-        return evaluations;
-    }
+    reads.time
+}
+
+/// [`linearize`] by forward differences (`lin`'s reads set): the evaluations spent.
+fn differences(
+    ode: &impl Ode,
+    t: f64,
+    y: &State,
+    f0: Option<State>,
+    time: bool,
+    lin: &mut Linearization,
+) -> u64 {
+    let n_read = lin.n_read;
     let mut evaluations = 0;
     lin.f0 = match f0 {
         Some(f0) => f0,
@@ -1307,13 +1394,13 @@ fn linearize(ode: &impl Ode, t: f64, y: &State, f0: Option<State>, lin: &mut Lin
             let i = lin.read[a];
             lin.jrr[a][b] = (fp[i] - f0[i]) / d;
         }
-        for c in 0..n_unread {
+        for c in 0..N - n_read {
             let i = lin.unread[c];
             lin.jur[c][b] = (fp[i] - f0[i]) / d;
         }
     }
     lin.ft = [0.0; N];
-    if reads.time {
+    if time {
         evaluations += 1;
         let dt = (EPS * t.abs().max(1e-5)).sqrt();
         let tp = t + dt;
@@ -1326,9 +1413,8 @@ fn linearize(ode: &impl Ode, t: f64, y: &State, f0: Option<State>, lin: &mut Lin
 }
 
 /// [`linearize`] from one evaluation in jets (the read states' and the time's columns,
-/// exact) when the right-hand side offers it and reads at most [`JET`] arguments; the
-/// evaluations spent (one), or `None` for the differences. `lin`'s read and unread states
-/// are set.
+/// exact) when the right-hand side offers it and reads at most [`JET`] arguments: the
+/// guards at (t, y), or `None` for the differences. `lin`'s read and unread states are set.
 fn linearize_in_jets(
     ode: &impl Ode,
     t: f64,
@@ -1336,7 +1422,7 @@ fn linearize_in_jets(
     f0: Option<State>,
     time: bool,
     lin: &mut Linearization,
-) -> Option<u64> {
+) -> Option<Guards> {
     // As many directions as arguments: a jet's cost grows with its length.
     match lin.n_read + usize::from(time) {
         0 | 1 => jets::<1>(ode, t, y, f0, time, lin),
@@ -1357,7 +1443,7 @@ fn jets<const K: usize>(
     f0: Option<State>,
     time: bool,
     lin: &mut Linearization,
-) -> Option<u64> {
+) -> Option<Guards> {
     let n_read = lin.n_read;
     let tj = if time {
         Jet::variable(t, n_read)
@@ -1368,19 +1454,22 @@ fn jets<const K: usize>(
     for (b, &j) in lin.read[..n_read].iter().enumerate() {
         yj[j] = Jet::variable(y[j], b);
     }
-    let fj = ode.rhs_jet(tj, &yj)?;
+    let mut fj = [Jet::<K>::c(0.0); N];
+    let g = ode.rhs_jet(tj, &yj, &mut fj)?;
     // The value parts are the plain evaluation, bit for bit: the given f0 is the same.
     lin.f0 = f0.unwrap_or_else(|| fj.map(|x| x.re));
+    // Rows of K entries (a fixed length: moves, not calls of memcpy); the entries from
+    // `n_read` on are beyond the block that anything reads.
     for a in 0..n_read {
-        lin.jrr[a][..n_read].copy_from_slice(&fj[lin.read[a]].du[..n_read]);
+        lin.jrr[a][..K].copy_from_slice(&fj[lin.read[a]].du);
     }
     for c in 0..N - n_read {
-        lin.jur[c][..n_read].copy_from_slice(&fj[lin.unread[c]].du[..n_read]);
+        lin.jur[c][..K].copy_from_slice(&fj[lin.unread[c]].du);
     }
     for i in 0..N {
         lin.ft[i] = if time { fj[i].du[n_read] } else { 0.0 };
     }
-    Some(1)
+    Some(g)
 }
 
 impl Linearization {

@@ -182,6 +182,23 @@ pub struct Eval<T = f64> {
     pub zi_dot: T,
 }
 
+impl<T: Scalar> Eval<T> {
+    /// The value parts (of an evaluation in jets: the plain evaluation, bit for bit).
+    pub fn values(&self) -> Eval {
+        Eval {
+            a_shell: self.a_shell.value(),
+            a_inner: self.a_inner.value(),
+            force: self.force.value(),
+            raw_force: self.raw_force.value(),
+            f_ground: self.f_ground.value(),
+            f_inner: self.f_inner.value(),
+            q: self.q.value(),
+            zg_dot: self.zg_dot.value(),
+            zi_dot: self.zi_dot.value(),
+        }
+    }
+}
+
 /// The arguments a right-hand side depends on (see [`Plant::reads`]).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct Reads {

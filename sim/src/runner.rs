@@ -203,8 +203,14 @@ impl Ode for Phase<'_> {
         &self,
         t: Jet<K>,
         y: &[Jet<K>; model::N],
-    ) -> Option<[Jet<K>; model::N]> {
-        Some(self.plant.rhs(t, y, &self.modes, &self.input).0)
+        dy: &mut [Jet<K>; model::N],
+    ) -> Option<Guards> {
+        let ev;
+        (*dy, ev) = self.plant.rhs(t, y, &self.modes, &self.input);
+        Some(
+            self.plant
+                .guards_of(&ev.values(), &y.map(|x| x.re), &self.modes),
+        )
     }
 }
 

@@ -304,8 +304,9 @@ fn rodas4_takes_accuracy_sized_steps_on_a_stiff_problem() {
     let (mut t, mut y) = (0.0, [0.0; 8]);
     integ.advance(&ode, &mut t, &mut y, 2.0, None).unwrap();
     // The Jacobian differences only what the right-hand side reads (y0 and t): three
-    // evaluations an accepted step (two Jacobian columns, and f at its end, which gives the
-    // guards there and the next step's f(t, y)), five a step attempt, one at the start.
+    // evaluations at each accepted step's end (f there, which gives the guards, and the next
+    // step's two Jacobian columns; the last step's end only f), three at the start, five a
+    // step attempt.
     let st = integ.stats;
     assert_eq!(
         st.evaluations,

@@ -62,12 +62,18 @@ fn modes(ground: Contact, inner: Contact, stop: i8, sat: i8) -> Modes {
 
 /// The Jacobian [df_i/dy_j (j < N), df_i/dt (j = N)] of `plant.rhs` at (t, y) from one
 /// evaluation in jets of N + 1 directions, after checking that its value parts are the plain
-/// evaluation bit for bit.
+/// evaluation bit for bit, and so are the guards made from them (RODAS4 takes a step end's
+/// guards from the next step's Jacobian evaluation).
 fn jet_jacobian(p: &Plant, t: f64, y: &State, m: &Modes, input: &Input) -> [[f64; N + 1]; N] {
     let yj: [Jet<{ N + 1 }>; N] = std::array::from_fn(|j| Jet::variable(y[j], j));
-    let (fj, _) = p.rhs(Jet::variable(t, N), &yj, m, input);
+    let (fj, ev) = p.rhs(Jet::variable(t, N), &yj, m, input);
     let (f, _) = p.rhs(t, y, m, input);
     assert_eq!(fj.map(|x| x.re), f, "value parts");
+    assert_eq!(
+        p.guards_of(&ev.values(), y, m).map(f64::to_bits),
+        p.guards(t, y, m, input).map(f64::to_bits),
+        "guards from the value parts"
+    );
     std::array::from_fn(|i| fj[i].du)
 }
 
