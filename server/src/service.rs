@@ -407,13 +407,16 @@ impl Shared {
             return Err(e);
         }
         check_options(&opts)?;
+        // The hash of a spec is that of its JSON text: the text stored is hashed, not
+        // serialized again.
+        let spec_json = serde_json::to_string(&spec)?;
         Ok(NewJob {
             id: uuid::Uuid::now_v7().to_string(),
             kind: JobKind::Simulation,
             name: spec.name.clone(),
             priority: opts.priority,
-            spec_json: serde_json::to_string(&spec)?,
-            spec_hash: spec.hash(),
+            spec_hash: capsubot_sim::spec::hash_text(spec_json.as_bytes()),
+            spec_json,
             idempotency_key: opts.idempotency_key,
             dedupe: opts.dedupe,
             ground_friction: spec.friction.ground.model_name().to_string(),
@@ -441,13 +444,14 @@ impl Shared {
         } else {
             format!("fit: {}", spec.job.name)
         };
+        let spec_json = serde_json::to_string(&spec)?;
         Ok(NewJob {
             id: uuid::Uuid::now_v7().to_string(),
             kind: JobKind::Fit,
             name,
             priority: opts.priority,
-            spec_json: serde_json::to_string(&spec)?,
-            spec_hash: spec.hash(),
+            spec_hash: capsubot_sim::spec::hash_text(spec_json.as_bytes()),
+            spec_json,
             idempotency_key: opts.idempotency_key,
             dedupe: opts.dedupe,
             ground_friction: spec.job.friction.ground.model_name().to_string(),

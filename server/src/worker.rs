@@ -491,8 +491,10 @@ async fn execute(
     // On a blocking thread even when tiny: run inline on the worker's task, a one-cycle job
     // measured 1168-1179 jobs/s against 1432-1680 here (the runtime's threads are then free
     // to drive the other worker's store writes).
+    // The stored hash is that of the stored text, which is the normalized spec's (`prepare`).
+    let spec_hash = claimed.job.spec_hash.clone();
     let run = tokio::task::spawn_blocking(move || {
-        simulate::simulate_planned(&spec, db.as_ref(), &mut observer)
+        simulate::simulate_hashed(&spec, spec_hash, db.as_ref(), &mut observer)
     })
     .await;
     match run {

@@ -35,6 +35,18 @@ pub fn simulate_planned(
     db: Option<&Database>,
     observer: &mut dyn Observer,
 ) -> Result<SimResult> {
+    simulate_hashed(spec, spec.hash(), db, observer)
+}
+
+/// [`simulate_planned`] for a caller that holds the spec's hash ([`JobSpec::hash`])
+/// already: the server computed it from the text it stored, and hashing the spec again was
+/// 3 % of a tiny job's instructions there. The result carries `spec_hash`.
+pub fn simulate_hashed(
+    spec: &JobSpec,
+    spec_hash: String,
+    db: Option<&Database>,
+    observer: &mut dyn Observer,
+) -> Result<SimResult> {
     let mut result = match &spec.path {
         None => crate::runner::run_motion(spec, observer)?,
         Some(path) => {
@@ -48,7 +60,7 @@ pub fn simulate_planned(
     };
     // Stamped here, not by the runner: a simulated database row runs a job of its own and
     // keeps four numbers of it, and hashing its spec was an eighth of a row's instructions.
-    result.spec_hash = spec.hash();
+    result.spec_hash = spec_hash;
     Ok(result)
 }
 

@@ -1320,10 +1320,15 @@ impl JobSpec {
 
 /// SHA-256 of a value's serde_json text (struct fields in declaration order, no maps).
 pub fn hash_json<T: Serialize>(value: &T) -> String {
-    let bytes = serde_json::to_vec(value).expect("specs always serialize");
+    hash_text(&serde_json::to_vec(value).expect("specs always serialize"))
+}
+
+/// [`hash_json`] of the value whose serde_json text `text` is: a caller that serializes a
+/// spec anyway (to store it) hashes that text instead of serializing it a second time.
+pub fn hash_text(text: &[u8]) -> String {
     const HEX: &[u8; 16] = b"0123456789abcdef";
     let mut hex = String::with_capacity(64);
-    for b in Sha256::digest(&bytes) {
+    for b in Sha256::digest(text) {
         hex.push(char::from(HEX[usize::from(b >> 4)]));
         hex.push(char::from(HEX[usize::from(b & 15)]));
     }

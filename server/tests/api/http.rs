@@ -93,6 +93,8 @@ async fn submit_watch_over_sse_and_fetch_the_same_result_as_the_core() {
         body == serde_json::to_vec(&local).unwrap(),
         "result bytes differ from the local run"
     );
+    // The job names the spec its result names (the server hashes the spec text it stores).
+    assert_eq!(job["spec_hash"].as_str().unwrap(), local.spec_hash);
     // CSV, streamed from the stored columns in chunks, is the local series' CSV byte for byte.
     let csv = get(format!("{base}/v1/jobs/{id}/result?format=csv"))
         .await
