@@ -30,7 +30,8 @@ pub enum Law {
         delta: f64,
         viscous: f64,
     },
-    /// F_c, F_s [N]; v_s [m/s]; sigma0 [N/m], sigma1 [N s/m], sigma2 [N s/m].
+    /// F_c, F_s [N]; v_s [m/s]; sigma0 [N/m], sigma1 [N s/m], sigma2 [N s/m]. Made by
+    /// [`Law::new_lugre`], which derives `flat`.
     Lugre {
         fc: f64,
         fs: f64,
@@ -38,6 +39,10 @@ pub enum Law {
         s0: f64,
         s1: f64,
         s2: f64,
+        /// 38.5 F_c + |F_s - F_c| [N]: where (v / v_s)^2 F_c exceeds it, g(v) is F_c exactly
+        /// (`lugre_g`). Kept with the law: computed at every evaluation it was a tenth of the
+        /// unscaled LuGre triangle's friction instructions.
+        flat: f64,
     },
 }
 
@@ -67,14 +72,21 @@ impl Law {
                 sigma1,
                 sigma2,
                 ..
-            } => Law::Lugre {
-                fc,
-                fs,
-                vs: stribeck_velocity,
-                s0: sigma0,
-                s1: sigma1,
-                s2: sigma2,
-            },
+            } => Law::new_lugre(fc, fs, stribeck_velocity, sigma0, sigma1, sigma2),
+        }
+    }
+
+    /// A LuGre law: levels F_c, F_s [N], Stribeck velocity v_s [m/s], sigma0 [N/m], sigma1
+    /// [N s/m], sigma2 [N s/m].
+    pub const fn new_lugre(fc: f64, fs: f64, vs: f64, s0: f64, s1: f64, s2: f64) -> Law {
+        Law::Lugre {
+            fc,
+            fs,
+            vs,
+            s0,
+            s1,
+            s2,
+            flat: 38.5 * fc + (fs - fc).abs(),
         }
     }
 
@@ -132,7 +144,9 @@ impl Law {
     /// g negative for v < 0 and the bristle state diverge. g is a level, not a signed force.
     pub fn lugre_g<T: Scalar>(&self, v: T) -> T {
         match *self {
-            Law::Lugre { fc, fs, vs, .. } => {
+            Law::Lugre {
+                fc, fs, vs, flat, ..
+            } => {
                 let r = v / vs;
                 let r2 = r * r;
                 // Beyond r^2 = 38.5 + |F_s - F_c| / F_c (> 37.4 + ln(|F_s - F_c| / F_c) + 1)
@@ -140,7 +154,7 @@ impl Law {
                 // sum is F_c exactly, so the exp (a third of a plant evaluation) is skipped
                 // without changing a bit of the value. (In dual numbers the derivative it
                 // drops is below e^-39 |F_s - F_c| 2 |r| / v_s: nothing at these speeds.)
-                if r2.value() * fc > 38.5 * fc + (fs - fc).abs() {
+                if r2.value() * fc > flat {
                     return T::c(fc);
                 }
                 T::c(fc) + (-r2).exp() * (fs - fc)

@@ -129,14 +129,7 @@ impl Ode for Bristle {
 /// z_ss = sgn(v) g(v) / sigma0), reached by integrating z' (tolerance 1e-9 relative).
 #[test]
 fn lugre_steady_state_force_is_g_plus_viscous() {
-    let law = Law::Lugre {
-        fc: 1.0,
-        fs: 1.5,
-        vs: 1e-3,
-        s0: 1e5,
-        s1: 1e5_f64.sqrt(),
-        s2: 0.4,
-    };
+    let law = Law::new_lugre(1.0, 1.5, 1e-3, 1e5, 1e5_f64.sqrt(), 0.4);
     for v in [-0.1, -0.01, -1e-3, 5e-4, 2e-3, 0.05] {
         let ode = Bristle { law, v };
         let mut integ = Integrator::new(

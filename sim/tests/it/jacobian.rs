@@ -6,22 +6,8 @@ use capsubot_sim::model::{Contact, Drive, Input, Modes, N, Plant, State, ZG, ZI}
 use capsubot_sim::scalar::Jet;
 use capsubot_sim::spec::Compensation;
 
-const LUGRE_GROUND: Law = Law::Lugre {
-    fc: 0.4375,
-    fs: 0.656,
-    vs: 1e-3,
-    s0: 1e5,
-    s1: 316.0,
-    s2: 0.4,
-};
-const LUGRE_INNER: Law = Law::Lugre {
-    fc: 0.0981,
-    fs: 0.147,
-    vs: 1e-3,
-    s0: 1e5,
-    s1: 316.0,
-    s2: 0.4,
-};
+const LUGRE_GROUND: Law = Law::new_lugre(0.4375, 0.656, 1e-3, 1e5, 316.0, 0.4);
+const LUGRE_INNER: Law = Law::new_lugre(0.0981, 0.147, 1e-3, 1e5, 316.0, 0.4);
 const STRIBECK: Law = Law::Stribeck {
     fc: 0.4,
     fs: 0.6,

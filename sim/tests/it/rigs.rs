@@ -102,14 +102,7 @@ fn crossings(run: &[RigSample]) -> Vec<f64> {
 /// bristles add only presliding compliance).
 #[test]
 fn lugre_stick_slip_is_periodic() {
-    let law = Law::Lugre {
-        fc: 1.0,
-        fs: 1.5,
-        vs: 1e-3,
-        s0: 1e5,
-        s1: 1e5_f64.sqrt(),
-        s2: 0.4,
-    };
+    let law = Law::new_lugre(1.0, 1.5, 1e-3, 1e5, 1e5_f64.sqrt(), 0.4);
     let run = pull(
         &rig(law),
         40.0,
@@ -163,14 +156,7 @@ fn lugre_stick_slip_is_periodic() {
 #[test]
 fn lugre_presliding_displacement_is_bristle_deflection() {
     let s0 = 1e5;
-    let law = Law::Lugre {
-        fc: 1.0,
-        fs: 1.5,
-        vs: 1e-3,
-        s0,
-        s1: s0.sqrt(),
-        s2: 0.4,
-    };
+    let law = Law::new_lugre(1.0, 1.5, 1e-3, s0, s0.sqrt(), 0.4);
     let t_end = 0.95 * 1.5 / (K * V0);
     let run = pull(
         &rig(law),
