@@ -477,7 +477,6 @@ impl Integrator {
                 step.y1 = *ys;
                 step.f1 = None;
             }
-            self.observe(&step);
             let (t_stop, y_stop, h_stop) = (step.t1, step.y1, step.h);
             if let Some(g) = grid.as_deref_mut() {
                 match step.dense {
@@ -504,6 +503,10 @@ impl Integrator {
                 );
                 self.extrema.push((*t + s, ys));
             }
+            // After the extremum's location, which steps with the method that took this
+            // step: a switch decided here applies from the next step on (decided before, a
+            // switch to RODAS4 had located with the Jacobian of an earlier stiff stretch).
+            self.observe(&step);
             self.stats.steps += 1;
             if self.stats.steps > self.max_steps {
                 return Err(SimError::StepLimit {
