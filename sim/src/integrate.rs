@@ -233,8 +233,6 @@ pub struct Integrator {
     /// a second buffer for the one at the next step's start. Both in place (1.4 kB each).
     lins: [Linearization; 2],
     cur: usize,
-    /// Whether `lins[cur]` has been computed (a RODAS4 step was taken).
-    linearized: bool,
     /// `lins[1 - cur]` holds the linearization at the current point of this `advance` call:
     /// made with the guards there, in one evaluation in jets, at the start of the call or at
     /// the end of the last RODAS4 step (where the guards are needed anyway), so a RODAS4
@@ -287,7 +285,6 @@ impl Integrator {
             rodas: [[0.0; N]; 6],
             lins: [Linearization::zero(), Linearization::zero()],
             cur: 0,
-            linearized: false,
             ready: false,
             w: Factored::zero(),
             switch: Switch::default(),
@@ -373,8 +370,7 @@ impl Integrator {
                 // puts the step beyond the bound (most stiff steps), the power iteration is
                 // not needed (it was 5 % of the unscaled LuGre triangle's instructions).
                 let lin = &self.lins[self.cur];
-                let calm = self.linearized
-                    && self.h * trace_bound(lin) < NONSTIFF_H_LAMBDA
+                let calm = self.h * trace_bound(lin) < NONSTIFF_H_LAMBDA
                     && self.h * trace2_bound(lin) < NONSTIFF_H_LAMBDA
                     && self.h * spectral_radius(lin) < NONSTIFF_H_LAMBDA;
                 if calm {
@@ -636,7 +632,6 @@ impl Integrator {
                     let lin = &mut self.lins[self.cur];
                     self.stats.evaluations += linearize(ode, t, y, self.k1, lin);
                 }
-                self.linearized = true;
                 let mut rejected_last = false;
                 loop {
                     let hp = self.h.min(max_step);
@@ -821,7 +816,9 @@ impl Integrator {
     /// One step of the method without error control (used inside root finding): for
     /// Dormand-Prince the 5th-order solution from the step's first stage (five evaluations).
     fn single_step(&mut self, ode: &impl Ode, t: f64, y: &State, h: f64) -> State {
-        if matches!(self.active(), Active::Rodas4(_)) && self.linearized {
+        // RODAS4 is active here only for a RODAS4 step (`auto` switches after the location),
+        // whose start `lins[cur]` holds.
+        if matches!(self.active(), Active::Rodas4(_)) {
             let lin = &self.lins[self.cur];
             // Its own stages: the accepted step's are still needed for the dense output.
             let mut scratch = [[0.0; N]; 6];
