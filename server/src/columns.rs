@@ -60,6 +60,36 @@ pub fn decode(columns: &str, len: usize, blob: &[u8]) -> Result<Series, String> 
     Series::from_columns(cols)
 }
 
+/// Appends the series as a JSON object to `out`, byte for byte what serde_json writes of the
+/// `Series` the columns were encoded from: its fields are the columns, in the stored order
+/// (the struct's), each an array formatted by serde_json itself.
+pub fn write_json(columns: &str, len: usize, blob: &[u8], out: &mut Vec<u8>) -> Result<(), String> {
+    let names = names(columns);
+    check(names.len(), len, blob)?;
+    out.reserve(blob.len() * 3 + columns.len() + 8 * names.len());
+    out.push(b'{');
+    for (i, name) in names.iter().enumerate() {
+        if i > 0 {
+            out.push(b',');
+        }
+        serde_json::to_writer(&mut *out, name).map_err(|e| e.to_string())?;
+        out.extend_from_slice(b":[");
+        for (j, b) in blob[i * len * 8..(i + 1) * len * 8]
+            .chunks_exact(8)
+            .enumerate()
+        {
+            if j > 0 {
+                out.push(b',');
+            }
+            let v = f64::from_le_bytes(b.try_into().expect("8 bytes"));
+            serde_json::to_writer(&mut *out, &v).map_err(|e| e.to_string())?;
+        }
+        out.push(b']');
+    }
+    out.push(b'}');
+    Ok(())
+}
+
 /// Rows of CSV per chunk of [`csv_chunks`].
 const CSV_ROWS_PER_CHUNK: usize = 2048;
 
@@ -223,6 +253,50 @@ mod tests {
         let (cols, len, blob) = encode(&long);
         let streamed: Vec<u8> = csv_chunks(cols, len, blob).unwrap().flatten().collect();
         assert_eq!(String::from_utf8(streamed).unwrap(), long.to_csv());
+    }
+
+    /// The columns written as JSON are serde_json's own bytes for the series, with every
+    /// optional column present and with values serde_json writes specially (non-finite ones
+    /// as null, -0.0, subnormals, exponents).
+    #[test]
+    fn json_from_the_columns_is_serde_json_of_the_series() {
+        let s = series();
+        let (cols, len, blob) = encode(&s);
+        let mut out = Vec::new();
+        write_json(&cols, len, &blob, &mut out).unwrap();
+        assert_eq!(out, serde_json::to_vec(&s).unwrap());
+        let odd = [
+            f64::NAN,
+            -0.0,
+            5e-324,
+            1e300,
+            -1.5e-7,
+            f64::INFINITY,
+            0.1 + 0.2,
+        ];
+        let names: Vec<String> = s.columns().iter().map(|(n, _)| n.to_string()).collect();
+        let mut all: Vec<(String, Vec<f64>)> =
+            names.into_iter().map(|n| (n, odd.to_vec())).collect();
+        for n in [
+            "ground_bristle",
+            "inner_bristle",
+            "inner_position_measured",
+            "capsule_position_linear",
+            "capsule_velocity_linear",
+            "inner_position_linear",
+            "inner_velocity_linear",
+        ] {
+            if !all.iter().any(|(m, _)| m == n) {
+                all.push((n.to_string(), odd.iter().map(|v| v * 3.0).collect()));
+            }
+        }
+        let full = Series::from_columns(all).unwrap();
+        assert!(full.capsule_velocity_linear.is_some());
+        let (cols, len, blob) = encode(&full);
+        let mut out = b"x".to_vec();
+        write_json(&cols, len, &blob, &mut out).unwrap();
+        assert_eq!(out[1..], serde_json::to_vec(&full).unwrap()[..]);
+        assert!(write_json("t", 2, &[0u8; 8], &mut out).is_err());
     }
 
     #[test]

@@ -398,10 +398,9 @@ async fn fit_job_page(state: &AppState, job: &JobView) -> ApiResult<Html<String>
         .map_err(|e| ApiError::Internal(e.to_string()))?;
     let result: Option<FitResult> = if job.state == JobState::Succeeded {
         match state.store.result_document(&job.id, true).await? {
-            Some(crate::store::StoredResult {
-                document: Some(doc),
-                ..
-            }) => Some(serde_json::from_slice(&doc)?),
+            Some(crate::store::StoredResult { body: Some(b), .. }) => {
+                Some(serde_json::from_slice(&b.into_document()?)?)
+            }
             _ => None,
         }
     } else {

@@ -5,6 +5,7 @@ mod claims;
 mod columns;
 pub mod config;
 pub mod dashboard;
+mod document;
 pub mod error;
 pub mod grpc;
 pub mod guard;

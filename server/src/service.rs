@@ -17,6 +17,7 @@ use serde::{Deserialize, Serialize};
 use tokio::sync::Notify;
 
 use crate::config::Config;
+pub use crate::document::ResultRecords;
 use crate::error::{ApiError, ApiResult};
 use crate::hub::Hub;
 use crate::job::{AttemptError, JobKind, JobState};
@@ -189,18 +190,6 @@ impl std::fmt::Debug for ResultBody {
             ResultBody::Csv(_) => f.write_str("Csv(..)"),
         }
     }
-}
-
-/// A result without its series: what the stored document holds besides (serde skips the
-/// series while reading).
-#[derive(Debug, Deserialize)]
-pub struct ResultRecords {
-    pub spec_hash: String,
-    pub summary: capsubot_sim::result::Summary,
-    pub cycles: Vec<capsubot_sim::result::CycleRecord>,
-    pub segments: Vec<capsubot_sim::result::SegmentRecord>,
-    pub events: Vec<capsubot_sim::result::EventRecord>,
-    pub warnings: Vec<String>,
 }
 
 /// A result as records and stored series columns (little-endian f64, column after column).
@@ -723,7 +712,9 @@ impl Shared {
         }
         let missing = || ApiError::Internal(format!("result of succeeded job {id} is missing"));
         match format {
-            ResultFormat::Json => Ok(ResultBody::Json(stored.document.ok_or_else(missing)?)),
+            ResultFormat::Json => Ok(ResultBody::Json(
+                stored.body.ok_or_else(missing)?.into_document()?,
+            )),
             ResultFormat::Csv => {
                 let (columns, len, blob) =
                     self.store.series_columns(id).await?.ok_or_else(missing)?;
@@ -752,8 +743,18 @@ impl Shared {
             }
         }
         let missing = || ApiError::Internal(format!("result of succeeded job {id} is missing"));
-        let records: ResultRecords = serde_json::from_slice(&stored.document.ok_or_else(missing)?)?;
-        let (columns, rows, blob) = self.store.series_columns(id).await?.ok_or_else(missing)?;
+        let (records, (columns, rows, blob)) = match stored.body.ok_or_else(missing)? {
+            crate::store::StoredBody::Apart {
+                records,
+                columns,
+                len,
+                blob,
+            } => (serde_json::from_slice(&records)?, (columns, len, blob)),
+            crate::store::StoredBody::Whole(document) => (
+                serde_json::from_slice::<ResultRecords>(&document)?,
+                self.store.series_columns(id).await?.ok_or_else(missing)?,
+            ),
+        };
         let columns: Vec<String> = columns
             .split(',')
             .filter(|c| !c.is_empty())

@@ -30,6 +30,7 @@ use sqlx::sqlite::{
 };
 
 use crate::columns;
+use crate::document::{self, ResultRecords};
 use crate::error::{ApiError, ApiResult};
 use crate::job::{JobKind, JobState};
 
@@ -216,18 +217,23 @@ macro_rules! finish_stored_on {
         let notice = $store.replica_notice.as_deref();
         let finish = end_running_sql(SUCCEEDED, "");
         let q = if !$store.dialect.sqlite {
-            let told = if notice.is_some() { FINISHED_NOTICE } else { "" };
+            let told = if notice.is_some() {
+                finished_notice_sql("$10", "$11")
+            } else {
+                String::new()
+            };
             format!(
                 "WITH done AS ({finish}), stored AS (INSERT INTO results (job_id, result, document, series_columns, \
-                 series_len, series) SELECT id, '', $5, $6, $7, $8 FROM done {RESULT_UPSERT}) SELECT done.* FROM done{told}"
+                 series_len, series, series_apart) SELECT id, '', $5, $6, $7, $8, $9 FROM done {RESULT_UPSERT}) \
+                 SELECT done.* FROM done{told}"
             )
         } else {
             // Two statements in one call (one hop to sqlx's connection thread, not two; each
             // binds its numbered parameters from the one list): the result, fenced by the
             // lease, then the state, whose row the call returns.
             format!(
-                "INSERT INTO results (job_id, result, document, series_columns, series_len, series) \
-                 SELECT $3, '', $5, $6, $7, $8 \
+                "INSERT INTO results (job_id, result, document, series_columns, series_len, series, series_apart) \
+                 SELECT $3, '', $5, $6, $7, $8, $9 \
                  WHERE EXISTS (SELECT 1 FROM jobs WHERE id = $3 AND lease_owner = $4 AND state = 'running') {RESULT_UPSERT}; \
                  {finish}"
             )
@@ -240,7 +246,8 @@ macro_rules! finish_stored_on {
             .bind(&s.document)
             .bind(&s.columns)
             .bind(s.len as i64)
-            .bind(&s.blob);
+            .bind(&s.blob)
+            .bind(s.apart);
         if let Some((channel, origin)) = notice {
             query = query.bind(channel).bind(origin);
         }
@@ -288,19 +295,51 @@ pub struct StoredResult {
     pub state: JobState,
     pub kind: JobKind,
     pub spec_hash: String,
-    /// The result as served (`application/json`): a succeeded simulation job's only.
-    pub document: Option<Vec<u8>>,
+    /// The stored result, when asked for: a succeeded simulation's or fit's.
+    pub body: Option<StoredBody>,
 }
 
-/// A result in the form it is stored: the summary JSON, the served JSON document and the
-/// series as binary columns. Encoding is deterministic, so an encoded result can be written
-/// again (one by one after a failed group) with the same bytes.
+/// A result's stored JSON.
+#[derive(Debug, Clone)]
+pub enum StoredBody {
+    /// The served document itself: a fit's, and a simulation's stored before results were
+    /// kept apart (migration 0007 on SQLite, 0006 on PostgreSQL).
+    Whole(Vec<u8>),
+    /// A simulation's records (JSON) and its series' stored columns (document.rs).
+    Apart {
+        records: Vec<u8>,
+        columns: String,
+        len: usize,
+        blob: Vec<u8>,
+    },
+}
+
+impl StoredBody {
+    /// The document as served (`application/json`).
+    pub fn into_document(self) -> ApiResult<Vec<u8>> {
+        match self {
+            StoredBody::Whole(d) => Ok(d),
+            StoredBody::Apart {
+                records,
+                columns,
+                len,
+                blob,
+            } => document::splice(&records, &columns, len, &blob).map_err(ApiError::Internal),
+        }
+    }
+}
+
+/// A result in the form it is stored: the summary JSON, the JSON document (a simulation's
+/// without its series: `apart`, see document.rs) and the series as binary columns. Encoding
+/// is deterministic, so an encoded result can be written again (one by one after a failed
+/// group) with the same bytes.
 pub struct EncodedResult {
     summary: String,
     document: Vec<u8>,
     columns: String,
     len: usize,
     blob: Vec<u8>,
+    apart: bool,
 }
 
 impl std::fmt::Debug for EncodedResult {
@@ -313,17 +352,20 @@ impl std::fmt::Debug for EncodedResult {
 }
 
 impl EncodedResult {
-    /// Encodes and drops the result (never copied).
+    /// Encodes and drops the result (never copied): its records as JSON and its series as
+    /// columns, stored apart.
     pub fn encode(result: SimResult) -> ApiResult<EncodedResult> {
         let summary = serde_json::to_string(&result.summary)?;
-        let document = serde_json::to_vec(&result)?;
-        let (columns, len, blob) = columns::encode(&result.series);
+        let (records, series) = ResultRecords::split(result);
+        let document = serde_json::to_vec(&records)?;
+        let (columns, len, blob) = columns::encode(&series);
         Ok(EncodedResult {
             summary,
             document,
             columns,
             len,
             blob,
+            apart: true,
         })
     }
 
@@ -345,6 +387,7 @@ impl EncodedResult {
             columns,
             len,
             blob,
+            apart: false,
         })
     }
 }
@@ -1020,19 +1063,19 @@ impl Store {
         items: &[(&str, &str, &EncodedResult)],
     ) -> ApiResult<Vec<Option<JobRow>>> {
         let told = if self.replica_notice.is_some() {
-            FINISHED_NOTICE
+            finished_notice_sql("$10", "$11")
         } else {
-            ""
+            String::new()
         };
         let q = format!(
             "WITH items AS (SELECT * FROM unnest($2::text[], $3::text[], $4::text[], $5::bytea[], $6::text[], \
-             $7::bigint[], $8::bytea[]) AS i(i_id, i_owner, i_summary, i_document, i_columns, i_len, i_series)), \
+             $7::bigint[], $8::bytea[], $9::bool[]) AS i(i_id, i_owner, i_summary, i_document, i_columns, i_len, i_series, i_apart)), \
              done AS (UPDATE jobs SET state = 'succeeded', finished_at = $1, summary = items.i_summary, error = NULL, \
              lease_owner = NULL, lease_expires_at = NULL FROM items \
              WHERE jobs.id = items.i_id AND jobs.lease_owner = items.i_owner AND jobs.state = 'running' \
              RETURNING {JOB_COLUMNS}), \
-             stored AS (INSERT INTO results (job_id, result, document, series_columns, series_len, series) \
-             SELECT i_id, '', i_document, i_columns, i_len, i_series FROM items JOIN done ON done.id = items.i_id \
+             stored AS (INSERT INTO results (job_id, result, document, series_columns, series_len, series, series_apart) \
+             SELECT i_id, '', i_document, i_columns, i_len, i_series, i_apart FROM items JOIN done ON done.id = items.i_id \
              {RESULT_UPSERT}) \
              SELECT done.* FROM done{told}"
         );
@@ -1064,7 +1107,8 @@ impl Store {
                     .iter()
                     .map(|i| i.2.blob.as_slice())
                     .collect::<Vec<_>>(),
-            );
+            )
+            .bind(items.iter().map(|i| i.2.apart).collect::<Vec<_>>());
         if let Some((channel, origin)) = self.replica_notice.as_deref() {
             query = query.bind(channel).bind(origin);
         }
@@ -1258,8 +1302,8 @@ impl Store {
         })
     }
 
-    /// A job's state and, when it succeeded and `document` is asked for, its stored result
-    /// document, in one read.
+    /// A job's state and, when it succeeded and `document` is asked for, its stored result,
+    /// in one read.
     pub async fn result_document(
         &self,
         id: &str,
@@ -1275,32 +1319,42 @@ impl Store {
                 Option<String>,
                 Option<i64>,
                 Option<Vec<u8>>,
+                Option<bool>,
             );
             let row: Option<Row> = sqlx::query_as(
                 "SELECT j.state, j.kind, j.spec_hash, CASE WHEN $2 THEN r.document END, \
                  CASE WHEN $2 AND r.document IS NULL THEN r.result END, r.series_columns, r.series_len, \
-                 CASE WHEN $2 AND r.document IS NULL THEN r.series END \
+                 CASE WHEN $2 AND (r.document IS NULL OR r.series_apart) THEN r.series END, r.series_apart \
                  FROM jobs j LEFT JOIN results r ON r.job_id = j.id WHERE j.id = $1",
             )
             .bind(id)
             .bind(document)
             .fetch_optional(r)
             .await?;
-            let Some((state, kind, spec_hash, document, rest, columns, len, blob)) = row else {
+            let Some((state, kind, spec_hash, document, rest, columns, len, blob, apart)) = row
+            else {
                 return Ok(None);
             };
-            let document = match (document, rest, columns, len, blob) {
-                (Some(d), ..) => Some(d),
-                (None, Some(rest), Some(columns), Some(len), Some(blob)) => {
-                    Some(legacy_document(&rest, &columns, len, &blob)?)
+            let body = match (document, rest, columns, len, blob, apart) {
+                (Some(records), _, Some(columns), Some(len), Some(blob), Some(true)) => {
+                    Some(StoredBody::Apart {
+                        records,
+                        columns,
+                        len: len as usize,
+                        blob,
+                    })
                 }
+                (Some(d), ..) => Some(StoredBody::Whole(d)),
+                (None, Some(rest), Some(columns), Some(len), Some(blob), _) => Some(
+                    StoredBody::Whole(legacy_document(&rest, &columns, len, &blob)?),
+                ),
                 _ => None,
             };
             Ok(Some(StoredResult {
                 state,
                 kind,
                 spec_hash,
-                document,
+                body,
             }))
         })
     }
@@ -1321,9 +1375,9 @@ impl Store {
     /// The stored result of a succeeded job, rebuilt exactly.
     pub async fn get_result(&self, id: &str) -> ApiResult<Option<SimResult>> {
         match self.result_document(id, true).await? {
-            Some(StoredResult {
-                document: Some(d), ..
-            }) => Ok(Some(serde_json::from_slice(&d)?)),
+            Some(StoredResult { body: Some(b), .. }) => {
+                Ok(Some(serde_json::from_slice(&b.into_document()?)?))
+            }
             _ => Ok(None),
         }
     }
@@ -1376,16 +1430,22 @@ impl Store {
 /// A job's result row replaces an earlier attempt's (the same bytes: encoding is
 /// deterministic), left by a crash between SQLite's two finishing statements.
 const RESULT_UPSERT: &str = "ON CONFLICT (job_id) DO UPDATE SET result = excluded.result, document = excluded.document, \
-     series_columns = excluded.series_columns, series_len = excluded.series_len, series = excluded.series";
+     series_columns = excluded.series_columns, series_len = excluded.series_len, series = excluded.series, \
+     series_apart = excluded.series_apart";
 
 /// The columns a succeeded job ends with ($1 = now [unix ms], $2 = its summary JSON).
 const SUCCEEDED: &str = "state = 'succeeded', finished_at = $1, summary = $2, error = NULL";
 
 /// SQL: a CROSS JOIN that sends the replicas' `finished` message (notify.rs's wire form) for
-/// every row of the CTE `done` (the jobs a finishing statement finished), on channel `$9`
-/// from sender `$10`; joined in so that it is evaluated once, and only for jobs finished here.
-const FINISHED_NOTICE: &str = " CROSS JOIN (SELECT count(pg_notify($9, json_build_object('o', $10::text, 'k', 'finished', \
-     'job', id)::text)) FROM done) AS told";
+/// every row of the CTE `done` (the jobs a finishing statement finished), on channel `channel`
+/// from sender `origin` (parameters); joined in so that it is evaluated once, and only for
+/// jobs finished here.
+fn finished_notice_sql(channel: &str, origin: &str) -> String {
+    format!(
+        " CROSS JOIN (SELECT count(pg_notify({channel}, json_build_object('o', {origin}::text, 'k', 'finished', \
+         'job', id)::text)) FROM done) AS told"
+    )
+}
 
 /// SQL: a CROSS JOIN that sends the replicas' `started` message (notify.rs's wire form of
 /// `Outgoing::Event` with `JobEvent::Started`) for every row of `rows` (a CTE with `id`,

@@ -399,14 +399,21 @@ async fn pagination_filters_results_databases_and_cancel() {
             result,
             "{be}"
         );
-        // The stored document is the served bytes: what the core's result serializes to.
+        // The series are stored once, as columns, apart from the records; the document
+        // spliced from the two is the served bytes: what the core's result serializes to.
         let stored = store
             .result_document(&c.job.id, true)
             .await
             .unwrap()
+            .unwrap()
+            .body
             .unwrap();
+        assert!(
+            matches!(stored, capsubot_server::store::StoredBody::Apart { .. }),
+            "{be}: {stored:?}"
+        );
         assert_eq!(
-            stored.document.unwrap(),
+            stored.into_document().unwrap(),
             serde_json::to_vec(&result).unwrap(),
             "{be}"
         );
@@ -567,10 +574,12 @@ async fn the_sqlite_log_is_checkpointed_off_the_writer() {
     let _ = std::fs::remove_dir_all(dir);
 }
 
-/// A result row written before documents were stored (migration 0004: the result without its
-/// series, and the series as columns) is served as the same document a new row is.
+/// Result rows of the two earlier forms are served as the same document a new row is: one
+/// written before documents were stored (migration 0004: the result without its series, and
+/// the series as columns), and one written before the series were kept apart from the
+/// document (migration 0007: the whole document, and the series as columns too).
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn a_result_row_from_before_documents_is_served_unchanged() {
+async fn result_rows_of_earlier_forms_are_served_unchanged() {
     use sqlx::Connection;
     let (url, dir) = temp_db();
     let store = Store::open(&url).await.unwrap();
@@ -592,13 +601,29 @@ async fn a_result_row_from_before_documents_is_served_unchanged() {
         .execute(&mut conn)
         .await
         .unwrap();
+    let served = || async {
+        store
+            .result_document(&c.job.id, true)
+            .await
+            .unwrap()
+            .unwrap()
+            .body
+            .unwrap()
+            .into_document()
+            .unwrap()
+    };
+    assert!(served().await == serde_json::to_vec(&result).unwrap());
+    sqlx::query(
+        "UPDATE results SET document = $1, result = '', series_apart = 0 WHERE job_id = $2",
+    )
+    .bind(serde_json::to_vec(&result).unwrap())
+    .bind(&c.job.id)
+    .execute(&mut conn)
+    .await
+    .unwrap();
     drop(conn);
-    let stored = store
-        .result_document(&c.job.id, true)
-        .await
-        .unwrap()
-        .unwrap();
-    assert!(stored.document.unwrap() == serde_json::to_vec(&result).unwrap());
+    assert!(served().await == serde_json::to_vec(&result).unwrap());
+    assert_eq!(store.get_result(&c.job.id).await.unwrap().unwrap(), result);
     let _ = std::fs::remove_dir_all(dir);
 }
 
@@ -633,7 +658,7 @@ async fn a_group_of_successes_is_fenced_item_by_item_and_stores_each_result() {
                 assert!(row.is_none(), "{be}: a foreign lease writes nothing");
                 assert_eq!(stored.state, JobState::Running, "{be}");
                 let doc = store.result_document(&ids[i], true).await.unwrap().unwrap();
-                assert!(doc.document.is_none(), "{be}: no result row was written");
+                assert!(doc.body.is_none(), "{be}: no result row was written");
             } else {
                 assert_eq!(row.as_ref(), Some(&stored), "{be}: returned = stored");
                 assert_eq!(stored.state, JobState::Succeeded, "{be}");
