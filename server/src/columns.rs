@@ -257,7 +257,7 @@ mod tests {
 
     /// The columns written as JSON are serde_json's own bytes for the series, with every
     /// optional column present and with values serde_json writes specially (non-finite ones
-    /// as null, -0.0, subnormals, exponents).
+    /// as null, -0.0, subnormals, exponents), and with no samples at all.
     #[test]
     fn json_from_the_columns_is_serde_json_of_the_series() {
         let s = series();
@@ -297,6 +297,11 @@ mod tests {
         write_json(&cols, len, &blob, &mut out).unwrap();
         assert_eq!(out[1..], serde_json::to_vec(&full).unwrap()[..]);
         assert!(write_json("t", 2, &[0u8; 8], &mut out).is_err());
+        let empty = Series::default();
+        let (cols, len, blob) = encode(&empty);
+        let mut out = Vec::new();
+        write_json(&cols, len, &blob, &mut out).unwrap();
+        assert_eq!(out, serde_json::to_vec(&empty).unwrap(), "no samples");
     }
 
     #[test]
