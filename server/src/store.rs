@@ -1344,6 +1344,12 @@ impl Store {
                         blob,
                     })
                 }
+                // Records without their series are not a document: never served as one.
+                (Some(_), .., Some(true)) => {
+                    return Err(ApiError::Internal(format!(
+                        "result of job {id} is stored apart but its series are missing"
+                    )));
+                }
                 (Some(d), ..) => Some(StoredBody::Whole(d)),
                 (None, Some(rest), Some(columns), Some(len), Some(blob), _) => Some(
                     StoredBody::Whole(legacy_document(&rest, &columns, len, &blob)?),
