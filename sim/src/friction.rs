@@ -46,6 +46,27 @@ pub enum Law {
     },
 }
 
+/// Below it, e^-x comes from its Taylor series ([`exp_neg`]).
+const SERIES_BOUND: f64 = 1e-2;
+
+/// e^-x for x >= 0. Under [`SERIES_BOUND`] from the Taylor polynomial of degree 6, whose
+/// remainder x^7 / 7! is below 2e-18 (under a fiftieth of an ulp of the result, so the value
+/// is as close to e^-x as the libm's); elsewhere from the libm. A contact sticking on its
+/// bristles slides at |v| << v_s, and there the library's exp was the largest part of a plant
+/// evaluation (the unscaled LuGre triangle: 60 % of its levels fall under the bound).
+fn exp_neg<T: Scalar>(x: T) -> T {
+    if x.value() < SERIES_BOUND {
+        let one = T::c(1.0);
+        let p = T::c(1.0 / 120.0) - x * (1.0 / 720.0);
+        let p = T::c(1.0 / 24.0) - x * p;
+        let p = T::c(1.0 / 6.0) - x * p;
+        let p = T::c(0.5) - x * p;
+        let p = one - x * p;
+        return one - x * p;
+    }
+    (-x).exp()
+}
+
 impl Law {
     /// Resolves a (normalized) spec with the contact's normal load [N].
     pub fn new(spec: &FrictionSpec, normal_load: f64) -> Law {
@@ -157,7 +178,7 @@ impl Law {
                 if r2.value() * fc > flat {
                     return T::c(fc);
                 }
-                T::c(fc) + (-r2).exp() * (fs - fc)
+                T::c(fc) + exp_neg(r2) * (fs - fc)
             }
             _ => T::c(0.0),
         }
@@ -210,5 +231,38 @@ impl Law {
             Law::Lugre { fc, s0, .. } if fc > 0.0 => s0 * v.abs() / fc,
             _ => 0.0,
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The series agrees with the libm's exp (another algorithm: a table and a polynomial
+    /// after range reduction) to one ulp over its whole range, and equals it in almost every
+    /// case (both are within half an ulp and a hair of e^-x); at the bound the two branches
+    /// meet within one ulp, so g(v) has no step where it changes branch.
+    #[test]
+    fn the_series_is_the_exponential_to_an_ulp() {
+        let ulp = |v: f64| f64::from_bits(v.to_bits() + 1) - v;
+        let (mut equal, n) = (0, 100_000);
+        for i in 0..n {
+            // Uniform in [0, bound) and, for the tiny arguments of a sticking contact,
+            // logarithmic down to 1e-30.
+            for x in [
+                SERIES_BOUND * (i as f64 / n as f64),
+                SERIES_BOUND * 10f64.powf(-28.0 * i as f64 / n as f64),
+            ] {
+                let (series, libm) = (exp_neg(x), (-x).exp());
+                assert!(
+                    x >= SERIES_BOUND || (series - libm).abs() <= ulp(libm),
+                    "{x}"
+                );
+                equal += usize::from(series == libm);
+            }
+        }
+        assert!(equal > 2 * n * 99 / 100, "{equal} of {}", 2 * n);
+        let below = exp_neg(SERIES_BOUND * (1.0 - f64::EPSILON));
+        assert!((below - exp_neg(SERIES_BOUND)).abs() <= 2.0 * ulp(below));
     }
 }

@@ -1097,49 +1097,45 @@ fn trace2_bound(lin: &Linearization) -> f64 {
     if m == 0 {
         return 0.0;
     }
-    let mut tr2 = 0.0;
+    // The diagonal's squares plus each off-diagonal pair once, doubled: 15 products instead
+    // of 25 for the 5 states of a force drive on two LuGre contacts.
+    let (mut diag, mut pairs) = (0.0, 0.0);
     for a in 0..m {
-        for b in 0..m {
-            tr2 += lin.jrr[a][b] * lin.jrr[b][a];
+        diag += lin.jrr[a][a] * lin.jrr[a][a];
+        for b in a + 1..m {
+            pairs += lin.jrr[a][b] * lin.jrr[b][a];
         }
     }
-    (tr2.abs() / m as f64).sqrt()
+    ((diag + 2.0 * pairs).abs() / m as f64).sqrt()
 }
 
 /// [`spectral_radius`] of the leading M x M block (M known at compile time: the loops
-/// unroll).
+/// unroll): ||J^8 x|| ^ (1/8) for the unit vector x, which is the geometric mean of the
+/// eight iterations' growths. The iterates are not normalized on the way: a normalization
+/// (a norm, a square root and M divisions an iteration) put ~70 cycles of latency into each
+/// of the eight, for no information (growths of up to 1e38 an iteration fit in f64).
 fn spectral_radius_of<const M: usize>(j: &[State; N]) -> f64 {
     const ITERATIONS: usize = 8;
     let mut x = [1.0 / (M as f64).sqrt(); M];
-    let mut growth_product = 1.0;
     for _ in 0..ITERATIONS {
         let mut next = [0.0; M];
-        let mut norm2 = 0.0;
         for a in 0..M {
             let mut acc = 0.0;
             for b in 0..M {
                 acc += j[a][b] * x[b];
             }
             next[a] = acc;
-            norm2 += acc * acc;
         }
-        let growth = norm2.sqrt();
-        if growth == 0.0 {
-            return 0.0;
-        }
-        if !growth.is_finite() {
-            return f64::INFINITY;
-        }
-        growth_product *= growth;
-        for a in 0..M {
-            x[a] = next[a] / growth;
-        }
+        x = next;
     }
-    // One root instead of a logarithm per iteration (the 8th, as three square roots: see
-    // `inverse_fourth_root`); a product beyond f64 (growths of 1e38 a step) reads as
-    // infinitely stiff.
+    let norm2: f64 = x.iter().map(|v| v * v).sum();
+    if !norm2.is_finite() {
+        return f64::INFINITY;
+    }
+    // The 8th root as four square roots of ||x||^2 (see `inverse_fourth_root`); beyond f64
+    // (growths of 1e38 an iteration) reads as infinitely stiff.
     const _: () = assert!(ITERATIONS == 8);
-    growth_product.sqrt().sqrt().sqrt()
+    norm2.sqrt().sqrt().sqrt().sqrt()
 }
 
 /// err^(-1/4), RODAS4's step-size factor, from two square roots: operations that IEEE 754
@@ -1151,7 +1147,8 @@ fn inverse_fourth_root(err: f64) -> f64 {
 }
 
 /// Column C of the LU factorization with partial pivoting of an M x M array (rows below
-/// the pivot eliminated, the row swap recorded in `perm`); false at a zero or non-finite
+/// the pivot eliminated, the row swap recorded in `perm`, the pivot's reciprocal, which the
+/// elimination needs anyway, in `inv_pivot` for the solves); false at a zero or non-finite
 /// pivot. C is a constant so that the pivot search and the updates have fixed lengths and
 /// unroll (as loops of run-time length they were half of the LU's instructions: 66 M of the
 /// unscaled triangle's run, now 30 M). Nothing for C >= M.
@@ -1159,6 +1156,7 @@ fn inverse_fourth_root(err: f64) -> f64 {
 fn eliminate<const M: usize, const C: usize>(
     lu: &mut [[f64; M]; M],
     perm: &mut [usize; M],
+    inv_pivot: &mut [f64; M],
 ) -> bool {
     if C >= M {
         return true;
@@ -1176,6 +1174,7 @@ fn eliminate<const M: usize, const C: usize>(
     lu.swap(c, p);
     perm.swap(c, p);
     let inv = 1.0 / lu[c][c];
+    inv_pivot[c] = inv;
     for a in c + 1..M {
         let l = lu[a][c] * inv;
         lu[a][c] = l;
@@ -1197,6 +1196,9 @@ struct Factored {
     /// Row permutation of partial pivoting composed with the read states: row a of `lu` is
     /// the equation of state `src[a]` (one lookup a row in each solve instead of two).
     src: [usize; N],
+    /// 1 / U's diagonal: the back substitution multiplies (a chain of five divisions, at
+    /// ~13 cycles each, was the latency of every RODAS4 stage's solve).
+    inv_pivot: [f64; N],
     /// gamma h [s].
     gh: f64,
 }
@@ -1206,6 +1208,7 @@ impl Factored {
         Factored {
             lu: [[0.0; N]; N],
             src: [0; N],
+            inv_pivot: [0.0; N],
             gh: 0.0,
         }
     }
@@ -1249,14 +1252,15 @@ impl Factored {
         for (a, p) in perm.iter_mut().enumerate() {
             *p = a;
         }
-        let pivots = eliminate::<M, 0>(&mut lu, &mut perm)
-            && eliminate::<M, 1>(&mut lu, &mut perm)
-            && eliminate::<M, 2>(&mut lu, &mut perm)
-            && eliminate::<M, 3>(&mut lu, &mut perm)
-            && eliminate::<M, 4>(&mut lu, &mut perm)
-            && eliminate::<M, 5>(&mut lu, &mut perm)
-            && eliminate::<M, 6>(&mut lu, &mut perm)
-            && eliminate::<M, 7>(&mut lu, &mut perm);
+        let mut inv = [0.0; M];
+        let pivots = eliminate::<M, 0>(&mut lu, &mut perm, &mut inv)
+            && eliminate::<M, 1>(&mut lu, &mut perm, &mut inv)
+            && eliminate::<M, 2>(&mut lu, &mut perm, &mut inv)
+            && eliminate::<M, 3>(&mut lu, &mut perm, &mut inv)
+            && eliminate::<M, 4>(&mut lu, &mut perm, &mut inv)
+            && eliminate::<M, 5>(&mut lu, &mut perm, &mut inv)
+            && eliminate::<M, 6>(&mut lu, &mut perm, &mut inv)
+            && eliminate::<M, 7>(&mut lu, &mut perm, &mut inv);
         if !pivots {
             return false;
         }
@@ -1264,6 +1268,7 @@ impl Factored {
             self.lu[a][..M].copy_from_slice(&lu[a]);
             self.src[a] = lin.read[perm[a]];
         }
+        self.inv_pivot[..M].copy_from_slice(&inv);
         true
     }
 
@@ -1298,7 +1303,7 @@ impl Factored {
             for c in a + 1..M {
                 acc -= self.lu[a][c] * z[c];
             }
-            z[a] = acc / self.lu[a][a];
+            z[a] = acc * self.inv_pivot[a];
         }
         let mut x = [0.0; N];
         for a in 0..M {
@@ -1724,6 +1729,55 @@ mod tests {
         // (the squared trace's more often: it is not diluted by M).
         assert!(tight > 100, "{tight}");
         assert!(tight2 > tight, "{tight2} vs {tight}");
+    }
+
+    /// The power iteration's estimate of the spectral radius against nalgebra's eigenvalues
+    /// (an independent computation): where one eigenvalue dominates (a sliding bristle's)
+    /// within the iteration's own bias, rho |c|^(1/8) for the start vector's component c ~
+    /// 1 / sqrt(M) along it (~0.88 rho at M = 8), and never far beyond rho otherwise; 0 for
+    /// a zero block, infinite past f64.
+    #[test]
+    fn the_power_iteration_estimates_the_spectral_radius() {
+        let mut next = uniform(0x5851_f42d_4c95_7f2d);
+        for trial in 0..400 {
+            let n_read = 1 + trial % N;
+            let mut lin = Linearization::zero();
+            lin.n_read = n_read;
+            let dominant = trial % 2 == 0;
+            for a in 0..n_read {
+                for b in 0..n_read {
+                    lin.jrr[a][b] = 1e3 * next();
+                }
+            }
+            if dominant {
+                lin.jrr[0][0] -= 1e5 * (1.0 + next().abs());
+            }
+            let m = nalgebra::DMatrix::<f64>::from_fn(n_read, n_read, |a, b| lin.jrr[a][b]);
+            let rho = m
+                .complex_eigenvalues()
+                .iter()
+                .map(|l| l.norm())
+                .fold(0.0, f64::max);
+            let estimate = spectral_radius(&lin);
+            if dominant {
+                let ratio = estimate / rho;
+                assert!(
+                    (0.85..1.05).contains(&ratio),
+                    "{n_read}: {estimate} vs {rho}"
+                );
+            } else {
+                // ||J^8 x||^(1/8) <= ||J||_2 <= sqrt(M) ||J||_max-ish: a loose upper bound.
+                assert!(
+                    estimate < 3.0 * rho.max(1e3),
+                    "{n_read}: {estimate} vs {rho}"
+                );
+            }
+        }
+        let mut lin = Linearization::zero();
+        lin.n_read = 5;
+        assert_eq!(spectral_radius(&lin), 0.0);
+        lin.jrr[2][2] = -1e60;
+        assert_eq!(spectral_radius(&lin), f64::INFINITY);
     }
 
     /// The block solve over the read states equals a dense LU solve of the whole 8 x 8
