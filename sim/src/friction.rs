@@ -31,7 +31,7 @@ pub enum Law {
         viscous: f64,
     },
     /// F_c, F_s [N]; v_s [m/s]; sigma0 [N/m], sigma1 [N s/m], sigma2 [N s/m]. Made by
-    /// [`Law::new_lugre`], which derives `flat`.
+    /// [`Law::new_lugre`], which derives `flat` and `inv_vs`.
     Lugre {
         fc: f64,
         fs: f64,
@@ -43,6 +43,9 @@ pub enum Law {
         /// (`lugre_g`). Kept with the law: computed at every evaluation it was a tenth of the
         /// unscaled LuGre triangle's friction instructions.
         flat: f64,
+        /// 1 / v_s [s/m]: `lugre_g` multiplies, a division being the longest operation in the
+        /// latency chain of a plant evaluation.
+        inv_vs: f64,
     },
 }
 
@@ -54,15 +57,17 @@ const SERIES_BOUND: f64 = 1e-2;
 /// is as close to e^-x as the libm's); elsewhere from the libm. A contact sticking on its
 /// bristles slides at |v| << v_s, and there the library's exp was the largest part of a plant
 /// evaluation (the unscaled LuGre triangle: 60 % of its levels fall under the bound).
+///
+/// The small part q = e^-x - 1 is summed first, in Estrin's order (x^2 and x^4 times short
+/// polynomials, so that the products run side by side: ~6 operations deep instead of Horner's
+/// 12, in the latency chain of every plant evaluation), and 1 + q rounded once.
 fn exp_neg<T: Scalar>(x: T) -> T {
     if x.value() < SERIES_BOUND {
-        let one = T::c(1.0);
-        let p = T::c(1.0 / 120.0) - x * (1.0 / 720.0);
-        let p = T::c(1.0 / 24.0) - x * p;
-        let p = T::c(1.0 / 6.0) - x * p;
-        let p = T::c(0.5) - x * p;
-        let p = one - x * p;
-        return one - x * p;
+        let x2 = x * x;
+        let u = T::c(0.5) - x * (1.0 / 6.0);
+        let w = T::c(1.0 / 24.0) - x * (1.0 / 120.0) + x2 * (1.0 / 720.0);
+        let q = x2 * u - x + x2 * x2 * w;
+        return T::c(1.0) + q;
     }
     (-x).exp()
 }
@@ -108,6 +113,7 @@ impl Law {
             s1,
             s2,
             flat: 38.5 * fc + (fs - fc).abs(),
+            inv_vs: 1.0 / vs,
         }
     }
 
@@ -166,9 +172,13 @@ impl Law {
     pub fn lugre_g<T: Scalar>(&self, v: T) -> T {
         match *self {
             Law::Lugre {
-                fc, fs, vs, flat, ..
+                fc,
+                fs,
+                flat,
+                inv_vs,
+                ..
             } => {
-                let r = v / vs;
+                let r = v * inv_vs;
                 let r2 = r * r;
                 // Beyond r^2 = 38.5 + |F_s - F_c| / F_c (> 37.4 + ln(|F_s - F_c| / F_c) + 1)
                 // the decaying term is below e^-39.5 F_c, far under half an ulp of F_c: the

@@ -1298,9 +1298,13 @@ impl Factored {
             }
             z[a] = acc;
         }
+        // Each sum takes its terms in the order the unknowns become known, the newest last
+        // (here from the bottom row up), so that a row waits for one product after the row
+        // before it, not for a chain of all of them: the back substitution's latency is
+        // then linear in M instead of quadratic.
         for a in (0..M).rev() {
             let mut acc = z[a];
-            for c in a + 1..M {
+            for c in (a + 1..M).rev() {
                 acc -= self.lu[a][c] * z[c];
             }
             z[a] = acc * self.inv_pivot[a];
@@ -1312,7 +1316,7 @@ impl Factored {
         for c in 0..N - M {
             let u = lin.unread[c];
             let mut acc = b[u];
-            for a in 0..M {
+            for a in (0..M).rev() {
                 acc += lin.jur[c][a] * z[a];
             }
             x[u] = self.gh * acc;
