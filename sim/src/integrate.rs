@@ -192,6 +192,19 @@ struct Accepted {
     f1: Option<State>,
 }
 
+impl Accepted {
+    /// A placeholder for [`Integrator::step_accepted`] to fill: written in place, the step
+    /// is not moved out of a `Result` (a call of memcpy every step).
+    const EMPTY: Accepted = Accepted {
+        h: 0.0,
+        t1: 0.0,
+        y1: [0.0; N],
+        g1: [0.0; NG],
+        dense: Dense::None,
+        f1: None,
+    };
+}
+
 /// The continuous extension of an accepted step.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 enum Dense {
@@ -430,7 +443,8 @@ impl Integrator {
         }
         let mut w0 = ode.watch(y);
         while *t < t_end {
-            let mut step = self.step_accepted(ode, *t, y, t_end)?;
+            let mut step = Accepted::EMPTY;
+            self.step_accepted(ode, *t, y, t_end, &mut step)?;
             let (h, y1, g1) = (step.h, step.y1, step.g1);
             let mut hit: Option<(f64, State, usize)> = None;
             for j in 0..NG {
@@ -536,7 +550,14 @@ impl Integrator {
 
     /// One accepted step from (t, y) towards `t_end` (landing on it exactly when within a
     /// hair of the proposed step).
-    fn step_accepted(&mut self, ode: &impl Ode, t: f64, y: &State, t_end: f64) -> Result<Accepted> {
+    fn step_accepted(
+        &mut self,
+        ode: &impl Ode,
+        t: f64,
+        y: &State,
+        t_end: f64,
+        out: &mut Accepted,
+    ) -> Result<()> {
         let remaining = t_end - t;
         let ready = std::mem::take(&mut self.ready);
         match self.active() {
@@ -557,14 +578,15 @@ impl Integrator {
                     other => other,
                 })?;
                 let t1 = if last { t_end } else { t + h };
-                Ok(Accepted {
+                *out = Accepted {
                     h,
                     t1,
                     y1,
                     g1: ode.guards(t1, &y1),
                     dense: Dense::None,
                     f1: None,
-                })
+                };
+                Ok(())
             }
             Active::Dopri5(Control {
                 rtol,
@@ -611,14 +633,15 @@ impl Integrator {
                     } else {
                         h * factor
                     };
-                    return Ok(Accepted {
+                    *out = Accepted {
                         h,
                         t1,
                         y1,
                         g1,
                         dense: Dense::Dopri5,
                         f1: Some(self.stages[6]),
-                    });
+                    };
+                    return Ok(());
                 }
             }
             Active::Rodas4(Control {
@@ -694,14 +717,15 @@ impl Integrator {
                     } else {
                         self.linearize_ahead(ode, t1, &y1)
                     };
-                    return Ok(Accepted {
+                    *out = Accepted {
                         h,
                         t1,
                         y1,
                         g1,
                         dense: Dense::Rodas4,
                         f1: Some(f1),
-                    });
+                    };
+                    return Ok(());
                 }
             }
         }
@@ -1162,13 +1186,16 @@ fn eliminate<const M: usize, const C: usize>(
         return true;
     }
     let c = C;
-    let mut p = c;
+    // The largest magnitude so far is kept, not reloaded through its row index: each
+    // comparison then waits for a compare, not for a load whose address the last one chose.
+    let (mut p, mut largest) = (c, lu[c][c].abs());
     for a in c + 1..M {
-        if lu[a][c].abs() > lu[p][c].abs() {
-            p = a;
+        let v = lu[a][c].abs();
+        if v > largest {
+            (p, largest) = (a, v);
         }
     }
-    if lu[p][c] == 0.0 || !lu[p][c].is_finite() {
+    if largest == 0.0 || !largest.is_finite() {
         return false;
     }
     lu.swap(c, p);
