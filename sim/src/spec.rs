@@ -640,20 +640,21 @@ impl Default for GridSpec {
 
 impl GridSpec {
     pub fn normalize(&self, path: &str) -> Result<()> {
+        // Field paths are formatted only for an error: a simulated database normalizes the
+        // job of each of its rows.
         for (name, g) in [("small", self.small), ("big", self.big)] {
-            let p = format!("{path}.{name}");
             for (i, v) in g.iter().enumerate() {
-                bounds::check(format_args!("{p}[{i}]"), *v, bounds::ACCELERATION)?;
+                bounds::check(format_args!("{path}.{name}[{i}]"), *v, bounds::ACCELERATION)?;
             }
             if g[1] < g[0] {
                 return Err(SimError::invalid(
-                    format!("{p}[1]"),
+                    format!("{path}.{name}[1]"),
                     format!("must be >= min ({}), got {}", g[0], g[1]),
                 ));
             }
             if grid_count(g) > 10_000 {
                 return Err(SimError::invalid(
-                    p,
+                    format!("{path}.{name}"),
                     format!("more than 10000 values ({})", grid_count(g)),
                 ));
             }
