@@ -171,7 +171,8 @@ pub struct Grid {
     pub next: u64,
     /// Last time to fill [s].
     pub until: f64,
-    /// (t [s], state) of each filled time, in order.
+    /// (t [s], state) of each filled time, in order; the quadratures (from `N_CONTROLLED`
+    /// on) are not interpolated and hold the step's starting values.
     pub taken: Vec<(f64, State)>,
 }
 
@@ -1007,13 +1008,16 @@ fn fill(g: &mut Grid, t_stop: f64, at: impl Fn(f64) -> State) {
     }
 }
 
-/// The state at `ts` [s] in the Dormand-Prince step (t, y) -> (t + h, y1) with stages `k`.
+/// The state at `ts` [s] in the Dormand-Prince step (t, y) -> (t + h, y1) with stages `k`,
+/// over the controlled states: an output sample's reader (the plant's right-hand side and
+/// the series) never reads the quadratures (the `Ode` invariant), which keep the step's
+/// starting values, as in the stages' arguments.
 fn dopri5_dense(t: f64, y: &State, h: f64, y1: &State, k: &[State; 7], ts: f64) -> State {
     debug_assert!(ts > t, "inside the step");
     let th = (ts - t) / h;
     let th1 = 1.0 - th;
-    let mut out = [0.0; N];
-    for i in 0..N {
+    let mut out = *y;
+    for i in 0..N_CONTROLLED {
         let r2 = y1[i] - y[i];
         let r3 = h * k[0][i] - r2;
         let r4 = r2 - h * k[6][i] - r3;
@@ -1049,12 +1053,13 @@ const R_H: [[f64; 5]; 2] = [
 ];
 
 /// The state at `ts` [s] in the RODAS4 step (t, y) -> (t + h, y1) with stages `k`:
-/// (1 - s) y + s (y1 + (1 - s) (c1 + s c2)), s = (ts - t) / h (rodas.f, CONTRO).
+/// (1 - s) y + s (y1 + (1 - s) (c1 + s c2)), s = (ts - t) / h (rodas.f, CONTRO); over the
+/// controlled states, as [`dopri5_dense`].
 fn rodas4_dense(t: f64, y: &State, h: f64, y1: &State, k: &[State; 6], ts: f64) -> State {
     debug_assert!(ts > t, "inside the step");
     let s = (ts - t) / h;
-    let mut out = [0.0; N];
-    for i in 0..N {
+    let mut out = *y;
+    for i in 0..N_CONTROLLED {
         let mut c1 = 0.0;
         let mut c2 = 0.0;
         for j in 0..5 {

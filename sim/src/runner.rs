@@ -45,9 +45,19 @@ pub trait Observer {
     fn on_progress(&mut self, _p: &Progress) -> ControlFlow<()> {
         ControlFlow::Continue(())
     }
+    /// False when `on_progress` does nothing: the run then builds no [`Progress`] (at every
+    /// output sample, a simulated database row's and a benchmark's runs spent ~1 % of their
+    /// instructions on it).
+    fn observes(&self) -> bool {
+        true
+    }
 }
 
-impl Observer for () {}
+impl Observer for () {
+    fn observes(&self) -> bool {
+        false
+    }
+}
 
 /// Runs a normalized job without a path: its motion blocks' cycles, then a hold to
 /// `duration` when it is given. The result's `spec_hash` is left empty (see [`Runner::finish`]).
@@ -246,6 +256,8 @@ pub(crate) struct Runner<'a> {
     capsule_sensor: Option<Sensor>,
     pub(crate) rec: Recorder,
     observer: &'a mut dyn Observer,
+    /// `observer.observes()`, asked once.
+    observing: bool,
 }
 
 /// Desired IM position [m] and velocity [m/s], nominal shell position [m] and velocity [m/s],
@@ -437,6 +449,7 @@ impl<'a> Runner<'a> {
                     .as_ref()
                     .map(|_| ForceTrace::default()),
             },
+            observing: observer.observes(),
             observer,
             modes: Modes {
                 ground: Contact::Smooth,
@@ -838,23 +851,25 @@ impl<'a> Runner<'a> {
         }
         self.rec.peak_force = self.rec.peak_force.max(ev.force.abs());
         self.rec.next_sample += 1;
-        let p = Progress {
-            t,
-            duration: self.t_nominal,
-            fraction: if self.t_nominal > 0.0 {
-                (t / self.t_nominal).min(1.0)
-            } else {
-                1.0
-            },
-            segment: self.segment,
-            tracking_error: self.spec.path.as_ref().map(|_| y[model::XM] - desired),
-            steps: self.integ.stats.steps,
-            samples: self.rec.next_sample,
-            records: (self.rec.cycles.len() + self.rec.segments.len() + self.rec.events.len())
-                as u64,
-        };
-        if self.observer.on_progress(&p).is_break() {
-            return Err(SimError::Cancelled { t });
+        if self.observing {
+            let p = Progress {
+                t,
+                duration: self.t_nominal,
+                fraction: if self.t_nominal > 0.0 {
+                    (t / self.t_nominal).min(1.0)
+                } else {
+                    1.0
+                },
+                segment: self.segment,
+                tracking_error: self.spec.path.as_ref().map(|_| y[model::XM] - desired),
+                steps: self.integ.stats.steps,
+                samples: self.rec.next_sample,
+                records: (self.rec.cycles.len() + self.rec.segments.len() + self.rec.events.len())
+                    as u64,
+            };
+            if self.observer.on_progress(&p).is_break() {
+                return Err(SimError::Cancelled { t });
+            }
         }
         Ok(())
     }
