@@ -1723,6 +1723,16 @@ mod tests {
         }
     }
 
+    /// The spectral radius of the read block from nalgebra's eigenvalues.
+    fn eigen_radius(lin: &Linearization) -> f64 {
+        let n = lin.n_read;
+        nalgebra::DMatrix::<f64>::from_fn(n, n, |a, b| lin.jrr[a][b])
+            .complex_eigenvalues()
+            .iter()
+            .map(|l| l.norm())
+            .fold(0.0, f64::max)
+    }
+
     /// The trace bound that lets `auto` skip the power iteration never exceeds the spectral
     /// radius (nalgebra's eigenvalues, an independent computation), for random stiff
     /// non-symmetric blocks of every size, so a step it calls stiff is stiff.
@@ -1744,12 +1754,7 @@ mod tests {
                     lin.jrr[a][a] -= 1e5 * next().abs();
                 }
             }
-            let m = nalgebra::DMatrix::<f64>::from_fn(n_read, n_read, |a, b| lin.jrr[a][b]);
-            let rho = m
-                .complex_eigenvalues()
-                .iter()
-                .map(|l| l.norm())
-                .fold(0.0, f64::max);
+            let rho = eigen_radius(&lin);
             let bound = trace_bound(&lin);
             assert!(bound <= rho * (1.0 + 1e-9), "{n_read}: {bound} > {rho}");
             if bound > 0.5 * rho {
@@ -1788,12 +1793,7 @@ mod tests {
             if dominant {
                 lin.jrr[0][0] -= 1e5 * (1.0 + next().abs());
             }
-            let m = nalgebra::DMatrix::<f64>::from_fn(n_read, n_read, |a, b| lin.jrr[a][b]);
-            let rho = m
-                .complex_eigenvalues()
-                .iter()
-                .map(|l| l.norm())
-                .fold(0.0, f64::max);
+            let rho = eigen_radius(&lin);
             let estimate = spectral_radius(&lin);
             if dominant {
                 let ratio = estimate / rho;
