@@ -1142,7 +1142,8 @@ fn trace2_bound(lin: &Linearization) -> f64 {
 /// unroll): ||J^8 x|| ^ (1/8) for the unit vector x, which is the geometric mean of the
 /// eight iterations' growths. The iterates are not normalized on the way: a normalization
 /// (a norm, a square root and M divisions an iteration) put ~70 cycles of latency into each
-/// of the eight, for no information (growths of up to 1e38 an iteration fit in f64).
+/// of the eight, for no information. ||J^8 x||^2 stays finite for growths of up to ~1e19
+/// an iteration; beyond, the block reads as infinitely stiff, as any step then finds it.
 fn spectral_radius_of<const M: usize>(j: &[State; N]) -> f64 {
     const ITERATIONS: usize = 8;
     let mut x = [1.0 / (M as f64).sqrt(); M];
@@ -1161,8 +1162,7 @@ fn spectral_radius_of<const M: usize>(j: &[State; N]) -> f64 {
     if !norm2.is_finite() {
         return f64::INFINITY;
     }
-    // The 8th root as four square roots of ||x||^2 (see `inverse_fourth_root`); beyond f64
-    // (growths of 1e38 an iteration) reads as infinitely stiff.
+    // The 8th root of ||x|| as four square roots of ||x||^2 (see `inverse_fourth_root`).
     const _: () = assert!(ITERATIONS == 8);
     norm2.sqrt().sqrt().sqrt().sqrt()
 }
