@@ -9,8 +9,9 @@
 //! points elsewhere): the same work (1 s of utorque cycles, ideal drive, canonical LuGre ground
 //! with sigma0 x k, sigma1 x sqrt k, k = 1, 10, 100) solved by compiled C Dormand-Prince (FSAL,
 //! no output stops) and RODAS4 over the schedule of capsubot's own run, at a ladder of
-//! tolerances; printed: capsubot at its defaults, the cheapest C run at equal or better error,
-//! and the ratio of their median wall times. `cargo bench ... -- c_floors` runs only that.
+//! tolerances; printed: capsubot at its defaults, the cheapest C run at equal or better error
+//! (the largest error over the end times 0.5, 0.6, ..., 1 s: see `END_TIMES`), and the ratio
+//! of their median wall times. `cargo bench ... -- c_floors` runs only that.
 
 use std::time::Instant;
 
@@ -161,6 +162,10 @@ fn floor_job(k: f64) -> JobSpec {
     JobSpec::from_json(&text).unwrap().normalize().unwrap()
 }
 
+/// The end times [s] whose largest error is a run's error in the C-floor comparison: the
+/// job (1 s) and five cuts of it.
+const END_TIMES: [f64; 6] = [0.5, 0.6, 0.7, 0.8, 0.9, 1.0];
+
 /// Median wall time [s] of `f` over `n` runs, and its last value.
 fn median<T>(n: usize, mut f: impl FnMut() -> T) -> (f64, T) {
     let mut times = Vec::with_capacity(n);
@@ -197,7 +202,7 @@ fn c_floors() {
         assert!(ok, "cc could not build {prog}");
     }
     println!(
-        "\nC floors (median wall time per run; C: median of 11 self-timings of 20 runs; error = |x_M(1 s) - reference|; reference: capsubot dopri5 rtol 1e-13)"
+        "\nC floors (median wall time per run of the 1 s job; C: median of 11 self-timings of 20 runs; error = the largest |x_M(T) - reference(T)| over T = 0.5, 0.6, ..., 1 s; reference: capsubot dopri5 rtol 1e-13)"
     );
     println!(
         "| k | capsubot auto (the default): error [m] / time [ms] / steps (implicit, switches) | capsubot dopri5 | capsubot rodas4 | auto / the better of the two | C Dopri5 FSAL at equal or better error: rtol / error / time [ms] | auto / C Dopri5 | C RODAS4 at equal or better error | auto / C RODAS4 |"
@@ -205,19 +210,42 @@ fn c_floors() {
     println!("|---|---|---|---|---|---|---|---|---|");
     for k in [1.0, 10.0, 100.0] {
         let spec = floor_job(k);
-        let mut tight = spec.clone();
-        tight.integrator.method = Method::Dopri5;
-        tight.integrator.rtol = 1e-13;
-        tight.integrator.atol = 1e-16;
-        let reference = simulate(&tight).unwrap();
-        let x_ref = reference.summary.final_state.capsule_position;
-        let schedule = out.join(format!("schedule-{k}.txt"));
-        std::fs::write(&schedule, schedule_of(&reference)).unwrap();
+        // Accuracy is the largest error over several end times, not the error at one: near
+        // the tolerance an end point's error is a signed sum of local errors, not monotone
+        // in rtol, and it moves tenfold under a rounding-level change of the input (the C
+        // Dopri5 at k = 1 ended 3.8e-12 m off at rtol 1e-8 and 7.8e-11 m at 3e-9; over
+        // these six ends its largest errors are 1.5e-10 and 7.9e-11 m).
+        let ends: Vec<(f64, f64, std::path::PathBuf)> = END_TIMES
+            .iter()
+            .map(|&end| {
+                let mut tight = spec.clone();
+                tight.duration = Some(end);
+                tight.integrator.method = Method::Dopri5;
+                tight.integrator.rtol = 1e-13;
+                tight.integrator.atol = 1e-16;
+                let reference = simulate(&tight).unwrap();
+                let schedule = out.join(format!("schedule-{k}-{end}.txt"));
+                std::fs::write(&schedule, schedule_of(&reference)).unwrap();
+                (
+                    end,
+                    reference.summary.final_state.capsule_position,
+                    schedule,
+                )
+            })
+            .collect();
         let measure = |method: Method| {
             let mut s = spec.clone();
             s.integrator.method = method;
             let (t, r) = median(21, || simulate(&s).unwrap());
-            let err = (r.summary.final_state.capsule_position - x_ref).abs();
+            let err = ends
+                .iter()
+                .map(|(end, x_ref, _)| {
+                    let mut cut = s.clone();
+                    cut.duration = Some(*end);
+                    let x = simulate(&cut).unwrap().summary.final_state.capsule_position;
+                    (x - x_ref).abs()
+                })
+                .fold(0.0, f64::max);
             (t, err, r.summary)
         };
         assert_eq!(spec.integrator.method, Method::Auto, "auto is the default");
@@ -230,9 +258,9 @@ fn c_floors() {
                 1e-6, 3e-7, 1e-7, 3e-8, 1e-8, 3e-9, 1e-9, 3e-10, 1e-10, 3e-11, 1e-11, 1e-12,
             ] {
                 // The program times its own repetitions (no process start-up in the time).
-                let run = |reps: u32| {
+                let run = |schedule: &std::path::Path, reps: u32| {
                     let mut cmd = std::process::Command::new(out.join(prog));
-                    cmd.arg(&schedule).args([
+                    cmd.arg(schedule).args([
                         format!("{rtol:e}"),
                         format!("{:e}", rtol * 1e-2),
                         "1e-2".into(),
@@ -250,10 +278,14 @@ fn c_floors() {
                         v["wall_per_run_s"].as_f64().unwrap(),
                     )
                 };
-                let (x, _) = run(1);
-                let err = (x - x_ref).abs();
+                let err = ends
+                    .iter()
+                    .map(|(_, x_ref, schedule)| (run(schedule, 1).0 - x_ref).abs())
+                    .fold(0.0, f64::max);
                 if err <= err_ours {
-                    let mut times: Vec<f64> = (0..11).map(|_| run(20).1).collect();
+                    // Timed on the whole second, the job capsubot is timed on.
+                    let full = &ends.last().expect("1 s is an end time").2;
+                    let mut times: Vec<f64> = (0..11).map(|_| run(full, 20).1).collect();
                     times.sort_by(f64::total_cmp);
                     return Some((rtol, err, times[5]));
                 }
