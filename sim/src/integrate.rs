@@ -10,10 +10,14 @@
 //! Dormand-Prince is first-same-as-last (the last stage of an accepted step is the first of
 //! the next, and its plant evaluation also gives the guards at the step's end) and fills an
 //! output grid from its continuous extension (Hairer's 4th-order dense output), so it does not
-//! stop at output times. RK4 stops at them (the runner asks it to).
+//! stop at output times. RK4 stops at them (the runner asks it to). Where the right-hand side
+//! prescribes the IM's acceleration (the ideal drive), Dormand-Prince takes x_m and v_m from
+//! their closed form instead of integrating them.
 
 use crate::error::{Result, SimError};
-use crate::model::{Guards, N, N_CONTROLLED, NG, Reads, State};
+use crate::model::{
+    AWORK, Guards, N, N_CONTROLLED, NG, Reads, State, VI, VM, WORK, XI, XM, ZG, ZI,
+};
 use crate::scalar::{Jet, Scalar};
 
 /// A smooth right-hand side with guards, valid between two events.
@@ -30,6 +34,17 @@ pub trait Ode {
     }
     /// A quantity whose zero crossings are recorded (not events).
     fn watch(&self, y: &State) -> f64;
+    /// The IM's acceleration [m/s^2] when it is prescribed over the piece (an ideal drive
+    /// free of the end stops): x_m and v_m then follow in closed form from their values at
+    /// the piece's start, and Dormand-Prince takes them from there instead of integrating
+    /// them (the C floor integrates three states where the plant has eight). `None`, the
+    /// default: every state is integrated.
+    ///
+    /// Invariant: while it is `Some(a)`, `rhs` gives x_m' = v_m and v_m' = a, and reads no
+    /// x_m (a stage's argument holds the step's starting x_m, as it holds the quadratures).
+    fn prescribed_acceleration(&self) -> Option<f64> {
+        None
+    }
     /// The arguments `rhs` reads: the Jacobian of RODAS4 differences only those.
     fn reads(&self) -> Reads {
         Reads::ALL
@@ -256,6 +271,9 @@ pub struct Integrator {
     /// returned by value it was a copy a step).
     w: Factored,
     switch: Switch,
+    /// x_m and v_m over this `advance` call when the right-hand side prescribes the IM's
+    /// acceleration: Dormand-Prince reads them from here.
+    path: Option<Path>,
 }
 
 /// df/dy and df/dt at one point, by forward differences.
@@ -302,6 +320,7 @@ impl Integrator {
             ready: false,
             w: Factored::zero(),
             switch: Switch::default(),
+            path: None,
         }
     }
 
@@ -361,7 +380,13 @@ impl Integrator {
                 // sliding speed) holds Dormand-Prince just inside its boundary, its step
                 // shrinking, for hundreds of steps (the unscaled triangle: 112 000 steps of
                 // its 134 000 explicit ones at under a third of RODAS4's step).
-                let h_lambda = dopri5_h_lambda(step.h, &step.y1, &self.stage6_arg, &self.stages);
+                let h_lambda = dopri5_h_lambda(
+                    step.h,
+                    &step.y1,
+                    &self.stage6_arg,
+                    &self.stages,
+                    self.path.is_some(),
+                );
                 let implicit_cheaper = h_lambda > NEAR_STIFF_H_LAMBDA
                     && sw.implicit_h.is_some_and(|hr| step.h * IMPLICIT_COST < hr);
                 if h_lambda > STIFF_H_LAMBDA || implicit_cheaper {
@@ -421,6 +446,7 @@ impl Integrator {
         mut grid: Option<&mut Grid>,
     ) -> Result<Advance> {
         self.ready = false;
+        self.path = ode.prescribed_acceleration().map(|a| Path::from(*t, y, a));
         let g0 = match self.active() {
             Active::Dopri5(_) => {
                 let (k1, g0) = ode.rhs_guards(*t, y);
@@ -492,7 +518,15 @@ impl Integrator {
             if let Some(g) = grid.as_deref_mut() {
                 match step.dense {
                     Dense::Dopri5 => fill(g, t_stop, |ts| {
-                        dopri5_dense(*t, y, dense_h, &dense_y1, &self.stages, ts)
+                        dopri5_dense(
+                            *t,
+                            y,
+                            dense_h,
+                            &dense_y1,
+                            &self.stages,
+                            ts,
+                            self.path.as_ref(),
+                        )
                     }),
                     Dense::Rodas4 => fill(g, t_stop, |ts| {
                         rodas4_dense(*t, y, dense_h, &dense_y1, &self.rodas, ts)
@@ -856,7 +890,7 @@ impl Integrator {
                 // Its own stages: the accepted step's are still needed for the dense output.
                 let mut scratch = [[0.0; N]; 7];
                 self.stats.evaluations += 5;
-                dopri5_stages(ode, t, y, &k1, h, &mut scratch).0
+                dopri5_stages(ode, t, y, &k1, h, &mut scratch, self.path.as_ref()).0
             }
             _ => self.rk4(ode, t, y, h),
         }
@@ -892,25 +926,51 @@ impl Integrator {
         atol: f64,
     ) -> (State, f64, Guards) {
         let k = &mut self.stages;
-        let (y1, y6) = dopri5_stages(ode, t, y, k1, h, k);
+        let (y1, y6) = dopri5_stages(ode, t, y, k1, h, k, self.path.as_ref());
         self.stage6_arg = y6;
         let (k7, g1) = ode.rhs_guards(t1, &y1);
         k[6] = k7;
         self.stats.evaluations += 6;
-        let mut sum = 0.0;
-        for i in 0..N_CONTROLLED {
-            let e = h
-                * (E1 * k[0][i]
-                    + E3 * k[2][i]
-                    + E4 * k[3][i]
-                    + E5 * k[4][i]
-                    + E6 * k[5][i]
-                    + E7 * k[6][i]);
-            let sc = atol + rtol * y[i].abs().max(y1[i].abs());
-            sum += (e / sc) * (e / sc);
-        }
-        (y1, (sum / N_CONTROLLED as f64).sqrt(), g1)
+        let err = match self.path {
+            Some(_) => dopri5_error::<true>(h, y, &y1, k, rtol, atol),
+            None => dopri5_error::<false>(h, y, &y1, k, rtol, atol),
+        };
+        (y1, err, g1)
     }
+}
+
+/// The scaled RMS error of a Dormand-Prince step's embedded 4th-order estimate over the
+/// states `Layout<P>` integrates (a prescribed x_m, v_m have none), divided by all the
+/// controlled ones either way: a step along a prescribed path is the one that integrating
+/// x_m and v_m took, up to rounding.
+#[inline(always)]
+fn dopri5_error<const P: bool>(
+    h: f64,
+    y: &State,
+    y1: &State,
+    k: &[State; 7],
+    rtol: f64,
+    atol: f64,
+) -> f64 {
+    let mut sum = 0.0;
+    for &i in Layout::<P>::CONTROLLED {
+        let e = h * stage_sum(k, &[E1, E3, E4, E5, E6, E7], i);
+        let sc = atol + rtol * y[i].abs().max(y1[i].abs());
+        sum += (e / sc) * (e / sc);
+    }
+    (sum / N_CONTROLLED as f64).sqrt()
+}
+
+/// w . (k1, k3, k4, k5, k6, k7) in component `i`, summed left to right: the combinations
+/// of the error estimate and the dense output (k2's weight is zero in both).
+#[inline(always)]
+fn stage_sum(k: &[State; 7], w: &[f64; 6], i: usize) -> f64 {
+    w[0] * k[0][i]
+        + w[1] * k[2][i]
+        + w[2] * k[3][i]
+        + w[3] * k[4][i]
+        + w[4] * k[5][i]
+        + w[5] * k[6][i]
 }
 
 const C2: f64 = 1.0 / 5.0;
@@ -943,9 +1003,71 @@ const E4: f64 = 71.0 / 1920.0;
 const E5: f64 = -17253.0 / 339200.0;
 const E6: f64 = 22.0 / 525.0;
 const E7: f64 = -1.0 / 40.0;
+/// The IM's motion under a prescribed acceleration `a` [m/s^2] from `x0` [m], `v0` [m/s] at
+/// `t0` [s] ([`Ode::prescribed_acceleration`]): what a Dormand-Prince step reads for x_m and
+/// v_m instead of integrating them.
+#[derive(Debug, Clone, Copy)]
+struct Path {
+    t0: f64,
+    x0: f64,
+    v0: f64,
+    a: f64,
+}
+
+impl Path {
+    /// At `t0` from the state `y` there.
+    fn from(t0: f64, y: &State, a: f64) -> Path {
+        Path {
+            t0,
+            x0: y[XI],
+            v0: y[VI],
+            a,
+        }
+    }
+
+    /// Writes x_m and v_m at `t` [s] into `y`.
+    #[inline(always)]
+    fn write(&self, t: f64, y: &mut State) {
+        let s = t - self.t0;
+        y[XI] = self.x0 + s * self.v0 + s * (0.5 * self.a) * s;
+        y[VI] = self.v0 + s * self.a;
+    }
+
+    /// Writes v_m at `t` [s] into a stage's argument `y`, which the right-hand side reads
+    /// (x_m it does not: the `Ode` invariant).
+    #[inline(always)]
+    fn write_velocity(&self, t: f64, y: &mut State) {
+        y[VI] = self.v0 + (t - self.t0) * self.a;
+    }
+}
+
+/// The states a Dormand-Prince step integrates: all (`P` false), or all but x_m and v_m when
+/// their [`Path`] is known (`P`). Constant index lists, so that the loops over them unroll to
+/// the components they name: the k = 1 floor job's stage sums run over four components, not
+/// six.
+struct Layout<const P: bool>;
+
+impl<const P: bool> Layout<P> {
+    /// The error-controlled states it integrates, ascending (the error norm's order).
+    const CONTROLLED: &'static [usize] = if P {
+        &[XM, VM, ZG, ZI]
+    } else {
+        &[XM, VM, XI, VI, ZG, ZI]
+    };
+    /// Those and the quadratures: the solution's components.
+    const SOLVED: &'static [usize] = if P {
+        &[XM, VM, ZG, ZI, WORK, AWORK]
+    } else {
+        &[XM, VM, XI, VI, ZG, ZI, WORK, AWORK]
+    };
+}
+
+const _: () = assert!(Layout::<false>::CONTROLLED.len() == N_CONTROLLED);
+const _: () = assert!(Layout::<false>::SOLVED.len() == N);
+
 /// The stages k2..k6 of a Dormand-Prince step of length `h` from (t, y) whose first stage is
 /// `k1`, written into `k` (k[0] = k1; k[6] is left alone), and the 5th-order solution with
-/// the sixth stage's argument.
+/// the sixth stage's argument; x_m and v_m from `path` when it is given.
 fn dopri5_stages(
     ode: &impl Ode,
     t: f64,
@@ -953,36 +1075,67 @@ fn dopri5_stages(
     k1: &State,
     h: f64,
     k: &mut [State; 7],
+    path: Option<&Path>,
+) -> (State, State) {
+    match path {
+        Some(p) => dopri5_stages_of::<true>(ode, t, y, k1, h, k, p),
+        None => dopri5_stages_of::<false>(ode, t, y, k1, h, k, &Path::from(t, y, 0.0)),
+    }
+}
+
+/// [`dopri5_stages`] over `Layout<P>`.
+#[inline(always)]
+fn dopri5_stages_of<const P: bool>(
+    ode: &impl Ode,
+    t: f64,
+    y: &State,
+    k1: &State,
+    h: f64,
+    k: &mut [State; 7],
+    path: &Path,
 ) -> (State, State) {
     k[0] = *k1;
     // Arguments over the controlled states only (the quadratures are read by nobody: see
     // `Ode`); `s` keeps y's quadratures.
     let mut s = *y;
-    for i in 0..N_CONTROLLED {
+    let args = |s: &mut State, tc: f64| {
+        if P {
+            path.write_velocity(tc, s);
+        }
+    };
+    for &i in Layout::<P>::CONTROLLED {
         s[i] = y[i] + h * A21 * k[0][i];
     }
+    args(&mut s, t + C2 * h);
     k[1] = ode.rhs(t + C2 * h, &s);
-    for i in 0..N_CONTROLLED {
+    for &i in Layout::<P>::CONTROLLED {
         s[i] = y[i] + h * (A31 * k[0][i] + A32 * k[1][i]);
     }
+    args(&mut s, t + C3 * h);
     k[2] = ode.rhs(t + C3 * h, &s);
-    for i in 0..N_CONTROLLED {
+    for &i in Layout::<P>::CONTROLLED {
         s[i] = y[i] + h * (A41 * k[0][i] + A42 * k[1][i] + A43 * k[2][i]);
     }
+    args(&mut s, t + C4 * h);
     k[3] = ode.rhs(t + C4 * h, &s);
-    for i in 0..N_CONTROLLED {
+    for &i in Layout::<P>::CONTROLLED {
         s[i] = y[i] + h * (A51 * k[0][i] + A52 * k[1][i] + A53 * k[2][i] + A54 * k[3][i]);
     }
+    args(&mut s, t + C5 * h);
     k[4] = ode.rhs(t + C5 * h, &s);
-    for i in 0..N_CONTROLLED {
+    for &i in Layout::<P>::CONTROLLED {
         s[i] = y[i]
             + h * (A61 * k[0][i] + A62 * k[1][i] + A63 * k[2][i] + A64 * k[3][i] + A65 * k[4][i]);
     }
+    args(&mut s, t + h);
     k[5] = ode.rhs(t + h, &s);
     let mut y1 = *y;
-    for i in 0..N {
+    for &i in Layout::<P>::SOLVED {
         y1[i] =
             y[i] + h * (B1 * k[0][i] + B3 * k[2][i] + B4 * k[3][i] + B5 * k[4][i] + B6 * k[5][i]);
+    }
+    if P {
+        path.write(t + h, &mut y1);
     }
     (y1, s)
 }
@@ -1009,25 +1162,47 @@ fn fill(g: &mut Grid, t_stop: f64, at: impl Fn(f64) -> State) {
 }
 
 /// The state at `ts` [s] in the Dormand-Prince step (t, y) -> (t + h, y1) with stages `k`,
-/// over the controlled states: an output sample's reader (the plant's right-hand side and
-/// the series) never reads the quadratures (the `Ode` invariant), which keep the step's
-/// starting values, as in the stages' arguments.
-fn dopri5_dense(t: f64, y: &State, h: f64, y1: &State, k: &[State; 7], ts: f64) -> State {
+/// over the controlled states (x_m and v_m from `path` when it is given): an output sample's
+/// reader (the plant's right-hand side and the series) never reads the quadratures (the `Ode`
+/// invariant), which keep the step's starting values, as in the stages' arguments.
+fn dopri5_dense(
+    t: f64,
+    y: &State,
+    h: f64,
+    y1: &State,
+    k: &[State; 7],
+    ts: f64,
+    path: Option<&Path>,
+) -> State {
+    let mut out = *y;
+    match path {
+        Some(p) => {
+            p.write(ts, &mut out);
+            dopri5_dense_of::<true>(t, y, h, y1, k, ts, out)
+        }
+        None => dopri5_dense_of::<false>(t, y, h, y1, k, ts, out),
+    }
+}
+
+/// [`dopri5_dense`] over `Layout<P>`, into `out`.
+#[inline(always)]
+fn dopri5_dense_of<const P: bool>(
+    t: f64,
+    y: &State,
+    h: f64,
+    y1: &State,
+    k: &[State; 7],
+    ts: f64,
+    mut out: State,
+) -> State {
     debug_assert!(ts > t, "inside the step");
     let th = (ts - t) / h;
     let th1 = 1.0 - th;
-    let mut out = *y;
-    for i in 0..N_CONTROLLED {
+    for &i in Layout::<P>::CONTROLLED {
         let r2 = y1[i] - y[i];
         let r3 = h * k[0][i] - r2;
         let r4 = r2 - h * k[6][i] - r3;
-        let r5 = h
-            * (D1 * k[0][i]
-                + D3 * k[2][i]
-                + D4 * k[3][i]
-                + D5 * k[4][i]
-                + D6 * k[5][i]
-                + D7 * k[6][i]);
+        let r5 = h * stage_sum(k, &[D1, D3, D4, D5, D6, D7], i);
         out[i] = y[i] + th * (r2 + th1 * (r3 + th * (r4 + th1 * r5)));
     }
     out
@@ -1074,10 +1249,21 @@ fn rodas4_dense(t: f64, y: &State, h: f64, y1: &State, k: &[State; 6], ts: f64) 
 /// Hairer's estimate of h |lambda| for a Dormand-Prince step of length h ending at `y1`,
 /// with stages `k` and sixth-stage argument `y6` (dopri5.f): the last two stages are the
 /// derivative at one time at two nearby points, y1 and y6, so their difference quotient
-/// estimates the dominant eigenvalue's magnitude.
-fn dopri5_h_lambda(h: f64, y1: &State, y6: &State, k: &[State; 7]) -> f64 {
+/// estimates the dominant eigenvalue's magnitude. A prescribed x_m, v_m (`prescribed`) are
+/// equal at the two points and left out.
+fn dopri5_h_lambda(h: f64, y1: &State, y6: &State, k: &[State; 7], prescribed: bool) -> f64 {
+    if prescribed {
+        dopri5_h_lambda_of::<true>(h, y1, y6, k)
+    } else {
+        dopri5_h_lambda_of::<false>(h, y1, y6, k)
+    }
+}
+
+/// [`dopri5_h_lambda`] over `Layout<P>`.
+#[inline(always)]
+fn dopri5_h_lambda_of<const P: bool>(h: f64, y1: &State, y6: &State, k: &[State; 7]) -> f64 {
     let (mut num, mut den) = (0.0, 0.0);
-    for i in 0..N_CONTROLLED {
+    for &i in Layout::<P>::CONTROLLED {
         num += (k[6][i] - k[5][i]) * (k[6][i] - k[5][i]);
         den += (y1[i] - y6[i]) * (y1[i] - y6[i]);
     }

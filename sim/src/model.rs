@@ -409,6 +409,13 @@ impl Plant {
         (dy, ev)
     }
 
+    /// The IM's acceleration [m/s^2] when these modes prescribe it: an ideal drive away from
+    /// the end stops (`evaluate`'s a_inner = a_d; against a stop the IM moves with the
+    /// shell).
+    pub fn prescribed_acceleration(&self, modes: &Modes, input: &Input) -> Option<f64> {
+        (self.drive == Drive::Ideal && modes.stop == 0).then_some(input.a)
+    }
+
     /// Which states [`Plant::rhs`] reads in these modes, and whether it reads the time: a
     /// Jacobian needs only these columns, the others are exactly zero. Nothing reads x_M or
     /// the work quadratures; a bristle only while its contact is LuGre; x_m and t only a

@@ -206,6 +206,9 @@ impl Ode for Phase<'_> {
     fn watch(&self, y: &State) -> f64 {
         y[model::VI] - y[model::VM]
     }
+    fn prescribed_acceleration(&self) -> Option<f64> {
+        self.plant.prescribed_acceleration(&self.modes, &self.input)
+    }
     fn reads(&self) -> model::Reads {
         self.plant.reads(&self.modes)
     }

@@ -92,7 +92,14 @@ fn auto_is_dopri5_on_a_non_stiff_job() {
 /// as a step of its own (the step to each of this cycle's three events is computed once more
 /// with its stages and estimate: 197 -> 215 evaluations, 27 -> 28 steps) and Dormand-Prince
 /// has a PI step-size controller; every sample moved by < 1e-16 (rounding).
-const GOLDEN: &str = "800601ce8dc691757b98faf64472b4385383edd67a3b076680282e858b579377";
+/// Changed on 2026-12-18 (from 800601ce...): under the ideal drive Dormand-Prince takes the
+/// IM's x_m and v_m in closed form instead of integrating them (`Ode::prescribed_acceleration`):
+/// 28 -> 27 steps, 215 -> 219 evaluations, every sample moved by < 5e-16 (rounding). The IM's
+/// velocity at the cycle's end, zero in exact arithmetic, now rounds to +1.1e-16 m/s where the
+/// integrated one rounded to -3.3e-16, so the inner contact's sliding guard crosses at the
+/// last step's end: the event list gains the `slide+` that every cycle's end but the run's last
+/// already recorded (a 5-cycle run: 20 -> 21 events, the other 20 unchanged).
+const GOLDEN: &str = "7b6bee01ead0e8ab54f27d1a3b72d13e67d99144172449fb3a1982afbaedaafc";
 
 /// Numerical breakdown is an error that says where: y' = y^2 from y(0) = 1 blows up at t = 1.
 #[test]

@@ -473,3 +473,119 @@ fn auto_hands_a_stiffening_contact_to_rodas4_by_cost_after_its_first_stiff_stret
         "explicit steps per period {explicit:?}"
     );
 }
+
+/// A body under a prescribed acceleration (states 2, 3: x, v with x'' = A) and a first-order
+/// lag driven by its velocity (state 4: z' = v - K z), with a guard at x = X_EVENT: the shape of
+/// an ideal drive's IM and a bristle that reads its velocity.
+struct Prescribed {
+    declare: bool,
+}
+
+const A: f64 = 3.0;
+const K: f64 = 40.0;
+const X_EVENT: f64 = 0.5;
+const V0: f64 = -0.25;
+
+impl Ode for Prescribed {
+    fn rhs(&self, _t: f64, y: &State) -> State {
+        let mut d = [0.0; 8];
+        d[2] = y[3];
+        d[3] = A;
+        d[4] = y[3] - K * y[4];
+        d
+    }
+    fn guards(&self, _t: f64, y: &State) -> Guards {
+        let mut g = [f64::INFINITY; NG];
+        g[0] = X_EVENT - y[2];
+        g
+    }
+    fn watch(&self, y: &State) -> f64 {
+        y[3]
+    }
+    fn prescribed_acceleration(&self) -> Option<f64> {
+        self.declare.then_some(A)
+    }
+}
+
+/// z(t) from z(0) = 0 under z' = V0 + A t - K z: the particular solution a + b t plus the
+/// decay of its initial offset.
+fn lag(t: f64) -> f64 {
+    let b = A / K;
+    let a = (V0 - b) / K;
+    a + b * t - a * (-K * t).exp()
+}
+
+/// Dormand-Prince along a prescribed path: x and v are the closed form at step ends, samples
+/// and the event (to rounding), the lag that reads v meets the tolerance against its closed
+/// form, and the run agrees with integrating x and v to the tolerance.
+#[test]
+fn a_prescribed_path_is_the_closed_form_and_the_integrated_run() {
+    let run = |declare: bool| {
+        let ode = Prescribed { declare };
+        let mut integ = dopri5(1e-10);
+        let (mut t, mut y) = (0.0, [0.0, 0.0, 0.0, V0, 0.0, 0.0, 0.0, 0.0]);
+        let mut grid = Grid {
+            dt: 1e-2,
+            next: 1,
+            until: 2.0,
+            taken: Vec::new(),
+        };
+        let mut samples = Vec::new();
+        let mut ends = Vec::new();
+        let event = loop {
+            let adv = integ
+                .advance(&ode, &mut t, &mut y, 2.0, Some(&mut grid))
+                .unwrap();
+            samples.append(&mut grid.taken);
+            ends.push((t, y));
+            match adv {
+                Advance::Samples => continue,
+                Advance::Guard(0) => break t,
+                other => panic!("the guard fires before 2 s, got {other:?}"),
+            }
+        };
+        (event, y, samples, ends, integ.extrema.len())
+    };
+    let x = |t: f64| V0 * t + 0.5 * A * t * t;
+    let v = |t: f64| V0 + A * t;
+    let (event, y, samples, ends, extrema) = run(true);
+    // x = X_EVENT at the positive root of 0.5 A t^2 + V0 t - X_EVENT.
+    let t_event = (-V0 + (V0 * V0 + 2.0 * A * X_EVENT).sqrt()) / A;
+    assert!((event - t_event).abs() < 1e-12, "{event} vs {t_event}");
+    assert!(samples.len() > 30, "{} samples", samples.len());
+    for (t, s) in samples.iter().chain(&ends) {
+        assert!(
+            (s[2] - x(*t)).abs() < 1e-15,
+            "x at {t}: {} vs {}",
+            s[2],
+            x(*t)
+        );
+        assert!((s[3] - v(*t)).abs() < 1e-15, "v at {t}");
+        assert!(
+            (s[4] - lag(*t)).abs() < 1e-11,
+            "z at {t}: {} vs {}",
+            s[4],
+            lag(*t)
+        );
+    }
+    // The velocity's zero at -V0 / A is watched and located.
+    assert_eq!(extrema, 1);
+    let (event_i, y_i, samples_i, _, _) = run(false);
+    assert!((event - event_i).abs() < 1e-12);
+    assert_eq!(samples.len(), samples_i.len());
+    let pairs = samples
+        .iter()
+        .map(|(t, a)| (*t, a))
+        .zip(samples_i.iter().map(|(t, b)| (*t, b)));
+    for ((t, a), (ti, b)) in pairs.chain([((event, &y), (event_i, &y_i))]) {
+        assert!((t - ti).abs() < 1e-12, "{t} vs {ti}");
+        for j in 2..5 {
+            assert!(
+                (a[j] - b[j]).abs() < 1e-11,
+                "state {j} at {t}: {} vs {}",
+                a[j],
+                b[j]
+            );
+        }
+    }
+}

@@ -2,7 +2,7 @@
 //! differences of the plain right-hand side, in every kind of mode.
 
 use capsubot_sim::friction::Law;
-use capsubot_sim::model::{Contact, Drive, Input, Modes, N, Plant, State, ZG, ZI};
+use capsubot_sim::model::{Contact, Drive, Input, Modes, N, Plant, State, VI, XI, ZG, ZI};
 use capsubot_sim::scalar::Jet;
 use capsubot_sim::spec::Compensation;
 
@@ -87,9 +87,10 @@ fn central_jacobian(p: &Plant, t: f64, y: &State, m: &Modes, input: &Input) -> [
     jac
 }
 
-#[test]
-fn the_jet_jacobian_equals_central_differences_in_every_mode() {
-    let input = Input {
+/// A desired trajectory accelerating at 21 m/s^2 from t0 = 0.1 s, the shell's nominal one
+/// decelerating.
+fn sliding_input() -> Input {
+    Input {
         t0: 0.1,
         x: -0.004,
         v: 0.03,
@@ -99,11 +100,18 @@ fn the_jet_jacobian_equals_central_differences_in_every_mode() {
         shell_a: -2.0,
         ff_dir: 1.0,
         held: None,
-    };
-    // (x_M, v_M, x_m, v_m, z_g, z_i, work, |work|): both contacts sliding, at speeds where the
-    // LuGre levels' exponentials matter (|v| of a few v_s).
-    let y: State = [0.001, 0.0031, -0.0035, 0.0052, 3.1e-6, 7.4e-7, 0.0, 0.0];
-    let t = 0.1012;
+    }
+}
+
+/// (x_M, v_M, x_m, v_m, z_g, z_i, work, |work|) at `T` [s]: both contacts sliding, at speeds
+/// where the LuGre levels' exponentials matter (|v| of a few v_s).
+const SLIDING: State = [0.001, 0.0031, -0.0035, 0.0052, 3.1e-6, 7.4e-7, 0.0, 0.0];
+const T: f64 = 0.1012;
+
+#[test]
+fn the_jet_jacobian_equals_central_differences_in_every_mode() {
+    let input = sliding_input();
+    let (t, y) = (T, SLIDING);
     let smooth = modes(Contact::Smooth, Contact::Smooth, 0, 0);
     let held = Input {
         held: Some(0.7),
@@ -185,4 +193,54 @@ fn the_jet_jacobian_equals_central_differences_in_every_mode() {
             "{name}: no derivatives of the accelerations"
         );
     }
+}
+
+/// `Plant::prescribed_acceleration` is what Dormand-Prince trusts in place of integrating
+/// x_m and v_m (the `Ode` invariant): wherever it says `Some(a)`, the right-hand side gives
+/// x_m' = v_m and v_m' = a and reads no x_m (its jets' x_m column is zero, and so is the
+/// plant's declared read). It says `Some` for the ideal drive free of the stops only.
+#[test]
+fn a_prescribed_acceleration_is_the_right_hand_sides() {
+    let input = sliding_input();
+    let (t, y) = (T, SLIDING);
+    let contacts = [
+        Contact::Smooth,
+        Contact::Stick,
+        Contact::Slide(1),
+        Contact::Slide(-1),
+    ];
+    let mut prescribed = 0;
+    for drive in [Drive::Ideal, force(Compensation::Model)] {
+        for (ground, inner) in [(LUGRE_GROUND, LUGRE_INNER), (STRIBECK, STRIBECK)] {
+            let p = plant(ground, inner, drive);
+            for g in contacts {
+                for i in contacts {
+                    for stop in [-1, 0, 1] {
+                        let m = modes(g, i, stop, 0);
+                        let a = p.prescribed_acceleration(&m, &input);
+                        assert_eq!(
+                            a.is_some(),
+                            drive == Drive::Ideal && stop == 0,
+                            "{drive:?} stop {stop}"
+                        );
+                        let Some(a) = a else { continue };
+                        prescribed += 1;
+                        let (f, _) = p.rhs(t, &y, &m, &input);
+                        assert_eq!((f[XI], f[VI]), (y[VI], a), "{g:?} {i:?}");
+                        assert!(!p.reads(&m).states[XI], "{g:?} {i:?}: reads x_m");
+                        let jac = jet_jacobian(&p, t, &y, &m, &input);
+                        assert!(
+                            jac.iter().all(|row| row[XI] == 0.0),
+                            "{g:?} {i:?}: depends on x_m"
+                        );
+                    }
+                }
+            }
+        }
+    }
+    assert_eq!(
+        prescribed,
+        2 * 4 * 4,
+        "every ideal-drive free mode was checked"
+    );
 }
