@@ -385,7 +385,7 @@ impl Integrator {
                     &step.y1,
                     &self.stage6_arg,
                     &self.stages,
-                    self.path.is_some(),
+                    self.path.as_ref(),
                 );
                 let implicit_cheaper = h_lambda > NEAR_STIFF_H_LAMBDA
                     && sw.implicit_h.is_some_and(|hr| step.h * IMPLICIT_COST < hr);
@@ -932,19 +932,19 @@ impl Integrator {
         k[6] = k7;
         self.stats.evaluations += 6;
         let err = match self.path {
-            Some(_) => dopri5_error::<true>(h, y, &y1, k, rtol, atol),
-            None => dopri5_error::<false>(h, y, &y1, k, rtol, atol),
+            Some(_) => dopri5_error::<Path>(h, y, &y1, k, rtol, atol),
+            None => dopri5_error::<()>(h, y, &y1, k, rtol, atol),
         };
         (y1, err, g1)
     }
 }
 
 /// The scaled RMS error of a Dormand-Prince step's embedded 4th-order estimate over the
-/// states `Layout<P>` integrates (a prescribed x_m, v_m have none), divided by all the
+/// states `L` integrates (a prescribed x_m, v_m have none), divided by all the
 /// controlled ones either way: a step along a prescribed path is the one that integrating
 /// x_m and v_m took, up to rounding.
 #[inline(always)]
-fn dopri5_error<const P: bool>(
+fn dopri5_error<L: Layout>(
     h: f64,
     y: &State,
     y1: &State,
@@ -953,7 +953,7 @@ fn dopri5_error<const P: bool>(
     atol: f64,
 ) -> f64 {
     let mut sum = 0.0;
-    for &i in Layout::<P>::CONTROLLED {
+    for &i in L::CONTROLLED {
         let e = h * stage_sum(k, &[E1, E3, E4, E5, E6, E7], i);
         let sc = atol + rtol * y[i].abs().max(y1[i].abs());
         sum += (e / sc) * (e / sc);
@@ -1024,46 +1024,50 @@ impl Path {
             a,
         }
     }
+}
 
-    /// Writes x_m and v_m at `t` [s] into `y`.
+/// The states a Dormand-Prince step integrates, and where it takes the others: `()`
+/// integrates every state; a [`Path`] all but x_m and v_m, which it writes. The index lists
+/// are constants, so that the loops over them unroll to the components they name: the
+/// k = 1 floor job's stage sums run over four components, not six.
+trait Layout: Copy {
+    /// The error-controlled states it integrates, ascending (the error norm's order).
+    const CONTROLLED: &'static [usize];
+    /// Those and the quadratures: the solution's components.
+    const SOLVED: &'static [usize];
+    /// Writes what a stage's argument at `t` [s] reads of the states not integrated.
+    fn stage(&self, t: f64, y: &mut State);
+    /// Writes the states not integrated at `t` [s] into a solution or a sample.
+    fn state(&self, t: f64, y: &mut State);
+}
+
+impl Layout for () {
+    const CONTROLLED: &'static [usize] = &[XM, VM, XI, VI, ZG, ZI];
+    const SOLVED: &'static [usize] = &[XM, VM, XI, VI, ZG, ZI, WORK, AWORK];
     #[inline(always)]
-    fn write(&self, t: f64, y: &mut State) {
+    fn stage(&self, _t: f64, _y: &mut State) {}
+    #[inline(always)]
+    fn state(&self, _t: f64, _y: &mut State) {}
+}
+
+impl Layout for Path {
+    const CONTROLLED: &'static [usize] = &[XM, VM, ZG, ZI];
+    const SOLVED: &'static [usize] = &[XM, VM, ZG, ZI, WORK, AWORK];
+    /// v_m only: the right-hand side reads no x_m (the `Ode` invariant).
+    #[inline(always)]
+    fn stage(&self, t: f64, y: &mut State) {
+        y[VI] = self.v0 + (t - self.t0) * self.a;
+    }
+    #[inline(always)]
+    fn state(&self, t: f64, y: &mut State) {
         let s = t - self.t0;
         y[XI] = self.x0 + s * self.v0 + s * (0.5 * self.a) * s;
         y[VI] = self.v0 + s * self.a;
     }
-
-    /// Writes v_m at `t` [s] into a stage's argument `y`, which the right-hand side reads
-    /// (x_m it does not: the `Ode` invariant).
-    #[inline(always)]
-    fn write_velocity(&self, t: f64, y: &mut State) {
-        y[VI] = self.v0 + (t - self.t0) * self.a;
-    }
 }
 
-/// The states a Dormand-Prince step integrates: all (`P` false), or all but x_m and v_m when
-/// their [`Path`] is known (`P`). Constant index lists, so that the loops over them unroll to
-/// the components they name: the k = 1 floor job's stage sums run over four components, not
-/// six.
-struct Layout<const P: bool>;
-
-impl<const P: bool> Layout<P> {
-    /// The error-controlled states it integrates, ascending (the error norm's order).
-    const CONTROLLED: &'static [usize] = if P {
-        &[XM, VM, ZG, ZI]
-    } else {
-        &[XM, VM, XI, VI, ZG, ZI]
-    };
-    /// Those and the quadratures: the solution's components.
-    const SOLVED: &'static [usize] = if P {
-        &[XM, VM, ZG, ZI, WORK, AWORK]
-    } else {
-        &[XM, VM, XI, VI, ZG, ZI, WORK, AWORK]
-    };
-}
-
-const _: () = assert!(Layout::<false>::CONTROLLED.len() == N_CONTROLLED);
-const _: () = assert!(Layout::<false>::SOLVED.len() == N);
+const _: () = assert!(<() as Layout>::CONTROLLED.len() == N_CONTROLLED);
+const _: () = assert!(<() as Layout>::SOLVED.len() == N);
 
 /// The stages k2..k6 of a Dormand-Prince step of length `h` from (t, y) whose first stage is
 /// `k1`, written into `k` (k[0] = k1; k[6] is left alone), and the 5th-order solution with
@@ -1078,65 +1082,58 @@ fn dopri5_stages(
     path: Option<&Path>,
 ) -> (State, State) {
     match path {
-        Some(p) => dopri5_stages_of::<true>(ode, t, y, k1, h, k, p),
-        None => dopri5_stages_of::<false>(ode, t, y, k1, h, k, &Path::from(t, y, 0.0)),
+        Some(p) => dopri5_stages_of(ode, t, y, k1, h, k, p),
+        None => dopri5_stages_of(ode, t, y, k1, h, k, &()),
     }
 }
 
-/// [`dopri5_stages`] over `Layout<P>`.
+/// [`dopri5_stages`] over a [`Layout`].
 #[inline(always)]
-fn dopri5_stages_of<const P: bool>(
+fn dopri5_stages_of<L: Layout>(
     ode: &impl Ode,
     t: f64,
     y: &State,
     k1: &State,
     h: f64,
     k: &mut [State; 7],
-    path: &Path,
+    layout: &L,
 ) -> (State, State) {
     k[0] = *k1;
     // Arguments over the controlled states only (the quadratures are read by nobody: see
     // `Ode`); `s` keeps y's quadratures.
     let mut s = *y;
-    let args = |s: &mut State, tc: f64| {
-        if P {
-            path.write_velocity(tc, s);
-        }
-    };
-    for &i in Layout::<P>::CONTROLLED {
+    for &i in L::CONTROLLED {
         s[i] = y[i] + h * A21 * k[0][i];
     }
-    args(&mut s, t + C2 * h);
+    layout.stage(t + C2 * h, &mut s);
     k[1] = ode.rhs(t + C2 * h, &s);
-    for &i in Layout::<P>::CONTROLLED {
+    for &i in L::CONTROLLED {
         s[i] = y[i] + h * (A31 * k[0][i] + A32 * k[1][i]);
     }
-    args(&mut s, t + C3 * h);
+    layout.stage(t + C3 * h, &mut s);
     k[2] = ode.rhs(t + C3 * h, &s);
-    for &i in Layout::<P>::CONTROLLED {
+    for &i in L::CONTROLLED {
         s[i] = y[i] + h * (A41 * k[0][i] + A42 * k[1][i] + A43 * k[2][i]);
     }
-    args(&mut s, t + C4 * h);
+    layout.stage(t + C4 * h, &mut s);
     k[3] = ode.rhs(t + C4 * h, &s);
-    for &i in Layout::<P>::CONTROLLED {
+    for &i in L::CONTROLLED {
         s[i] = y[i] + h * (A51 * k[0][i] + A52 * k[1][i] + A53 * k[2][i] + A54 * k[3][i]);
     }
-    args(&mut s, t + C5 * h);
+    layout.stage(t + C5 * h, &mut s);
     k[4] = ode.rhs(t + C5 * h, &s);
-    for &i in Layout::<P>::CONTROLLED {
+    for &i in L::CONTROLLED {
         s[i] = y[i]
             + h * (A61 * k[0][i] + A62 * k[1][i] + A63 * k[2][i] + A64 * k[3][i] + A65 * k[4][i]);
     }
-    args(&mut s, t + h);
+    layout.stage(t + h, &mut s);
     k[5] = ode.rhs(t + h, &s);
     let mut y1 = *y;
-    for &i in Layout::<P>::SOLVED {
+    for &i in L::SOLVED {
         y1[i] =
             y[i] + h * (B1 * k[0][i] + B3 * k[2][i] + B4 * k[3][i] + B5 * k[4][i] + B6 * k[5][i]);
     }
-    if P {
-        path.write(t + h, &mut y1);
-    }
+    layout.state(t + h, &mut y1);
     (y1, s)
 }
 
@@ -1177,16 +1174,17 @@ fn dopri5_dense(
     let mut out = *y;
     match path {
         Some(p) => {
-            p.write(ts, &mut out);
-            dopri5_dense_of::<true>(t, y, h, y1, k, ts, out)
+            p.state(ts, &mut out);
+            dopri5_dense_of::<Path>(t, y, h, y1, k, ts, out)
         }
-        None => dopri5_dense_of::<false>(t, y, h, y1, k, ts, out),
+        None => dopri5_dense_of::<()>(t, y, h, y1, k, ts, out),
     }
 }
 
-/// [`dopri5_dense`] over `Layout<P>`, into `out`.
+/// [`dopri5_dense`] over a [`Layout`], into `out` (which holds the states `L` does not
+/// integrate).
 #[inline(always)]
-fn dopri5_dense_of<const P: bool>(
+fn dopri5_dense_of<L: Layout>(
     t: f64,
     y: &State,
     h: f64,
@@ -1198,7 +1196,7 @@ fn dopri5_dense_of<const P: bool>(
     debug_assert!(ts > t, "inside the step");
     let th = (ts - t) / h;
     let th1 = 1.0 - th;
-    for &i in Layout::<P>::CONTROLLED {
+    for &i in L::CONTROLLED {
         let r2 = y1[i] - y[i];
         let r3 = h * k[0][i] - r2;
         let r4 = r2 - h * k[6][i] - r3;
@@ -1249,21 +1247,20 @@ fn rodas4_dense(t: f64, y: &State, h: f64, y1: &State, k: &[State; 6], ts: f64) 
 /// Hairer's estimate of h |lambda| for a Dormand-Prince step of length h ending at `y1`,
 /// with stages `k` and sixth-stage argument `y6` (dopri5.f): the last two stages are the
 /// derivative at one time at two nearby points, y1 and y6, so their difference quotient
-/// estimates the dominant eigenvalue's magnitude. A prescribed x_m, v_m (`prescribed`) are
-/// equal at the two points and left out.
-fn dopri5_h_lambda(h: f64, y1: &State, y6: &State, k: &[State; 7], prescribed: bool) -> f64 {
-    if prescribed {
-        dopri5_h_lambda_of::<true>(h, y1, y6, k)
-    } else {
-        dopri5_h_lambda_of::<false>(h, y1, y6, k)
+/// estimates the dominant eigenvalue's magnitude. x_m, v_m along a `path` are equal at the
+/// two points and left out.
+fn dopri5_h_lambda(h: f64, y1: &State, y6: &State, k: &[State; 7], path: Option<&Path>) -> f64 {
+    match path {
+        Some(_) => dopri5_h_lambda_of::<Path>(h, y1, y6, k),
+        None => dopri5_h_lambda_of::<()>(h, y1, y6, k),
     }
 }
 
-/// [`dopri5_h_lambda`] over `Layout<P>`.
+/// [`dopri5_h_lambda`] over a [`Layout`].
 #[inline(always)]
-fn dopri5_h_lambda_of<const P: bool>(h: f64, y1: &State, y6: &State, k: &[State; 7]) -> f64 {
+fn dopri5_h_lambda_of<L: Layout>(h: f64, y1: &State, y6: &State, k: &[State; 7]) -> f64 {
     let (mut num, mut den) = (0.0, 0.0);
-    for &i in Layout::<P>::CONTROLLED {
+    for &i in L::CONTROLLED {
         num += (k[6][i] - k[5][i]) * (k[6][i] - k[5][i]);
         den += (y1[i] - y6[i]) * (y1[i] - y6[i]);
     }
