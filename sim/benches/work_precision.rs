@@ -11,7 +11,9 @@
 //! no output stops) and RODAS4 over the schedule of capsubot's own run, at a ladder of
 //! tolerances; printed: capsubot at its defaults, the cheapest C run at equal or better error
 //! (the largest error over the end times 0.5, 0.6, ..., 1 s: see `END_TIMES`), and the ratio
-//! of their median wall times. `cargo bench ... -- c_floors` runs only that.
+//! of their median wall times, and in parentheses the ratio to the C's time at capsubot's
+//! error exactly (log-log between that run and the looser one before it).
+//! `cargo bench ... -- c_floors` runs only that.
 
 use std::time::Instant;
 
@@ -205,7 +207,7 @@ fn c_floors() {
         "\nC floors (median wall time per run of the 1 s job; C: median of 11 self-timings of 20 runs; error = the largest |x_M(T) - reference(T)| over T = 0.5, 0.6, ..., 1 s; reference: capsubot dopri5 rtol 1e-13)"
     );
     println!(
-        "| k | capsubot auto (the default): error [m] / time [ms] / steps (implicit, switches) | capsubot dopri5 | capsubot rodas4 | auto / the better of the two | C Dopri5 FSAL at equal or better error: rtol / error / time [ms] | auto / C Dopri5 | C RODAS4 at equal or better error | auto / C RODAS4 |"
+        "| k | capsubot auto (the default): error [m] / time [ms] / steps (implicit, switches) | capsubot dopri5 | capsubot rodas4 | auto / the better of the two | C Dopri5 FSAL at equal or better error: rtol / error / time [ms] | auto / C Dopri5 (at equal error, interpolated) | C RODAS4 at equal or better error | auto / C RODAS4 (at equal error) |"
     );
     println!("|---|---|---|---|---|---|---|---|---|");
     for k in [1.0, 10.0, 100.0] {
@@ -252,50 +254,68 @@ fn c_floors() {
         let (t_ours, err_ours, auto) = measure(Method::Auto);
         let (t_dp, err_dp, dp) = measure(Method::Dopri5);
         let (t_ro, err_ro, ro) = measure(Method::Rodas4);
-        let floor = |prog: &str, fsal: bool| -> Option<(f64, f64, f64)> {
+        // (rtol, error, time) of the cheapest C run at least as accurate as ours, and the C's
+        // time at our error exactly: interpolated in log-log between that run and the looser
+        // one before it (a rung of the ladder is a factor of ~1.25 in cost, so "equal or
+        // better" alone overstates the C's cost by up to that much).
+        let floor = |prog: &str, fsal: bool| -> Option<(f64, f64, f64, f64)> {
+            // The program times its own repetitions (no process start-up in the time).
+            let run = |schedule: &std::path::Path, rtol: f64, reps: u32| {
+                let mut cmd = std::process::Command::new(out.join(prog));
+                cmd.arg(schedule).args([
+                    format!("{rtol:e}"),
+                    format!("{:e}", rtol * 1e-2),
+                    "1e-2".into(),
+                    reps.to_string(),
+                ]);
+                if fsal {
+                    cmd.args(["1", &k.to_string(), "3", "0"]);
+                } else {
+                    cmd.arg(k.to_string());
+                }
+                let v: serde_json::Value =
+                    serde_json::from_slice(&cmd.output().unwrap().stdout).unwrap();
+                (
+                    v["xM"].as_f64().unwrap(),
+                    v["wall_per_run_s"].as_f64().unwrap(),
+                )
+            };
+            // Timed on the whole second, the job capsubot is timed on.
+            let full = &ends.last().expect("1 s is an end time").2;
+            let time = |rtol: f64| {
+                let mut times: Vec<f64> = (0..11).map(|_| run(full, rtol, 20).1).collect();
+                times.sort_by(f64::total_cmp);
+                times[5]
+            };
+            let mut looser: Option<(f64, f64)> = None;
             // From loose to tight: the first run at least as accurate as ours is the cheapest.
             for rtol in [
                 1e-6, 3e-7, 1e-7, 3e-8, 1e-8, 3e-9, 1e-9, 3e-10, 1e-10, 3e-11, 1e-11, 1e-12,
             ] {
-                // The program times its own repetitions (no process start-up in the time).
-                let run = |schedule: &std::path::Path, reps: u32| {
-                    let mut cmd = std::process::Command::new(out.join(prog));
-                    cmd.arg(schedule).args([
-                        format!("{rtol:e}"),
-                        format!("{:e}", rtol * 1e-2),
-                        "1e-2".into(),
-                        reps.to_string(),
-                    ]);
-                    if fsal {
-                        cmd.args(["1", &k.to_string(), "3", "0"]);
-                    } else {
-                        cmd.arg(k.to_string());
-                    }
-                    let v: serde_json::Value =
-                        serde_json::from_slice(&cmd.output().unwrap().stdout).unwrap();
-                    (
-                        v["xM"].as_f64().unwrap(),
-                        v["wall_per_run_s"].as_f64().unwrap(),
-                    )
-                };
                 let err = ends
                     .iter()
-                    .map(|(_, x_ref, schedule)| (run(schedule, 1).0 - x_ref).abs())
+                    .map(|(_, x_ref, schedule)| (run(schedule, rtol, 1).0 - x_ref).abs())
                     .fold(0.0, f64::max);
                 if err <= err_ours {
-                    // Timed on the whole second, the job capsubot is timed on.
-                    let full = &ends.last().expect("1 s is an end time").2;
-                    let mut times: Vec<f64> = (0..11).map(|_| run(full, 20).1).collect();
-                    times.sort_by(f64::total_cmp);
-                    return Some((rtol, err, times[5]));
+                    let t = time(rtol);
+                    let at_ours = match looser {
+                        Some((rtol0, e0)) if err > 0.0 && err < e0 => {
+                            let t0 = time(rtol0);
+                            let f = (err_ours / e0).ln() / (err / e0).ln();
+                            (t0.ln() + f * (t / t0).ln()).exp()
+                        }
+                        _ => t,
+                    };
+                    return Some((rtol, err, t, at_ours));
                 }
+                looser = Some((rtol, err));
             }
             None
         };
-        let cell = |f: Option<(f64, f64, f64)>| match f {
-            Some((rtol, err, t)) => (
+        let cell = |f: Option<(f64, f64, f64, f64)>| match f {
+            Some((rtol, err, t, at_ours)) => (
                 format!("{rtol:e} / {err:.1e} / {:.3}", 1e3 * t),
-                format!("{:.2}x", t_ours / t),
+                format!("{:.2}x ({:.2}x)", t_ours / t, t_ours / at_ours),
             ),
             None => ("not reached".into(), "-".into()),
         };
