@@ -1003,6 +1003,7 @@ const E4: f64 = 71.0 / 1920.0;
 const E5: f64 = -17253.0 / 339200.0;
 const E6: f64 = 22.0 / 525.0;
 const E7: f64 = -1.0 / 40.0;
+
 /// The IM's motion under a prescribed acceleration `a` [m/s^2] from `x0` [m], `v0` [m/s] at
 /// `t0` [s] ([`Ode::prescribed_acceleration`]): what a Dormand-Prince step reads for x_m and
 /// v_m instead of integrating them.
