@@ -299,7 +299,8 @@ fn c_floors() {
                 if err <= err_ours {
                     let t = time(rtol);
                     let at_ours = match looser {
-                        Some((rtol0, e0)) if err > 0.0 && err < e0 => {
+                        // The looser run missed ours: e0 > err_ours >= err.
+                        Some((rtol0, e0)) if err > 0.0 => {
                             let t0 = time(rtol0);
                             let f = (err_ours / e0).ln() / (err / e0).ln();
                             (t0.ln() + f * (t / t0).ln()).exp()
