@@ -18,7 +18,7 @@ fn example(name: &str) -> JobSpec {
 fn friction_models(c: &mut Criterion) {
     let base = example("bench_lugre_ground_1s.json");
     let models = [
-        ("none", FrictionSpec::None),
+        ("none", FrictionSpec::None {}),
         (
             "coulomb",
             FrictionSpec::Coulomb {

@@ -73,7 +73,7 @@ impl DatabaseSpec {
     /// are left out of the key.
     pub fn key(&self) -> String {
         let mut k = self.clone();
-        k.friction.inner = FrictionSpec::None;
+        k.friction.inner = FrictionSpec::None {};
         if k.source == DatabaseSource::Analytic {
             k.integrator = IntegratorSpec::default();
         }
@@ -121,6 +121,32 @@ pub trait BuildObserver: Sync {
     fn on_row(&self, _steps: u64) -> ControlFlow<()> {
         ControlFlow::Continue(())
     }
+
+    /// Called from a simulated row's thread while it runs, with the integration steps it
+    /// took since its last call (about every [`crate::integrate::POLL_STEPS`]): `Break`
+    /// stops the build with [`SimError::Cancelled`] without waiting for the row's end.
+    fn on_steps(&self, _steps: u64) -> ControlFlow<()> {
+        ControlFlow::Continue(())
+    }
+}
+
+/// A simulated row's observer: reports its steps to the build's observer as it goes, and
+/// builds no progress (a row has no one to show it to).
+struct RowSteps<'a> {
+    build: &'a dyn BuildObserver,
+    reported: u64,
+}
+
+impl crate::runner::Observer for RowSteps<'_> {
+    fn observes(&self) -> bool {
+        false
+    }
+
+    fn on_steps(&mut self, steps: u64) -> ControlFlow<()> {
+        let new = steps - self.reported;
+        self.reported = steps;
+        self.build.on_steps(new)
+    }
 }
 
 impl BuildObserver for () {}
@@ -164,7 +190,7 @@ pub fn build_observed(spec: &DatabaseSpec, observer: &dyn BuildObserver) -> Resu
         DatabaseSource::Simulated => points
             .par_iter()
             .map(|(s, b, acc, p)| {
-                let (row, steps) = simulated_row(spec, &dp, *s, *b, acc, *p)?;
+                let (row, steps) = simulated_row(spec, &dp, *s, *b, acc, *p, observer)?;
                 stop_if_asked(observer, steps).map(|()| row)
             })
             .collect::<Result<Vec<_>>>()?,
@@ -220,6 +246,7 @@ fn simulated_row(
     big: f64,
     acc: &[f64],
     p: ProfileKind,
+    observer: &dyn BuildObserver,
 ) -> Result<(Row, u64)> {
     let mut row = analytic_row(dp, spec.design, small, big, acc, p);
     if row.cycle_time.is_nan() || row.cycle_time <= 0.0 {
@@ -234,7 +261,7 @@ fn simulated_row(
         // change nothing the row keeps.
         friction: FrictionPair {
             ground: spec.friction.ground.clone(),
-            inner: FrictionSpec::None,
+            inner: FrictionSpec::None {},
         },
         actuator: spec.actuator.clone(),
         path: None,
@@ -262,7 +289,11 @@ fn simulated_row(
         sensors: None,
     }
     .normalize()?;
-    let r = runner::run_motion(&job, &mut ()).map_err(|e| match e {
+    let mut steps = RowSteps {
+        build: observer,
+        reported: 0,
+    };
+    let r = runner::run_motion(&job, &mut steps).map_err(|e| match e {
         SimError::NonFinite { t, state, what } => SimError::NonFinite {
             t,
             state,

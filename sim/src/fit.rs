@@ -174,14 +174,35 @@ pub trait FitObserver: Sync {
     fn stop_requested(&self) -> bool {
         false
     }
+
+    /// Called from a trial simulation's thread while it runs, with the integration steps it
+    /// took since its last call (about every [`crate::integrate::POLL_STEPS`]): a budget of
+    /// the fit's steps is checked within an iteration, not after it. `Break` ends the fit
+    /// with [`SimError::Cancelled`].
+    fn on_steps(&self, _steps: u64) -> ControlFlow<()> {
+        ControlFlow::Continue(())
+    }
 }
 
-/// Ends a trial simulation when the fit's observer asks to stop.
-struct StopCheck<'a>(&'a dyn FitObserver);
+/// Ends a trial simulation when the fit's observer asks to stop, and reports its steps.
+struct StopCheck<'a> {
+    fit: &'a dyn FitObserver,
+    reported: u64,
+}
 
 impl Observer for StopCheck<'_> {
     fn on_progress(&mut self, _p: &Progress) -> ControlFlow<()> {
-        if self.0.stop_requested() {
+        if self.fit.stop_requested() {
+            ControlFlow::Break(())
+        } else {
+            ControlFlow::Continue(())
+        }
+    }
+
+    fn on_steps(&mut self, steps: u64) -> ControlFlow<()> {
+        let new = steps - self.reported;
+        self.reported = steps;
+        if self.fit.on_steps(new).is_break() || self.fit.stop_requested() {
             ControlFlow::Break(())
         } else {
             ControlFlow::Continue(())
@@ -382,7 +403,13 @@ impl Problem<'_> {
     /// the simulated capsule positions and the integration steps taken.
     fn residuals(&self, u: &[f64], stop: &dyn FitObserver) -> Result<Evaluation> {
         let job = with_values(&self.spec.job, self.values(u))?;
-        let r = simulate_with(&job, &mut StopCheck(stop))?;
+        let r = simulate_with(
+            &job,
+            &mut StopCheck {
+                fit: stop,
+                reported: 0,
+            },
+        )?;
         let s = &r.series;
         let capsule = hermite(&s.t, &s.capsule_position, &s.capsule_velocity, &self.data.t);
         let mut res: Vec<f64> = capsule

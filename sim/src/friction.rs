@@ -78,7 +78,7 @@ impl Law {
         let (mu, mus) = spec.coefficients();
         let (fc, fs) = (mu * normal_load, mus * normal_load);
         match *spec {
-            FrictionSpec::None => Law::None,
+            FrictionSpec::None {} => Law::None,
             FrictionSpec::Coulomb { .. } => Law::Coulomb { fc, fs },
             FrictionSpec::Stribeck {
                 stribeck_velocity,

@@ -14,6 +14,8 @@
 //! prescribes the IM's acceleration (the ideal drive), Dormand-Prince takes x_m and v_m from
 //! their closed form instead of integrating them.
 
+use std::ops::ControlFlow;
+
 use crate::error::{Result, SimError};
 use crate::model::{
     AWORK, Guards, N, N_CONTROLLED, NG, Reads, State, VI, VM, WORK, XI, XM, ZG, ZI,
@@ -296,6 +298,11 @@ struct Linearization {
 
 const EPS: f64 = f64::EPSILON;
 
+/// Accepted steps between two polls of [`Integrator::advance_polled`]'s caller: at the
+/// stiffest contacts a step costs a few microseconds, so a stop is seen within a few
+/// milliseconds, and the poll (an indirect call) costs nothing measurable.
+pub const POLL_STEPS: u64 = 512;
+
 impl Integrator {
     pub fn new(method: Method, max_steps: u64) -> Integrator {
         let h = match method {
@@ -443,7 +450,25 @@ impl Integrator {
         t: &mut f64,
         y: &mut State,
         t_end: f64,
+        grid: Option<&mut Grid>,
+    ) -> Result<Advance> {
+        self.advance_polled(ode, t, y, t_end, grid, &mut |_| ControlFlow::Continue(()))
+    }
+
+    /// [`Integrator::advance`], asking `poll` every [`POLL_STEPS`] accepted steps (with the
+    /// steps taken so far) whether to go on: `Break` ends the call with
+    /// [`SimError::Cancelled`]. One interval between two output samples can take any number
+    /// of steps (a stiff contact, a coarse `output_dt`), so a stop asked for by the caller
+    /// (a cancel, a step budget) must not wait for the next sample. Polling changes nothing
+    /// in the steps taken.
+    pub fn advance_polled(
+        &mut self,
+        ode: &impl Ode,
+        t: &mut f64,
+        y: &mut State,
+        t_end: f64,
         mut grid: Option<&mut Grid>,
+        poll: &mut dyn FnMut(u64) -> ControlFlow<()>,
     ) -> Result<Advance> {
         self.ready = false;
         self.path = ode.prescribed_acceleration().map(|a| Path::from(*t, y, a));
@@ -559,6 +584,9 @@ impl Integrator {
                     steps: self.stats.steps,
                     limit: self.max_steps,
                 });
+            }
+            if self.stats.steps.is_multiple_of(POLL_STEPS) && poll(self.stats.steps).is_break() {
+                return Err(SimError::Cancelled { t: *t });
             }
             *t = t_stop;
             *y = y_stop;

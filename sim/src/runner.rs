@@ -51,6 +51,14 @@ pub trait Observer {
     fn observes(&self) -> bool {
         true
     }
+
+    /// Called every [`crate::integrate::POLL_STEPS`] integration steps with the steps the
+    /// run has taken, between samples too (whatever `observes` says): `Break` cancels the
+    /// run there. This is how a step budget or a cancel reaches a run whose samples are far
+    /// apart; it must be cheap.
+    fn on_steps(&mut self, _steps: u64) -> ControlFlow<()> {
+        ControlFlow::Continue(())
+    }
 }
 
 impl Observer for () {
@@ -641,12 +649,14 @@ impl<'a> Runner<'a> {
             self.grid.dt = dt_out;
             self.grid.next = self.rec.next_sample;
             self.grid.until = self.t_end;
-            let adv = self.integ.advance(
+            let observer = &mut *self.observer;
+            let adv = self.integ.advance_polled(
                 &phase,
                 &mut self.t,
                 &mut self.y,
                 target,
                 dense.then_some(&mut self.grid),
+                &mut |steps| observer.on_steps(steps),
             )?;
             let mut taken = std::mem::take(&mut self.grid.taken);
             for (ts, ys) in taken.drain(..) {

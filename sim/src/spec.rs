@@ -263,8 +263,10 @@ pub struct FrictionPair {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(tag = "model", rename_all = "snake_case", deny_unknown_fields)]
 pub enum FrictionSpec {
+    // A struct variant with no fields, not a unit variant: serde's internally tagged unit
+    // variants take any other member silently, out of `deny_unknown_fields`' reach.
     /// Frictionless contact.
-    None,
+    None {},
     /// Coulomb with a true stick state; break-away at mu_static N.
     Coulomb {
         /// Kinetic coefficient [-].
@@ -332,7 +334,7 @@ impl FrictionSpec {
     /// Kinetic and static coefficients (mu, mu_static); (0, 0) for `none`.
     pub fn coefficients(&self) -> (f64, f64) {
         match *self {
-            FrictionSpec::None => (0.0, 0.0),
+            FrictionSpec::None {} => (0.0, 0.0),
             FrictionSpec::Coulomb { mu, mu_static }
             | FrictionSpec::Stribeck { mu, mu_static, .. }
             | FrictionSpec::Lugre { mu, mu_static, .. } => (mu, mu_static.unwrap_or(mu)),
@@ -342,7 +344,7 @@ impl FrictionSpec {
     /// Name of the model as written in the spec.
     pub fn model_name(&self) -> &'static str {
         match self {
-            FrictionSpec::None => "none",
+            FrictionSpec::None {} => "none",
             FrictionSpec::Coulomb { .. } => "coulomb",
             FrictionSpec::Stribeck { .. } => "stribeck",
             FrictionSpec::Lugre { .. } => "lugre",
@@ -351,7 +353,7 @@ impl FrictionSpec {
 
     pub fn normalize(&mut self, path: &str) -> Result<()> {
         match self {
-            FrictionSpec::None => {}
+            FrictionSpec::None {} => {}
             FrictionSpec::Coulomb { mu, mu_static } => {
                 bounds::check(format_args!("{path}.mu"), *mu, bounds::FRICTION_COEFFICIENT)?;
                 let s = *mu_static.get_or_insert(*mu);

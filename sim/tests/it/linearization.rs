@@ -200,7 +200,7 @@ fn jacobians_match_central_differences_at_moving_points() {
 /// pair is not controllable: rank 2 of 4 ([B, AB] span it, A^2 B = 0).
 #[test]
 fn frictionless_capsule_is_not_controllable() {
-    let l = linearize(&spec(FrictionSpec::None, FrictionSpec::None));
+    let l = linearize(&spec(FrictionSpec::None {}, FrictionSpec::None {}));
     assert_eq!(l.controllability_rank, 2);
     assert!(!l.controllable);
 }

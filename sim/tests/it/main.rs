@@ -15,6 +15,7 @@ mod layers;
 mod linear;
 mod linearization;
 mod planning;
+mod polling;
 mod profiles;
 mod rigs;
 mod sampled;

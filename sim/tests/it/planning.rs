@@ -83,7 +83,7 @@ fn the_inner_friction_does_not_move_the_shell_under_an_ideal_drive() {
         mu_static: None,
     };
     let acc = vec![2.5, 21.0, 21.0, 2.5];
-    let free = cycle(FrictionSpec::None, acc.clone(), None);
+    let free = cycle(FrictionSpec::None {}, acc.clone(), None);
     let inner_fc = 0.2 * triangle.plant.inner_mass * 9.81;
     for inner in [stiff, coulomb] {
         let r = cycle(inner, acc.clone(), None);

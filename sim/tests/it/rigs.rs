@@ -285,7 +285,7 @@ fn frictionless_centre_of_mass_is_fixed_through_impacts() {
         DesignKind::Thesis,
     );
     blk.cycles = 3;
-    let mut job = motion_job(p, FrictionSpec::None, coulomb(0.2), vec![blk]);
+    let mut job = motion_job(p, FrictionSpec::None {}, coulomb(0.2), vec![blk]);
     job.integrator.output_dt = 1e-4;
     let r = simulate::simulate(&job).unwrap();
     assert!(

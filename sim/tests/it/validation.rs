@@ -117,6 +117,16 @@ fn every_field_is_validated() {
         "friction.ground.sigma0",
         "unknown field `sigma0`",
     );
+    // A frictionless contact refuses members like every other law (serde's unit variants
+    // took them silently).
+    check(
+        set(
+            "/friction/ground",
+            json!({"model": "none", "mu": 0.3, "bogus": 1}),
+        ),
+        "friction.ground.bogus",
+        "unknown field `bogus`",
+    );
     check(
         set("/friction/inner/mu", json!(-1)),
         "friction.inner.mu",
