@@ -36,6 +36,15 @@ pub struct Config {
     /// Most PostgreSQL connections of this replica.
     #[arg(long, env = "CAPSUBOT_DATABASE_CONNECTIONS", default_value_t = 10)]
     pub database_connections: u32,
+    /// Longest wait for a PostgreSQL connection from the pool [s]: while the database is
+    /// down a request answers 503 / UNAVAILABLE (with Retry-After) after this long instead
+    /// of hanging.
+    #[arg(
+        long,
+        env = "CAPSUBOT_DATABASE_ACQUIRE_TIMEOUT_SECONDS",
+        default_value_t = 1.0
+    )]
+    pub database_acquire_timeout_seconds: f64,
     /// Longest PostgreSQL statement [s]; 0 = no limit.
     #[arg(
         long,
@@ -90,6 +99,28 @@ pub struct Config {
     /// capped by the file-descriptor limit (less a reserve of 128).
     #[arg(long, env = "CAPSUBOT_MAX_CONNECTIONS", default_value_t = 4096)]
     pub max_connections: usize,
+    /// Most open connections from one client address (IPv4 address or IPv6 address; behind
+    /// a reverse proxy every client is the proxy: raise it there). Beyond it that client's
+    /// new connections are closed at once, and the others are still served.
+    #[arg(
+        long,
+        env = "CAPSUBOT_MAX_CONNECTIONS_PER_CLIENT",
+        default_value_t = 256
+    )]
+    pub max_connections_per_client: usize,
+    /// Time a request body gets beyond what its length needs at --body-min-rate [s]: the
+    /// whole body must arrive within this plus length / rate of its headers, or the request
+    /// answers 408 and its connection closes.
+    #[arg(long, env = "CAPSUBOT_BODY_TIMEOUT_SECONDS", default_value_t = 10.0)]
+    pub body_timeout_seconds: f64,
+    /// Slowest rate a request body may arrive at [bytes/s] (see --body-timeout-seconds).
+    #[arg(long, env = "CAPSUBOT_BODY_MIN_RATE", default_value_t = 65_536, value_parser = clap::value_parser!(u64).range(1..))]
+    pub body_min_rate: u64,
+    /// A second address serving only /healthz, /readyz and /metrics, with no per-client
+    /// limit and connections of its own: probes are answered while clients hold every
+    /// connection of --listen. Unset: the probes are served on --listen only.
+    #[arg(long, env = "CAPSUBOT_PROBE_LISTEN")]
+    pub probe_listen: Option<SocketAddr>,
     /// Lease of a running job [s]; a job whose lease expires (a crashed server) is queued again.
     #[arg(long, env = "CAPSUBOT_LEASE_SECONDS", default_value_t = 15.0)]
     pub lease_seconds: f64,
@@ -163,7 +194,9 @@ impl Config {
         crate::store::PoolOptions {
             max_connections: self.database_connections,
             statement_timeout_ms: (self.statement_timeout_seconds.max(0.0) * 1e3) as u64,
-            acquire_timeout: Duration::from_secs(10),
+            acquire_timeout: Duration::from_secs_f64(
+                self.database_acquire_timeout_seconds.clamp(0.05, 600.0),
+            ),
         }
     }
 
@@ -173,6 +206,14 @@ impl Config {
 
     pub fn idle_timeout(&self) -> Duration {
         Duration::from_secs_f64(self.idle_timeout_seconds.max(0.1))
+    }
+
+    pub fn body_time(&self) -> crate::body::BodyTime {
+        crate::body::BodyTime {
+            timeout: Duration::from_secs_f64(self.body_timeout_seconds.clamp(0.1, 3600.0)),
+            min_rate: self.body_min_rate,
+            limit: self.body_limit,
+        }
     }
 
     pub fn http2_keepalive(&self) -> Duration {

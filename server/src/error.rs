@@ -23,6 +23,14 @@ pub enum ApiError {
     Conflict(String),
     #[error("the server is shutting down")]
     Unavailable,
+    /// The store refused a write for want of space (SQLITE_FULL, PostgreSQL `disk_full`):
+    /// nothing was stored; worth a retry once space is freed.
+    #[error("the store is out of space: {0}")]
+    StorageFull(String),
+    /// The store did not answer in time or refused the connection (an outage, a restart):
+    /// nothing was read or written; worth a retry.
+    #[error("the store is unreachable: {0}")]
+    StoreUnavailable(String),
     #[error("internal error: {0}")]
     Internal(String),
     /// An internal failure that would repeat with the same input (a result too large for the
@@ -47,15 +55,37 @@ impl From<SimError> for ApiError {
 
 impl From<sqlx::Error> for ApiError {
     fn from(e: sqlx::Error) -> Self {
-        // SQLITE_TOOBIG (18), PostgreSQL program_limit_exceeded (54000): too large to store.
-        let too_big = e
-            .as_database_error()
-            .and_then(|d| d.code())
-            .is_some_and(|c| c == "18" || c == "54000");
-        if too_big {
-            ApiError::Deterministic(format!("database: {e}"))
-        } else {
-            ApiError::Internal(format!("database: {e}"))
+        let code = e.as_database_error().and_then(|d| d.code());
+        let code = code.as_deref().unwrap_or("");
+        // SQLite's codes are its extended result codes, at most four digits (the primary code
+        // in the low byte); PostgreSQL's are five-character SQLSTATEs.
+        let sqlite_primary = (code.len() < 5)
+            .then(|| code.parse::<i32>().ok())
+            .flatten()
+            .map(|c| c & 0xff);
+        match (&e, sqlite_primary) {
+            // SQLITE_FULL (13), PostgreSQL disk_full (53100).
+            (_, Some(13)) => ApiError::StorageFull(format!("database: {e}")),
+            _ if code == "53100" => ApiError::StorageFull(format!("database: {e}")),
+            // SQLITE_TOOBIG (18), PostgreSQL program_limit_exceeded (54000): too large to
+            // store, whatever the space.
+            (_, Some(18)) => ApiError::Deterministic(format!("database: {e}")),
+            _ if code == "54000" => ApiError::Deterministic(format!("database: {e}")),
+            // No connection within the acquire timeout, a connection that broke, a server
+            // that is starting or shutting down (57P01-57P03) or a lost connection (08*).
+            (
+                sqlx::Error::PoolTimedOut
+                | sqlx::Error::PoolClosed
+                | sqlx::Error::Io(_)
+                | sqlx::Error::Tls(_)
+                | sqlx::Error::Protocol(_)
+                | sqlx::Error::WorkerCrashed,
+                _,
+            ) => ApiError::StoreUnavailable(format!("database: {e}")),
+            _ if code.starts_with("57P") || code.starts_with("08") => {
+                ApiError::StoreUnavailable(format!("database: {e}"))
+            }
+            _ => ApiError::Internal(format!("database: {e}")),
         }
     }
 }
@@ -74,6 +104,15 @@ impl ApiError {
         }
     }
 
+    /// True when the store could not take or answer the statement (out of space,
+    /// unreachable): the same statement is worth another try later.
+    pub fn is_store_fault(&self) -> bool {
+        matches!(
+            self,
+            ApiError::StorageFull(_) | ApiError::StoreUnavailable(_)
+        )
+    }
+
     /// True when the same work would fail the same way again.
     pub fn is_deterministic(&self) -> bool {
         matches!(
@@ -90,6 +129,8 @@ impl ApiError {
             ApiError::Unauthenticated => Problem::Unauthenticated,
             ApiError::Conflict(_) => Problem::Conflict,
             ApiError::Unavailable => Problem::Unavailable,
+            ApiError::StorageFull(_) => Problem::InsufficientStorage,
+            ApiError::StoreUnavailable(_) => Problem::StoreUnavailable,
             ApiError::Internal(_) | ApiError::Deterministic(_) => Problem::Internal,
             ApiError::UnsupportedMediaType(_) => Problem::UnsupportedMediaType,
         }
@@ -103,13 +144,27 @@ impl ApiError {
     pub(crate) fn public_message(&self) -> String {
         match self {
             ApiError::Internal(_) | ApiError::Deterministic(_) => "internal error".to_string(),
+            ApiError::StorageFull(_) => {
+                "the store is out of space: nothing was stored; retry once space is freed"
+                    .to_string()
+            }
+            ApiError::StoreUnavailable(_) => {
+                "the store (database) is unreachable: nothing was read or stored; retry later"
+                    .to_string()
+            }
             other => other.to_string(),
         }
     }
 
     pub(crate) fn log(&self) {
-        if let ApiError::Internal(msg) | ApiError::Deterministic(msg) = self {
-            tracing::error!(error = %msg, "request failed");
+        match self {
+            ApiError::Internal(msg) | ApiError::Deterministic(msg) => {
+                tracing::error!(error = %msg, "request failed")
+            }
+            ApiError::StorageFull(msg) | ApiError::StoreUnavailable(msg) => {
+                tracing::warn!(error = %msg, "request failed: the store")
+            }
+            _ => {}
         }
     }
 }
@@ -135,10 +190,10 @@ impl ApiError {
                 tonic::Code::InvalidArgument
             }
             ApiError::NotFound(_) => tonic::Code::NotFound,
-            ApiError::QueueFull { .. } => tonic::Code::ResourceExhausted,
+            ApiError::QueueFull { .. } | ApiError::StorageFull(_) => tonic::Code::ResourceExhausted,
             ApiError::Unauthenticated => tonic::Code::Unauthenticated,
             ApiError::Conflict(_) => tonic::Code::FailedPrecondition,
-            ApiError::Unavailable => tonic::Code::Unavailable,
+            ApiError::Unavailable | ApiError::StoreUnavailable(_) => tonic::Code::Unavailable,
             ApiError::Internal(_) | ApiError::Deterministic(_) => tonic::Code::Internal,
         }
     }
@@ -152,7 +207,10 @@ impl IntoResponse for ApiError {
             ApiError::Unauthenticated => {
                 headers.insert(header::WWW_AUTHENTICATE, HeaderValue::from_static("Bearer"));
             }
-            ApiError::QueueFull { .. } | ApiError::Unavailable => {
+            ApiError::QueueFull { .. }
+            | ApiError::Unavailable
+            | ApiError::StorageFull(_)
+            | ApiError::StoreUnavailable(_) => {
                 headers.insert(
                     header::RETRY_AFTER,
                     HeaderValue::from(RETRY_AFTER.as_secs()),
@@ -190,10 +248,13 @@ pub enum Problem {
     QueueFull,
     Internal,
     Unavailable,
+    InsufficientStorage,
+    StoreUnavailable,
+    RequestTimeout,
 }
 
 impl Problem {
-    pub const ALL: [Problem; 10] = [
+    pub const ALL: [Problem; 13] = [
         Problem::InvalidArgument,
         Problem::Unauthenticated,
         Problem::NotFound,
@@ -204,6 +265,9 @@ impl Problem {
         Problem::QueueFull,
         Problem::Internal,
         Problem::Unavailable,
+        Problem::InsufficientStorage,
+        Problem::StoreUnavailable,
+        Problem::RequestTimeout,
     ];
 
     /// The last path segment of the problem's `type` URL.
@@ -219,6 +283,9 @@ impl Problem {
             Problem::QueueFull => "queue-full",
             Problem::Internal => "internal",
             Problem::Unavailable => "unavailable",
+            Problem::InsufficientStorage => "insufficient-storage",
+            Problem::StoreUnavailable => "store-unavailable",
+            Problem::RequestTimeout => "request-timeout",
         }
     }
 
@@ -243,6 +310,9 @@ impl Problem {
             Problem::QueueFull => "Queue full",
             Problem::Internal => "Internal error",
             Problem::Unavailable => "Unavailable",
+            Problem::InsufficientStorage => "Insufficient storage",
+            Problem::StoreUnavailable => "Store unavailable",
+            Problem::RequestTimeout => "Request timeout",
         }
     }
 
@@ -258,6 +328,9 @@ impl Problem {
             Problem::QueueFull => StatusCode::TOO_MANY_REQUESTS,
             Problem::Internal => StatusCode::INTERNAL_SERVER_ERROR,
             Problem::Unavailable => StatusCode::SERVICE_UNAVAILABLE,
+            Problem::InsufficientStorage => StatusCode::INSUFFICIENT_STORAGE,
+            Problem::StoreUnavailable => StatusCode::SERVICE_UNAVAILABLE,
+            Problem::RequestTimeout => StatusCode::REQUEST_TIMEOUT,
         }
     }
 
@@ -294,6 +367,22 @@ impl Problem {
             }
             Problem::Unavailable => {
                 "The server is shutting down or not ready; retry (another replica may answer)."
+            }
+            Problem::InsufficientStorage => {
+                "The store refused the write for want of disk space. Nothing was stored and no id \
+                 was given out; `/readyz` answers 503 until a write succeeds again. Retry after \
+                 the `Retry-After` seconds, once the operator has freed space."
+            }
+            Problem::StoreUnavailable => {
+                "The database did not answer within the store's acquire timeout \
+                 (`--database-acquire-timeout-seconds`) or refused the connection. Nothing was \
+                 read or stored. Retry after the `Retry-After` seconds; the server reconnects by \
+                 itself."
+            }
+            Problem::RequestTimeout => {
+                "The request body did not arrive in time: every body must be whole within \
+                 `--body-timeout-seconds` plus its length at `--body-min-rate` bytes per second \
+                 after its headers. Nothing was stored; the connection is closed."
             }
         }
     }
@@ -341,7 +430,10 @@ impl From<ApiError> for tonic::Status {
             ApiError::InvalidArgument { field, reason } => {
                 details.add_bad_request_violation(field.clone(), reason.clone());
             }
-            ApiError::QueueFull { .. } | ApiError::Unavailable => {
+            ApiError::QueueFull { .. }
+            | ApiError::Unavailable
+            | ApiError::StorageFull(_)
+            | ApiError::StoreUnavailable(_) => {
                 details.set_retry_info(Some(RETRY_AFTER));
             }
             _ => {}

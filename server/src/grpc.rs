@@ -528,3 +528,26 @@ pub(crate) async fn count_call(
     state.metrics.grpc_request(&method, code, start.elapsed());
     resp
 }
+
+/// With --auth-reads, server reflection (which describes the whole API) needs the token as
+/// `/openapi.json` does; health checking stays open, like `/healthz`.
+pub(crate) async fn guard_reflection(
+    axum::extract::State(state): axum::extract::State<AppState>,
+    req: axum::extract::Request,
+    next: axum::middleware::Next,
+) -> axum::response::Response {
+    if state.config.auth_reads
+        && req.uri().path().starts_with("/grpc.reflection.")
+        && let Some(token) = &state.config.auth_token
+    {
+        let value = req
+            .headers()
+            .get(axum::http::header::AUTHORIZATION)
+            .and_then(|v| v.to_str().ok());
+        if !crate::service::bearer_matches(value, token) {
+            let status: Status = ApiError::Unauthenticated.into();
+            return status.into_http();
+        }
+    }
+    next.run(req).await
+}

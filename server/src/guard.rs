@@ -15,8 +15,17 @@ use sha2::{Digest, Sha256};
 use crate::error::ApiError;
 use crate::service::{AppState, bearer_matches};
 
-/// Name of the dashboard's session cookie (holds the token; HttpOnly, SameSite=Strict).
-pub const COOKIE: &str = "capsubot_token";
+/// Name of the dashboard's session cookie (HttpOnly, SameSite=Strict): a signed session
+/// (`expiry.nonce.mac`), never the token itself.
+pub const COOKIE: &str = "capsubot_session";
+
+/// How long a dashboard session lasts after sign-in.
+pub const SESSION: std::time::Duration = std::time::Duration::from_secs(12 * 3600);
+
+/// Wrong tokens one client address may send to `/login` in [`LOGIN_WINDOW`]; beyond them it
+/// gets 429 with Retry-After until the window ends.
+pub const LOGIN_ATTEMPTS: u32 = 10;
+pub const LOGIN_WINDOW: std::time::Duration = std::time::Duration::from_secs(60);
 
 /// Paths that never need a token: probes, and the page that asks for it. /metrics stays open
 /// for scrapers (it shows counts, never specs or results).
@@ -64,18 +73,126 @@ pub fn bearer_ok(headers: &HeaderMap, token: &str) -> bool {
 }
 
 fn cookie_ok(headers: &HeaderMap, token: &str) -> bool {
+    let now = crate::store::now_ms();
     headers
         .get_all(header::COOKIE)
         .iter()
         .filter_map(|v| v.to_str().ok())
         .flat_map(|v| v.split(';'))
         .filter_map(|kv| kv.trim().split_once('='))
-        .any(|(k, v)| k == COOKIE && bearer_matches(Some(&format!("Bearer {v}")), token))
+        .any(|(k, v)| k == COOKIE && session_valid(v, token, now))
+}
+
+/// A session for the dashboard: `expiry.nonce.mac`, the expiry in unix ms and the mac an
+/// HMAC-SHA256 of `expiry.nonce` under a key derived from the token. Signed, not stored, so
+/// every replica that has the token accepts it, a new token ends every session, and the
+/// cookie never holds the token.
+fn new_session(token: &str, now_ms: i64) -> String {
+    let expiry = now_ms + SESSION.as_millis() as i64;
+    let nonce = uuid::Uuid::now_v7().simple().to_string();
+    let signed = format!("{expiry}.{nonce}");
+    let mac = hex(&session_mac(token, &signed));
+    format!("{signed}.{mac}")
+}
+
+fn session_valid(cookie: &str, token: &str, now_ms: i64) -> bool {
+    let Some((signed, mac)) = cookie.rsplit_once('.') else {
+        return false;
+    };
+    let Some(expiry) = signed
+        .split_once('.')
+        .and_then(|(e, _)| e.parse::<i64>().ok())
+    else {
+        return false;
+    };
+    let expected = hex(&session_mac(token, signed));
+    expiry > now_ms
+        && expected.len() == mac.len()
+        && expected
+            .bytes()
+            .zip(mac.bytes())
+            .fold(0u8, |acc, (x, y)| acc | (x ^ y))
+            == 0
+}
+
+/// The session MAC of `message`: HMAC-SHA256 under a key derived from the token.
+fn session_mac(token: &str, message: &str) -> [u8; 32] {
+    let key: [u8; 32] = Sha256::digest(format!("capsubot session key\0{token}")).into();
+    hmac_sha256(&key, message.as_bytes())
+}
+
+/// HMAC-SHA256 (RFC 2104) with a key of at most one block (64 bytes).
+fn hmac_sha256(key: &[u8], message: &[u8]) -> [u8; 32] {
+    debug_assert!(key.len() <= 64);
+    let pad = |byte: u8| {
+        let mut block = [byte; 64];
+        for (b, k) in block.iter_mut().zip(key) {
+            *b ^= k;
+        }
+        block
+    };
+    let inner = Sha256::new()
+        .chain_update(pad(0x36))
+        .chain_update(message)
+        .finalize();
+    Sha256::new()
+        .chain_update(pad(0x5c))
+        .chain_update(inner)
+        .finalize()
+        .into()
+}
+
+fn hex(bytes: &[u8]) -> String {
+    bytes.iter().map(|b| format!("{b:02x}")).collect()
+}
+
+/// Wrong sign-ins by client address, in fixed windows of [`LOGIN_WINDOW`].
+#[derive(Debug, Default)]
+pub struct Logins(
+    std::sync::Mutex<std::collections::HashMap<std::net::IpAddr, (std::time::Instant, u32)>>,
+);
+
+impl Logins {
+    /// Seconds until `ip` may try again, when it used up its attempts.
+    fn refused(&self, ip: std::net::IpAddr) -> Option<u64> {
+        let map = self.0.lock().expect("logins lock");
+        let (start, failures) = map.get(&ip)?;
+        let left = LOGIN_WINDOW.saturating_sub(start.elapsed());
+        (*failures >= LOGIN_ATTEMPTS && !left.is_zero()).then(|| left.as_secs().max(1))
+    }
+
+    fn failed(&self, ip: std::net::IpAddr) {
+        let mut map = self.0.lock().expect("logins lock");
+        // Forget finished windows, so the map holds only recent offenders.
+        map.retain(|_, (start, _)| start.elapsed() < LOGIN_WINDOW);
+        let entry = map.entry(ip).or_insert((std::time::Instant::now(), 0));
+        entry.1 += 1;
+    }
+}
+
+/// The paths that take a JSON POST (`/v1/jobs/{id}/cancel` with any one id segment): the
+/// content type is checked on these only, so that a POST to any other path answers 404 or
+/// 405 as routed, not 415 (`http::tests` holds this list to the routes).
+pub(crate) fn takes_json_post(path: &str) -> bool {
+    const EXACT: [&str; 7] = [
+        "/v1/jobs",
+        "/v1/jobs:batch",
+        "/v1/fits",
+        "/v1/design",
+        "/v1/databases",
+        "/v1/database",
+        "/v1/linearize",
+    ];
+    EXACT.contains(&path)
+        || path
+            .strip_prefix("/v1/jobs/")
+            .and_then(|rest| rest.strip_suffix("/cancel"))
+            .is_some_and(|id| !id.is_empty() && !id.contains('/'))
 }
 
 /// POSTs to the API must declare `application/json` (parameters such as charset allowed).
 pub async fn json_only(req: Request, next: Next) -> Response {
-    if req.method() == Method::POST && req.uri().path().starts_with("/v1/") {
+    if req.method() == Method::POST && takes_json_post(req.uri().path()) {
         let ct = req
             .headers()
             .get(header::CONTENT_TYPE)
@@ -136,27 +253,93 @@ pub struct LoginForm {
     token: String,
 }
 
-/// Checks the token and keeps it in an HttpOnly, SameSite=Strict cookie.
+/// Checks the token and opens a session: a signed, expiring cookie (HttpOnly,
+/// SameSite=Strict) that opens reads. At most [`LOGIN_ATTEMPTS`] wrong tokens a client
+/// address per [`LOGIN_WINDOW`]; then 429 with Retry-After.
 pub async fn login(
     State(state): State<AppState>,
+    peer: Option<axum::Extension<axum::extract::ConnectInfo<std::net::SocketAddr>>>,
     axum::Form(form): axum::Form<LoginForm>,
 ) -> Response {
-    let ok = state
-        .config
-        .auth_token
-        .as_deref()
-        .is_some_and(|t| bearer_matches(Some(&format!("Bearer {}", form.token)), t));
-    if !ok || !form.token.bytes().all(|b| b.is_ascii_graphic()) {
+    // The listener records the peer; a server without one (an in-process router) counts
+    // every attempt under one address.
+    let ip = peer.map_or(std::net::IpAddr::from([0, 0, 0, 0]), |p| p.0.0.ip());
+    if let Some(secs) = state.logins.refused(ip) {
+        let mut resp = (
+            StatusCode::TOO_MANY_REQUESTS,
+            crate::dashboard::login_form(Some("too many wrong tokens: wait a minute")),
+        )
+            .into_response();
+        resp.headers_mut()
+            .insert(header::RETRY_AFTER, HeaderValue::from(secs));
+        return resp;
+    }
+    let token = state.config.auth_token.as_deref();
+    let ok = token.is_some_and(|t| bearer_matches(Some(&format!("Bearer {}", form.token)), t));
+    let Some(token) = token.filter(|_| ok) else {
+        state.logins.failed(ip);
         return (
             StatusCode::UNAUTHORIZED,
             crate::dashboard::login_form(Some("wrong token")),
         )
             .into_response();
-    }
-    let cookie = format!("{COOKIE}={}; HttpOnly; SameSite=Strict; Path=/", form.token);
+    };
+    let cookie = format!(
+        "{COOKIE}={}; HttpOnly; SameSite=Strict; Path=/; Max-Age={}",
+        new_session(token, crate::store::now_ms()),
+        SESSION.as_secs()
+    );
     let mut resp = Redirect::to("/").into_response();
     if let Ok(v) = HeaderValue::from_str(&cookie) {
         resp.headers_mut().insert(header::SET_COOKIE, v);
     }
     resp
+}
+
+#[cfg(test)]
+mod tests {
+    use super::{SESSION, hex, hmac_sha256, new_session, session_valid, takes_json_post};
+
+    /// RFC 4231, test case 2.
+    #[test]
+    fn the_mac_is_hmac_sha256() {
+        assert_eq!(
+            hex(&hmac_sha256(b"Jefe", b"what do ya want for nothing?")),
+            "5bdcc146bf60754e6a042426089575c75a003f089d2739839dec58b964ec3843"
+        );
+    }
+
+    #[test]
+    fn sessions_are_signed_expire_and_belong_to_their_token() {
+        let now = 1_800_000_000_000;
+        let s = new_session("s3cret", now);
+        assert!(session_valid(&s, "s3cret", now));
+        assert!(!s.contains("s3cret"));
+        assert!(!session_valid(&s, "other", now), "another token's session");
+        let expiry = now + SESSION.as_millis() as i64;
+        assert!(!session_valid(&s, "s3cret", expiry), "expired");
+        let mut forged = s.clone();
+        forged.replace_range(0..1, "9");
+        assert!(!session_valid(&forged, "s3cret", now), "a changed expiry");
+        assert!(!session_valid("s3cret", "s3cret", now), "the raw token");
+    }
+
+    /// The content-type check covers exactly the documented POST operations under /v1.
+    #[test]
+    fn the_json_posts_are_the_documented_ones() {
+        let doc = crate::openapi::document();
+        for (path, item) in doc["paths"].as_object().unwrap() {
+            let concrete = path.replace("{id}", "0192ab");
+            if !path.starts_with("/v1/") {
+                continue;
+            }
+            assert_eq!(
+                takes_json_post(&concrete),
+                item.get("post").is_some(),
+                "{path}"
+            );
+        }
+        assert!(!takes_json_post("/v1/nowhere"));
+        assert!(!takes_json_post("/v1/jobs/a/b/cancel"));
+    }
 }

@@ -57,6 +57,10 @@ pub fn router(state: AppState) -> Router {
         .merge(crate::dashboard::router())
         .fallback(not_found)
         .layer(DefaultBodyLimit::max(limit))
+        .layer(middleware::from_fn_with_state(
+            limit,
+            crate::body::read_whole,
+        ))
         .layer(middleware::from_fn(problems))
         .layer(middleware::from_fn(crate::guard::json_only))
         .layer(middleware::from_fn_with_state(
@@ -693,26 +697,47 @@ pub(crate) async fn healthz() -> &'static str {
     "ok\n"
 }
 
-/// Readiness: the database answers and the server is not shutting down.
-#[utoipa::path(get, path = "/readyz", tag = "operations", responses((status = 200, description = "ready"), (status = 503, description = "not ready")))]
+/// Readiness: the server is not shutting down, its last write was not refused for want of
+/// space, and the database answers a read within [`READY_PING`]. The body says which.
+#[utoipa::path(get, path = "/readyz", tag = "operations", responses((status = 200, description = "ready"), (status = 503, description = "not ready: shutting down, the store out of space, or the database unreachable")))]
 pub(crate) async fn readyz(State(state): State<AppState>) -> Response {
-    let shutting = state
+    let not_ready = |why: &str| {
+        (
+            StatusCode::SERVICE_UNAVAILABLE,
+            format!("not ready: {why}\n"),
+        )
+            .into_response()
+    };
+    if state
         .shutting_down
-        .load(std::sync::atomic::Ordering::Relaxed);
-    if !shutting && state.store.ping().await {
-        (StatusCode::OK, "ready\n").into_response()
-    } else {
-        (StatusCode::SERVICE_UNAVAILABLE, "not ready\n").into_response()
+        .load(std::sync::atomic::Ordering::Relaxed)
+    {
+        return not_ready("shutting down");
+    }
+    if state.store.health().full() {
+        return not_ready("the store is out of space");
+    }
+    match tokio::time::timeout(READY_PING, state.store.ping()).await {
+        Ok(true) => (StatusCode::OK, "ready\n").into_response(),
+        _ => not_ready("the database does not answer"),
     }
 }
+
+/// Longest `/readyz` waits for the database's answer: a probe must answer within its own
+/// timeout (Kubernetes' default is 1 s) even while the database hangs.
+const READY_PING: std::time::Duration = std::time::Duration::from_millis(800);
 
 /// Prometheus metrics (text exposition format).
 #[utoipa::path(get, path = "/metrics", tag = "operations", responses((status = 200, description = "Jobs by state, queue depth, job durations, integration steps/s")))]
 pub(crate) async fn metrics(State(state): State<AppState>) -> ApiResult<Response> {
-    let counts = state.store.counts_by_state().await?;
+    let counts = tokio::time::timeout(READY_PING, state.store.counts_by_state())
+        .await
+        .ok()
+        .and_then(Result::ok);
     let running = state.running.lock().expect("running lock").len();
     let text = state.metrics.render(
-        &counts,
+        counts.as_deref(),
+        state.store.health().full(),
         state.config.worker_count(),
         running,
         state.idle.count(),

@@ -232,9 +232,17 @@ pub async fn next_event(
     // granularity would delay every event by up to a millisecond.
     let mut check =
         tokio::time::interval_at(tokio::time::Instant::now() + STORE_CHECK, STORE_CHECK);
+    let mut stop = state.stop.clone();
     loop {
         let next = tokio::select! {
             ev = live.recv() => ev,
+            // Shutting down: the watch ends here (a stream closes cleanly, a `?wait` answers
+            // the job as it is) instead of holding the connection until the process exits.
+            _ = async {
+                if stop.wait_for(|s| *s).await.is_err() {
+                    std::future::pending::<()>().await;
+                }
+            } => return None,
             _ = check.tick() => {
                 match state.job_view(id).await {
                     Ok(job) if job.state.is_terminal() => return Some(JobEvent::finished_from(&job)),

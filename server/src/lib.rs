@@ -1,6 +1,7 @@
 //! capsubot-server: the job service around capsubot-sim. HTTP/JSON (axum) and gRPC (tonic)
 //! share one port, routed by content type; jobs are queued in SQLite and run by a worker pool.
 
+mod body;
 mod claims;
 mod columns;
 pub mod config;
@@ -39,6 +40,12 @@ use service::{AppState, STOP_SHUTDOWN, Shared};
 
 /// How often the SQLite write-ahead log is checkpointed (the writer itself never does).
 const CHECKPOINT_EVERY: Duration = Duration::from_millis(500);
+
+/// Connections of the probe listener (`--probe-listen`).
+const PROBE_CONNECTIONS: usize = 64;
+
+/// How often a store that refused a write for want of space is probed with a write.
+const STORE_PROBE_EVERY: Duration = Duration::from_secs(1);
 
 /// A started server: its address, and the handle that stops it.
 #[derive(Debug)]
@@ -102,6 +109,10 @@ pub fn app(state: AppState) -> Router {
         .into_axum_router()
         .layer(axum::middleware::from_fn_with_state(
             state.clone(),
+            grpc::guard_reflection,
+        ))
+        .layer(axum::middleware::from_fn_with_state(
+            state.clone(),
             grpc::count_call,
         ))
         .layer(tower_http::trace::TraceLayer::new_for_grpc());
@@ -135,6 +146,7 @@ pub async fn start(config: Config) -> anyhow::Result<RunningServer> {
     let instance = uuid::Uuid::now_v7().simple().to_string()[20..].to_string();
     // On PostgreSQL the replicas hear of a start and a success from their statements.
     let store = store.notifying_replicas(notify::CHANNEL, &instance);
+    let (stop_tx, stop_rx) = watch::channel(false);
     let state: AppState = Arc::new(Shared {
         store,
         hub: hub::Hub::default(),
@@ -146,15 +158,24 @@ pub async fn start(config: Config) -> anyhow::Result<RunningServer> {
         running: Mutex::new(HashMap::new()),
         build_locks: Mutex::new(HashMap::new()),
         shutting_down: AtomicBool::new(false),
+        logins: guard::Logins::default(),
+        stop: stop_rx.clone(),
         config,
     });
     let listener = tokio::net::TcpListener::bind(state.config.listen).await?;
     let addr = listener.local_addr()?;
+    let probe_listener = match state.config.probe_listen {
+        Some(a) => {
+            let l = tokio::net::TcpListener::bind(a).await?;
+            tracing::info!(addr = %l.local_addr()?, "listening for probes (/healthz, /readyz, /metrics)");
+            Some(l)
+        }
+        None => None,
+    };
     if let Some(f) = &state.config.addr_file {
         std::fs::write(f, addr.to_string())?;
     }
     tracing::info!(%addr, workers, database = %state.config.database, "listening (HTTP and gRPC)");
-    let (stop_tx, stop_rx) = watch::channel(false);
     if let Some(pool) = state.store.postgres() {
         notify::start(&state, pool.clone());
     }
@@ -179,6 +200,24 @@ pub async fn start(config: Config) -> anyhow::Result<RunningServer> {
         })
     };
 
+    // While a write was refused for want of space, probe every second: the first write that
+    // commits makes the server ready again without waiting for a client to try.
+    let probes = {
+        let state = state.clone();
+        tokio::spawn(async move {
+            let mut tick = tokio::time::interval(STORE_PROBE_EVERY);
+            loop {
+                tick.tick().await;
+                if state.store.health().full() {
+                    match state.store.probe_write(&state.instance).await {
+                        Ok(()) => tracing::info!("the store takes writes again: ready"),
+                        Err(e) => tracing::debug!(error = %e, "the store still refuses writes"),
+                    }
+                }
+            }
+        })
+    };
+
     let checkpoints = {
         let state = state.clone();
         tokio::spawn(async move {
@@ -198,6 +237,8 @@ pub async fn start(config: Config) -> anyhow::Result<RunningServer> {
         let mut stop = stop_rx;
         tokio::spawn(async move {
             let limits = listener::Limits {
+                per_client: state.config.max_connections_per_client.max(1),
+                body: state.config.body_time(),
                 header_timeout: state.config.header_timeout(),
                 idle_timeout: state.config.idle_timeout(),
                 http2_keepalive: state.config.http2_keepalive(),
@@ -214,6 +255,22 @@ pub async fn start(config: Config) -> anyhow::Result<RunningServer> {
                 state.clone(),
                 stop.clone(),
             ));
+            // Its own connections and no per-client limit: a prober shares no budget with
+            // the clients of --listen.
+            let probe_serve = probe_listener.map(|l| {
+                let probe_limits = listener::Limits {
+                    per_client: PROBE_CONNECTIONS,
+                    max_connections: PROBE_CONNECTIONS,
+                    ..limits
+                };
+                tokio::spawn(listener::serve(
+                    l,
+                    http::probes(state.clone()),
+                    probe_limits,
+                    state.clone(),
+                    stop.clone(),
+                ))
+            });
             let _ = stop.wait_for(|s| *s).await;
             state.shutting_down.store(true, Ordering::SeqCst);
             tracing::info!("shutting down: no new jobs; waiting for running jobs");
@@ -240,8 +297,12 @@ pub async fn start(config: Config) -> anyhow::Result<RunningServer> {
             }
             sweeper.abort();
             checkpoints.abort();
+            probes.abort();
             // Open streams (SSE, WatchJob) would hold the listener: give them a moment.
             let _ = tokio::time::timeout(Duration::from_secs(5), serve).await;
+            if let Some(p) = probe_serve {
+                let _ = tokio::time::timeout(Duration::from_secs(1), p).await;
+            }
             tracing::info!("stopped");
             Ok(())
         })

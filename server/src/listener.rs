@@ -12,6 +12,10 @@
 //!   gracefully (requests in flight finish). SSE keep-alive comments and HTTP/2 pings count
 //!   as traffic, so live streams and answering HTTP/2 peers stay.
 //! - HTTP/2 keep-alive pings; a peer that does not answer is disconnected.
+//! - At most `per_client` connections from one client address: one client (a slowloris
+//!   that reopens what is shed) cannot take the others' connections.
+//! - Every request body has a deadline (crate::body): a body sent a byte at a time cannot
+//!   hold its connection past it.
 
 use std::io;
 use std::pin::Pin;
@@ -37,6 +41,9 @@ use crate::service::AppState;
 #[derive(Debug, Clone, Copy)]
 pub struct Limits {
     pub header_timeout: Duration,
+    /// Most connections of one client address.
+    pub per_client: usize,
+    pub body: crate::body::BodyTime,
     pub idle_timeout: Duration,
     pub http2_keepalive: Duration,
     pub max_connections: usize,
@@ -65,6 +72,7 @@ pub async fn serve(
     mut stop: watch::Receiver<bool>,
 ) {
     let permits = Arc::new(Semaphore::new(limits.max_connections));
+    let clients = Arc::new(Clients::default());
     let (drain_tx, drain_rx) = watch::channel(false);
     let epoch = Instant::now();
     loop {
@@ -72,14 +80,19 @@ pub async fn serve(
             _ = stop.wait_for(|s| *s) => break,
             a = listener.accept() => a,
         };
-        let tcp = match accepted {
-            Ok((tcp, _)) => tcp,
+        let (tcp, peer) = match accepted {
+            Ok(a) => a,
             Err(e) => {
                 // EMFILE and friends: the connection waits in the backlog; try again soon.
                 tracing::warn!(error = %e, "accept failed");
                 tokio::time::sleep(Duration::from_millis(50)).await;
                 continue;
             }
+        };
+        let Some(client) = Clients::enter(&clients, peer.ip(), limits.per_client) else {
+            state.metrics.connections_refused_per_client.inc();
+            drop(tcp);
+            continue;
         };
         let Ok(permit) = permits.clone().try_acquire_owned() else {
             state.metrics.connections_refused.inc();
@@ -91,9 +104,10 @@ pub async fn serve(
         tokio::spawn(async move {
             let metrics = &state.metrics;
             metrics.connections_open.inc();
-            connection(tcp, app, limits, drain, epoch, metrics).await;
+            connection(tcp, peer, app, limits, drain, epoch, metrics).await;
             metrics.connections_open.dec();
             drop(permit);
+            drop(client);
         });
     }
     let _ = drain_tx.send(true);
@@ -105,6 +119,7 @@ pub async fn serve(
 
 async fn connection(
     tcp: TcpStream,
+    peer: std::net::SocketAddr,
     app: Router,
     limits: Limits,
     mut drain: watch::Receiver<bool>,
@@ -121,10 +136,18 @@ async fn connection(
     let served = Arc::new(AtomicBool::new(false));
     let svc = {
         let served = served.clone();
-        hyper::service::service_fn(move |req: hyper::Request<Incoming>| {
+        hyper::service::service_fn(move |mut req: hyper::Request<Incoming>| {
             served.store(true, Ordering::Relaxed);
+            req.extensions_mut()
+                .insert(axum::extract::ConnectInfo(peer));
             let app = app.clone();
-            async move { app.oneshot(req.map(Body::new)).await }
+            let req = if http_body::Body::is_end_stream(req.body()) {
+                req.map(Body::new)
+            } else {
+                let allowed = limits.body.allowed(req.headers());
+                req.map(|b| Body::new(crate::body::Deadline::new(b, allowed)))
+            };
+            async move { app.oneshot(req).await }
         })
     };
     let mut builder = auto::Builder::new(TokioExecutor::new());
@@ -163,6 +186,44 @@ async fn connection(
                     metrics.connections_timed_out.inc();
                     conn.as_mut().graceful_shutdown();
                 }
+            }
+        }
+    }
+}
+
+/// Open connections by client address.
+#[derive(Debug, Default)]
+struct Clients(std::sync::Mutex<std::collections::HashMap<std::net::IpAddr, usize>>);
+
+/// One open connection of a client, counted until dropped.
+struct ClientSlot {
+    clients: Arc<Clients>,
+    ip: std::net::IpAddr,
+}
+
+impl Clients {
+    /// A slot for one more connection of `ip`, or None when it has `limit` already.
+    fn enter(clients: &Arc<Clients>, ip: std::net::IpAddr, limit: usize) -> Option<ClientSlot> {
+        let mut map = clients.0.lock().expect("clients lock");
+        let n = map.entry(ip).or_insert(0);
+        if *n >= limit {
+            return None;
+        }
+        *n += 1;
+        Some(ClientSlot {
+            clients: clients.clone(),
+            ip,
+        })
+    }
+}
+
+impl Drop for ClientSlot {
+    fn drop(&mut self) {
+        let mut map = self.clients.0.lock().expect("clients lock");
+        if let Some(n) = map.get_mut(&self.ip) {
+            *n -= 1;
+            if *n == 0 {
+                map.remove(&self.ip);
             }
         }
     }

@@ -86,9 +86,12 @@ pub struct Metrics {
     pub steps: Counter,
     pub connections_open: Gauge,
     pub connections_refused: Counter,
+    pub connections_refused_per_client: Counter,
     pub connections_timed_out: Counter,
     jobs: Family<StateLabel, Gauge>,
     queue_depth: Gauge,
+    store_up: Gauge,
+    store_full: Gauge,
     workers: Gauge,
     workers_parked: Gauge,
     running_here: Gauge,
@@ -167,6 +170,11 @@ impl Default for Metrics {
             "connections_refused",
             "Connections closed at once because max-connections were open",
         );
+        let connections_refused_per_client = counter(
+            r,
+            "connections_refused_per_client",
+            "Connections closed at once because their client address had max-connections-per-client open",
+        );
         let connections_timed_out = counter(
             r,
             "connections_timed_out",
@@ -175,6 +183,16 @@ impl Default for Metrics {
         let jobs = Family::<StateLabel, Gauge>::default();
         r.register("jobs", "Jobs in the store by state", jobs.clone());
         let queue_depth = gauge(r, "queue_depth", "Queued jobs");
+        let store_up = gauge(
+            r,
+            "store_up",
+            "1 when the database answered this scrape's count of jobs, 0 when it did not (the job gauges then keep their last values)",
+        );
+        let store_full = gauge(
+            r,
+            "store_full",
+            "1 while the store refuses writes for want of space (the last write failed with a full disk)",
+        );
         let workers = gauge(r, "workers", "Simulation workers of this server");
         let workers_parked = gauge(
             r,
@@ -229,9 +247,12 @@ impl Default for Metrics {
             steps,
             connections_open,
             connections_refused,
+            connections_refused_per_client,
             connections_timed_out,
             jobs,
             queue_depth,
+            store_up,
+            store_full,
             workers,
             workers_parked,
             running_here,
@@ -287,14 +308,21 @@ impl Metrics {
     }
 
     /// The exposition; `states` are the job counts by state.
+    /// The exposition. `states` is None when the database did not answer: the job gauges
+    /// keep their last values and `capsubot_store_up` says 0, so a scrape during an outage
+    /// is answered from memory at once.
     pub fn render(
         &self,
-        states: &[(JobState, i64)],
+        states: Option<&[(JobState, i64)]>,
+        store_full: bool,
         workers: usize,
         running_here: usize,
         parked: usize,
     ) -> String {
+        self.store_up.set(i64::from(states.is_some()));
+        self.store_full.set(i64::from(store_full));
         for st in JobState::ALL {
+            let Some(states) = states else { break };
             let n = states.iter().find(|(k, _)| *k == st).map_or(0, |(_, n)| *n);
             self.jobs
                 .get_or_create(&StateLabel { state: st.as_str() })

@@ -32,6 +32,46 @@ pub const STOP_SHUTDOWN: u8 = 3;
 pub const STOP_STEP_LIMIT: u8 = 4;
 pub const STOP_RESULT_LIMIT: u8 = 5;
 
+/// Until when a running job's lease surely holds, by this process's monotonic clock: its
+/// start or its last successful heartbeat, plus the lease, less a tenth of it for the time
+/// between the statement and the reading here. A worker paused past it (SIGSTOP, a long
+/// stall) may have lost the job to another replica, so it publishes no progress until a
+/// heartbeat renews it (or finds the lease gone and stops the run).
+#[derive(Debug)]
+pub struct LeaseClock {
+    epoch: std::time::Instant,
+    /// Milliseconds after `epoch`.
+    until_ms: AtomicU64,
+    /// The lease less a tenth.
+    holds_for: std::time::Duration,
+}
+
+impl LeaseClock {
+    /// A lease taken at `at` for `lease`.
+    pub fn new(at: std::time::Instant, lease: std::time::Duration) -> LeaseClock {
+        let c = LeaseClock {
+            epoch: at,
+            until_ms: AtomicU64::new(0),
+            holds_for: lease.saturating_sub(lease / 10),
+        };
+        c.renewed(at);
+        c
+    }
+
+    /// A heartbeat sent at `sent` extended the lease.
+    pub fn renewed(&self, sent: std::time::Instant) {
+        let until = (sent + self.holds_for).saturating_duration_since(self.epoch);
+        self.until_ms
+            .fetch_max(until.as_millis() as u64, Ordering::Relaxed);
+    }
+
+    /// Whether the lease surely still holds now.
+    pub fn held(&self) -> bool {
+        let now = self.epoch.elapsed().as_millis() as u64;
+        now < self.until_ms.load(Ordering::Relaxed)
+    }
+}
+
 #[derive(Debug)]
 pub struct Shared {
     pub config: Config,
@@ -52,6 +92,10 @@ pub struct Shared {
     /// database build it once (the store's key lock does the same across replicas).
     pub build_locks: Mutex<HashMap<String, Arc<tokio::sync::Mutex<()>>>>,
     pub shutting_down: AtomicBool,
+    /// Wrong `/login` attempts by client address.
+    pub logins: crate::guard::Logins,
+    /// Turns true when the server starts shutting down: watches and `?wait`s end on it.
+    pub stop: tokio::sync::watch::Receiver<bool>,
 }
 
 pub type AppState = Arc<Shared>;
@@ -1059,7 +1103,7 @@ impl Shared {
         self: &Arc<Self>,
         spec: &DatabaseSpec,
         flag: Arc<AtomicU8>,
-        progress_of: Option<&str>,
+        progress_of: Option<(&str, Arc<LeaseClock>)>,
     ) -> ApiResult<(String, bool)> {
         let key = spec.key();
         if let Some(body) = self.store.get_database(&key).await? {
@@ -1084,12 +1128,14 @@ impl Shared {
         let limit = BuildLimit {
             flag,
             steps: AtomicU64::new(0),
+            running: AtomicU64::new(0),
             max_steps: self.config.max_steps,
             rows_done: AtomicU64::new(0),
             rows: footprint::database_rows(&spec.utorque_grid, &spec.contrarium_grid),
-            progress: progress_of.map(|id| BuildProgress {
+            progress: progress_of.map(|(id, lease)| BuildProgress {
                 state: self.clone(),
                 id: id.to_string(),
+                lease,
                 started: std::time::Instant::now(),
                 last: Mutex::new(None),
             }),
@@ -1103,7 +1149,11 @@ impl Shared {
         let db = match db {
             (Ok(db), _) => db,
             (Err(capsubot_sim::SimError::Cancelled { .. }), limit) => {
-                return Err(if limit.steps.load(Ordering::SeqCst) > limit.max_steps {
+                let steps = limit
+                    .steps
+                    .load(Ordering::SeqCst)
+                    .max(limit.running.load(Ordering::SeqCst));
+                return Err(if steps > limit.max_steps {
                     ApiError::invalid(
                         "integrator",
                         format!(
@@ -1152,7 +1202,11 @@ pub fn check_wait(seconds: f64) -> ApiResult<std::time::Duration> {
 /// rows done as the job's progress (at most five times a second).
 struct BuildLimit {
     flag: Arc<AtomicU8>,
+    /// Steps of the rows done.
     steps: AtomicU64,
+    /// Steps reported by the simulated rows as they run (all but each row's last few
+    /// hundred): the budget is checked inside a row too.
+    running: AtomicU64,
     max_steps: u64,
     rows_done: AtomicU64,
     rows: u64,
@@ -1162,13 +1216,16 @@ struct BuildLimit {
 struct BuildProgress {
     state: AppState,
     id: String,
+    lease: Arc<LeaseClock>,
     started: std::time::Instant,
     last: Mutex<Option<std::time::Instant>>,
 }
 
 impl BuildLimit {
     fn report(&self, done: u64, steps: u64) {
-        let Some(p) = &self.progress else { return };
+        let Some(p) = self.progress.as_ref().filter(|p| p.lease.held()) else {
+            return;
+        };
         let now = std::time::Instant::now();
         {
             let mut last = p.last.lock().expect("progress lock");
@@ -1200,6 +1257,15 @@ impl BuildLimit {
 }
 
 impl BuildObserver for BuildLimit {
+    fn on_steps(&self, steps: u64) -> ControlFlow<()> {
+        let total = self.running.fetch_add(steps, Ordering::Relaxed) + steps;
+        if total > self.max_steps || self.flag.load(Ordering::Relaxed) != RUN {
+            ControlFlow::Break(())
+        } else {
+            ControlFlow::Continue(())
+        }
+    }
+
     fn on_row(&self, steps: u64) -> ControlFlow<()> {
         let total = self.steps.fetch_add(steps, Ordering::SeqCst) + steps;
         let done = self.rows_done.fetch_add(1, Ordering::SeqCst) + 1;
@@ -1248,4 +1314,26 @@ pub fn check_idempotency_key(k: &str) -> ApiResult<()> {
         ));
     }
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use std::time::{Duration, Instant};
+
+    use super::LeaseClock;
+
+    #[test]
+    fn a_lease_holds_until_nine_tenths_of_it_after_the_last_renewal() {
+        let lease = Duration::from_secs(10);
+        let now = Instant::now();
+        assert!(LeaseClock::new(now, lease).held());
+        // Taken 9.5 s ago: past nine tenths, it may be another worker's.
+        let stale = LeaseClock::new(now - Duration::from_millis(9500), lease);
+        assert!(!stale.held());
+        // A heartbeat renews it; an older one than the last changes nothing.
+        stale.renewed(Instant::now());
+        assert!(stale.held());
+        stale.renewed(now - Duration::from_secs(60));
+        assert!(stale.held());
+    }
 }

@@ -157,24 +157,46 @@ enum Pools {
 
 /// Runs `$body` with `$w` (the writing connection: SQLite's one writer, held for the body;
 /// a pooled PostgreSQL connection) and `$r` (the reading pool); the body is compiled once
-/// per backend. SQLite's writer is a plain connection behind a mutex, not a pool of one: a
-/// pool checkout and return cost more than the statement itself (measured ~50 us each).
+/// per backend and its outcome told to the store's [`Health`]. SQLite's writer is a plain
+/// connection behind a mutex, not a pool of one: a pool checkout and return cost more than
+/// the statement itself (measured ~50 us each).
+///
+/// A statement that writes is read to its end ([`written!`], `execute`, `fetch_all`), never
+/// with `fetch_optional` or `fetch_one`: sqlx's SQLite driver stops stepping a statement at
+/// the first row those ask for, and an autocommit statement commits on its last step, so a
+/// commit that fails (SQLITE_FULL) would go unseen while its row was answered as stored.
 macro_rules! on_pools {
-    ($self:expr, |$w:ident, $r:ident| $body:expr) => {
-        match &$self.pools {
-            Pools::Sqlite { write, read, .. } => {
-                let mut guard = write.lock().await;
-                #[allow(unused_variables)]
-                let ($w, $r) = (&mut *guard, read);
-                $body
-            }
-            Pools::Postgres(pool) => {
-                let mut conn = pool.acquire().await?;
-                #[allow(unused_variables)]
-                let ($w, $r) = (&mut *conn, pool);
-                $body
+    ($self:expr, |$w:ident, $r:ident| $body:expr) => {{
+        let out: ApiResult<_> = async {
+            match &$self.pools {
+                Pools::Sqlite { write, read, .. } => {
+                    let mut guard = write.lock().await;
+                    #[allow(unused_variables)]
+                    let ($w, $r) = (&mut *guard, read);
+                    $body
+                }
+                Pools::Postgres(pool) => {
+                    let mut conn = pool.acquire().await?;
+                    #[allow(unused_variables)]
+                    let ($w, $r) = (&mut *conn, pool);
+                    $body
+                }
             }
         }
+        .await;
+        $self.health.wrote(&out);
+        out
+    }};
+}
+
+/// The first row of a writing statement, read to its end so that its commit's error is seen
+/// (see [`on_pools!`]): `$query` run on `$e`, a `Result<Option<_>, sqlx::Error>`.
+macro_rules! written {
+    ($query:expr, $e:expr) => {
+        $query
+            .fetch_all($e)
+            .await
+            .map(|rows| rows.into_iter().next())
     };
 }
 
@@ -251,7 +273,7 @@ macro_rules! finish_stored_on {
         if let Some((channel, origin)) = notice {
             query = query.bind(channel).bind(origin);
         }
-        query.fetch_optional($e).await.map_err(ApiError::from)
+        written!(query, $e).map_err(ApiError::from)
     }};
 }
 
@@ -423,9 +445,37 @@ pub struct DatabaseInfo {
     pub created_at: i64,
 }
 
+/// Whether the store takes writes, for `/readyz`, the metrics and the write probe: set by a
+/// write refused for want of space, cleared by the next write that commits.
+#[derive(Debug, Default)]
+pub struct Health {
+    full: std::sync::atomic::AtomicBool,
+}
+
+impl Health {
+    fn wrote<T>(&self, out: &ApiResult<T>) {
+        use std::sync::atomic::Ordering::Relaxed;
+        match out {
+            Ok(_) => self.full.store(false, Relaxed),
+            Err(ApiError::StorageFull(_)) => {
+                if !self.full.swap(true, Relaxed) {
+                    tracing::error!("the store is out of space: writes refused, /readyz not ready");
+                }
+            }
+            Err(_) => {}
+        }
+    }
+
+    /// Whether the last write was refused for want of space.
+    pub fn full(&self) -> bool {
+        self.full.load(std::sync::atomic::Ordering::Relaxed)
+    }
+}
+
 #[derive(Debug, Clone)]
 pub struct Store {
     pools: Pools,
+    health: std::sync::Arc<Health>,
     dialect: &'static Dialect,
     /// On PostgreSQL with replicas: the channel and this replica's origin with which the
     /// statements that start or succeed a job notify the others themselves.
@@ -460,7 +510,7 @@ impl Default for PoolOptions {
         PoolOptions {
             max_connections: 10,
             statement_timeout_ms: 30_000,
-            acquire_timeout: Duration::from_secs(10),
+            acquire_timeout: Duration::from_secs(1),
         }
     }
 }
@@ -497,6 +547,7 @@ impl Store {
             sqlx::migrate!("../migrations/postgres").run(&pool).await?;
             return Ok(Store {
                 pools: Pools::Postgres(pool),
+                health: Default::default(),
                 dialect: &POSTGRES,
                 replica_notice: None,
             });
@@ -533,6 +584,7 @@ impl Store {
             .connect_with(opts.read_only(true))
             .await?;
         Ok(Store {
+            health: Default::default(),
             pools: Pools::Sqlite {
                 write,
                 read,
@@ -598,9 +650,37 @@ impl Store {
         Ok((log, copied))
     }
 
+    /// Whether the database answers a read.
     pub async fn ping(&self) -> bool {
         on_reader!(self, |r| {
             sqlx::query("SELECT 1").execute(r).await.is_ok()
+        })
+    }
+
+    /// What the last statements said of the store.
+    pub fn health(&self) -> &Health {
+        &self.health
+    }
+
+    /// Bytes the write probe writes: about a page, so that it needs the space a small job's
+    /// insert needs.
+    const PROBE_BYTES: usize = 4096;
+
+    /// Rewrites this instance's probe row: Ok once the store can commit a write again (it
+    /// clears [`Health::full`]), StorageFull while it cannot.
+    pub async fn probe_write(&self, instance: &str) -> ApiResult<()> {
+        let pad = vec![0u8; Self::PROBE_BYTES];
+        on_pools!(self, |w, r| {
+            sqlx::query(
+                "INSERT INTO write_probes (instance, at, pad) VALUES ($1, $2, $3) \
+                 ON CONFLICT (instance) DO UPDATE SET at = excluded.at, pad = excluded.pad",
+            )
+            .bind(instance)
+            .bind(now_ms())
+            .bind(&pad)
+            .execute(&mut *w)
+            .await?;
+            Ok(())
         })
     }
 
@@ -708,10 +788,12 @@ impl Store {
                      inner_friction, created_at, max_attempts, kind) \
                      VALUES ($1, $2, 'queued', $3, $4, $5, $11, $6, $7, $8, $9, $10) RETURNING {JOB_COLUMNS}"
                 );
-                let row = bind_new_job!(sqlx::query_as::<_, JobRow>(sqlx::AssertSqlSafe(q)), new)
-                    .bind(&new.idempotency_key)
-                    .fetch_one(&mut *tx)
-                    .await?;
+                let row = written!(
+                    bind_new_job!(sqlx::query_as::<_, JobRow>(sqlx::AssertSqlSafe(q)), new)
+                        .bind(&new.idempotency_key),
+                    &mut *tx
+                )?
+                .ok_or_else(|| ApiError::Internal("insert returned no row".into()))?;
                 out.push(Ok((row, false)));
             }
             tx.commit().await?;
@@ -729,12 +811,11 @@ impl Store {
                  SELECT $1, $2, 'queued', $3, $4, $5, NULL, $6, $7, $8, $9, $10 \
                  WHERE (SELECT COUNT(*) FROM jobs WHERE state = 'queued') < $11 RETURNING {JOB_COLUMNS}"
             );
-            Ok::<_, ApiError>(
+            Ok::<_, ApiError>(written!(
                 bind_new_job!(sqlx::query_as::<_, JobRow>(sqlx::AssertSqlSafe(q)), new)
-                    .bind(i64::try_from(queue_limit).unwrap_or(i64::MAX))
-                    .fetch_optional(&mut *w)
-                    .await?,
-            )
+                    .bind(i64::try_from(queue_limit).unwrap_or(i64::MAX)),
+                &mut *w
+            )?)
         })?;
         match row {
             Some(row) => Ok((row, false)),
@@ -800,7 +881,7 @@ impl Store {
             if let Some((channel, origin)) = notice {
                 query = query.bind(channel).bind(origin);
             }
-            Ok::<_, ApiError>(query.fetch_optional(&mut *w).await?)
+            Ok::<_, ApiError>(written!(query, &mut *w)?)
         })?;
         let Some(row) = row else {
             return Err(self.queue_full(queue_limit).await);
@@ -883,7 +964,7 @@ impl Store {
             if let Some((channel, origin)) = notice {
                 query = query.bind(channel).bind(origin);
             }
-            let row = query.fetch_optional(&mut *w).await?;
+            let row = written!(query, &mut *w)?;
             let Some(row) = row else { return Ok(None) };
             use sqlx::{FromRow, Row};
             let job = JobRow::from_row(&row)?;
@@ -1038,19 +1119,24 @@ impl Store {
             return Ok(vec![self.finish_stored(id, owner, stored).await?]);
         }
         let now = now_ms();
-        match &self.pools {
+        let out = match &self.pools {
             Pools::Postgres(pool) => self.finish_group_postgres(pool, now, items).await,
             Pools::Sqlite { write, .. } => {
                 let mut w = write.lock().await;
-                let mut tx = sqlx::Connection::begin(&mut *w).await?;
-                let mut rows = Vec::with_capacity(items.len());
-                for (id, owner, stored) in items {
-                    rows.push(finish_stored_on!(self, &mut *tx, now, id, owner, stored)?);
+                async {
+                    let mut tx = sqlx::Connection::begin(&mut *w).await?;
+                    let mut rows = Vec::with_capacity(items.len());
+                    for (id, owner, stored) in items {
+                        rows.push(finish_stored_on!(self, &mut *tx, now, id, owner, stored)?);
+                    }
+                    tx.commit().await?;
+                    Ok(rows)
                 }
-                tx.commit().await?;
-                Ok(rows)
+                .await
             }
-        }
+        };
+        self.health.wrote(&out);
+        out
     }
 
     /// PostgreSQL's group commit is one statement, not one per item: the items travel as
@@ -1180,13 +1266,14 @@ impl Store {
     ) -> ApiResult<Option<JobRow>> {
         let q = end_running_sql(set, also);
         on_pools!(self, |w, r| {
-            Ok(sqlx::query_as::<_, JobRow>(sqlx::AssertSqlSafe(q))
-                .bind(now_ms())
-                .bind(text)
-                .bind(id)
-                .bind(owner)
-                .fetch_optional(&mut *w)
-                .await?)
+            Ok(written!(
+                sqlx::query_as::<_, JobRow>(sqlx::AssertSqlSafe(q))
+                    .bind(now_ms())
+                    .bind(text)
+                    .bind(id)
+                    .bind(owner),
+                &mut *w
+            )?)
         })
     }
 
@@ -1481,4 +1568,22 @@ fn legacy_document(rest: &str, columns: &str, len: i64, blob: &[u8]) -> ApiResul
     let mut result: SimResult = serde_json::from_str(rest)?;
     result.series = columns::decode(columns, len as usize, blob).map_err(ApiError::Internal)?;
     Ok(serde_json::to_vec(&result)?)
+}
+
+#[cfg(test)]
+mod tests {
+    /// The rule of [`on_pools!`]: a statement on the writer is read to its end, so that a
+    /// commit refused for want of space is seen (sqlx's SQLite driver stops at the first row
+    /// `fetch_optional` and `fetch_one` ask for, before the autocommit).
+    #[test]
+    fn writes_are_read_to_their_end() {
+        let source = include_str!("store.rs");
+        for call in ["fetch_optional", "fetch_one"] {
+            let on_writer = format!(".{call}(&mut *{})", "w");
+            assert!(
+                !source.contains(&on_writer),
+                "a write read with {call}: use written!"
+            );
+        }
+    }
 }

@@ -1,7 +1,7 @@
 //! The worker pool: N async loops claim jobs from the store and run each simulation on a
 //! blocking thread (`spawn_blocking`), so the HTTP/gRPC side stays responsive while every
 //! worker is busy. A heartbeat keeps the lease; cancellation is cooperative, checked by the
-//! simulation's observer at every output sample.
+//! simulation's observer at every output sample and every few hundred integration steps.
 
 use std::ops::ControlFlow;
 use std::sync::Arc;
@@ -19,7 +19,8 @@ use crate::error::ApiError;
 use crate::hub::{JobEvent, ProgressView};
 use crate::job::JobKind;
 use crate::service::{
-    AppState, RUN, STOP_CANCEL, STOP_LEASE_LOST, STOP_RESULT_LIMIT, STOP_SHUTDOWN, STOP_STEP_LIMIT,
+    AppState, LeaseClock, RUN, STOP_CANCEL, STOP_LEASE_LOST, STOP_RESULT_LIMIT, STOP_SHUTDOWN,
+    STOP_STEP_LIMIT,
 };
 use crate::store::{self, Claimed, EncodedResult};
 
@@ -250,11 +251,17 @@ async fn record_successes(
             return;
         }
         Err(e) => {
-            let (claimed, owner, _, secs, span) = &successes[0];
-            let row = settle_store_error(state, owner, claimed, e)
-                .instrument(span.clone())
-                .await;
-            published(state, row, *secs, span, false);
+            let (claimed, owner, stored, secs, span) = &successes[0];
+            let row = if e.is_store_fault() {
+                record_success(state, owner, claimed, stored)
+                    .instrument(span.clone())
+                    .await
+            } else {
+                settle_store_error(state, owner, claimed, e)
+                    .instrument(span.clone())
+                    .await
+            };
+            published_success(state, row, *secs, span);
             return;
         }
     };
@@ -270,13 +277,47 @@ async fn record_success(
     claimed: &Claimed,
     stored: &EncodedResult,
 ) -> Option<store::JobRow> {
-    match state
-        .store
-        .finish_stored(&claimed.job.id, owner, stored)
-        .await
+    let id = claimed.job.id.as_str();
+    match until_stored(state, id, owner, || {
+        state.store.finish_stored(id, owner, stored)
+    })
+    .await
     {
         Ok(row) => row,
         Err(e) => settle_store_error(state, owner, claimed, e).await,
+    }
+}
+
+/// Longest wait between two tries of a finishing write that the store refused.
+const STORE_RETRY_MAX: Duration = Duration::from_secs(5);
+
+/// Runs a finishing write until the store takes it. While the store is full or unreachable
+/// the outcome (a result included) stays in memory and is written again with capped backoff,
+/// the lease heart-beaten meanwhile, so that a job that ran is neither lost nor failed for
+/// the store's trouble; the recorder waiting here also holds the workers back from claiming
+/// more. Gives up only on shutdown (the lease then expires and the job runs again).
+async fn until_stored<T, F, Fut>(
+    state: &AppState,
+    id: &str,
+    owner: &str,
+    mut write: F,
+) -> Result<T, ApiError>
+where
+    F: FnMut() -> Fut,
+    Fut: std::future::Future<Output = Result<T, ApiError>>,
+{
+    let mut wait = Duration::from_millis(250);
+    loop {
+        match write().await {
+            Err(e) if e.is_store_fault() && !state.shutting_down.load(Ordering::Relaxed) => {
+                tracing::warn!(error = %e, retry_in_ms = wait.as_millis() as u64, "the store refused the outcome; it is kept and written again");
+                tokio::time::sleep(wait).await;
+                wait = (wait * 2).min(STORE_RETRY_MAX);
+                let lease_ms = state.config.lease().as_millis() as i64;
+                let _ = state.store.heartbeat(id, owner, lease_ms).await;
+            }
+            other => return other,
+        }
     }
 }
 
@@ -311,12 +352,19 @@ struct JobObserver {
     /// Series columns of the job, and the result limit [bytes].
     columns: u64,
     max_result_bytes: u64,
+    /// No progress is published while the lease may have passed to another worker.
+    lease: Arc<LeaseClock>,
     started: Instant,
     /// When progress was last published (at first: the start).
     last: Instant,
 }
 
 impl Observer for JobObserver {
+    /// Between samples: the step limit and the stop flag, nothing else (cheap).
+    fn on_steps(&mut self, steps: u64) -> ControlFlow<()> {
+        within_budget(&self.flag, steps, self.max_steps)
+    }
+
     fn on_progress(&mut self, p: &Progress) -> ControlFlow<()> {
         if p.steps > self.max_steps {
             raise(&self.flag, STOP_STEP_LIMIT);
@@ -333,7 +381,7 @@ impl Observer for JobObserver {
             return ControlFlow::Break(());
         }
         let now = Instant::now();
-        if now - self.last >= Duration::from_millis(200) {
+        if now - self.last >= Duration::from_millis(200) && self.lease.held() {
             self.last = now;
             let secs = (now - self.started).as_secs_f64();
             self.state.hub.publish(
@@ -396,12 +444,13 @@ async fn run_job(state: &AppState, owner: &str, claimed: Claimed) -> (Claimed, O
     }
     tracing::debug!("started");
     let started = Instant::now();
+    let lease = Arc::new(LeaseClock::new(started, state.config.lease()));
 
     // The lease is kept by a future polled beside the run in this task: no task spawned and
     // aborted per job.
     let outcome = tokio::select! {
-        outcome = execute(state, &id, &claimed, flag.clone(), started) => outcome,
-        never = keep_lease(state, &id, owner, &flag) => match never {},
+        outcome = execute(state, &id, &claimed, flag.clone(), lease.clone(), started) => outcome,
+        never = keep_lease(state, &id, owner, &flag, &lease) => match never {},
     };
     state.running.lock().expect("running lock").remove(&id);
     (claimed, outcome, started.elapsed().as_secs_f64())
@@ -415,18 +464,20 @@ async fn keep_lease(
     id: &str,
     owner: &str,
     flag: &AtomicU8,
+    clock: &LeaseClock,
 ) -> std::convert::Infallible {
     let lease = state.config.lease();
     let mut tick = tokio::time::interval_at(tokio::time::Instant::now() + lease / 3, lease / 3);
     loop {
         tick.tick().await;
+        let sent = Instant::now();
         match state
             .store
             .heartbeat(id, owner, lease.as_millis() as i64)
             .await
         {
             Ok(false) => raise(flag, STOP_LEASE_LOST),
-            Ok(true) => {}
+            Ok(true) => clock.renewed(sent),
             Err(e) => tracing::warn!(error = %e, "heartbeat failed"),
         }
         if let Ok(true) = state.store.cancel_requested(id).await {
@@ -440,14 +491,15 @@ async fn execute(
     id: &str,
     claimed: &Claimed,
     flag: Arc<AtomicU8>,
+    lease: Arc<LeaseClock>,
     started: Instant,
 ) -> Outcome {
     if claimed.job.cancel_requested {
         return Outcome::Cancelled;
     }
     match claimed.job.kind {
-        JobKind::Database => return build_database(state, id, claimed, flag).await,
-        JobKind::Fit => return run_fit(state, id, claimed, flag, started).await,
+        JobKind::Database => return build_database(state, id, claimed, flag, lease).await,
+        JobKind::Fit => return run_fit(state, id, claimed, flag, lease, started).await,
         JobKind::Simulation => {}
     }
     let spec = match JobSpec::from_json(&claimed.spec_json).and_then(JobSpec::normalize) {
@@ -483,6 +535,7 @@ async fn execute(
         max_steps,
         columns: footprint::columns(&spec),
         max_result_bytes,
+        lease,
         started,
         // The first progress tick after 200 ms too: a shorter job reports only its start and
         // end (on PostgreSQL every event is also a NOTIFY to the other replicas).
@@ -515,6 +568,7 @@ async fn run_fit(
     id: &str,
     claimed: &Claimed,
     flag: Arc<AtomicU8>,
+    lease: Arc<LeaseClock>,
     started: Instant,
 ) -> Outcome {
     let spec = match FitSpec::from_json(&claimed.spec_json).and_then(FitSpec::normalize) {
@@ -527,12 +581,15 @@ async fn run_fit(
         id: id.to_string(),
         flag: flag.clone(),
         max_steps,
+        lease,
         started,
         steps: 0,
+        running: std::sync::atomic::AtomicU64::new(0),
     };
     let run = tokio::task::spawn_blocking(move || {
         let r = fit::fit_with(&spec, &mut observer);
-        (r, observer.steps)
+        let running = observer.running.load(Ordering::SeqCst);
+        (r, observer.steps.max(running))
     })
     .await;
     match run {
@@ -578,11 +635,22 @@ struct FitJobObserver {
     id: String,
     flag: Arc<AtomicU8>,
     max_steps: u64,
+    /// No progress is published while the lease may have passed to another worker.
+    lease: Arc<LeaseClock>,
     started: Instant,
+    /// Steps of the simulations of the iterations done.
     steps: u64,
+    /// Steps reported by the trial simulations as they run (all of the fit's, but each
+    /// simulation's last few hundred).
+    running: std::sync::atomic::AtomicU64,
 }
 
 impl FitObserver for FitJobObserver {
+    fn on_steps(&self, steps: u64) -> ControlFlow<()> {
+        let total = self.running.fetch_add(steps, Ordering::Relaxed) + steps;
+        within_budget(&self.flag, total, self.max_steps)
+    }
+
     fn on_iteration(&mut self, p: &FitProgress) -> ControlFlow<()> {
         self.steps = p.steps;
         if p.steps > self.max_steps {
@@ -591,10 +659,12 @@ impl FitObserver for FitJobObserver {
         if self.flag.load(Ordering::SeqCst) != RUN {
             return ControlFlow::Break(());
         }
-        let fraction = f64::from(p.iteration) / f64::from(p.max_iterations.max(1));
-        self.state
-            .hub
-            .publish(&self.id, fit_progress(fraction, p, self.started, p.steps));
+        if self.lease.held() {
+            let fraction = f64::from(p.iteration) / f64::from(p.max_iterations.max(1));
+            self.state
+                .hub
+                .publish(&self.id, fit_progress(fraction, p, self.started, p.steps));
+        }
         ControlFlow::Continue(())
     }
 
@@ -609,12 +679,15 @@ async fn build_database(
     id: &str,
     claimed: &Claimed,
     flag: Arc<AtomicU8>,
+    lease: Arc<LeaseClock>,
 ) -> Outcome {
     let spec = match DatabaseSpec::from_json(&claimed.spec_json).and_then(DatabaseSpec::normalize) {
         Ok(s) => s,
         Err(e) => return Outcome::Failed(format!("stored spec is invalid: {e}")),
     };
-    let built = state.database_for(&spec, flag.clone(), Some(id)).await;
+    let built = state
+        .database_for(&spec, flag.clone(), Some((id, lease)))
+        .await;
     if let Some(stopped) = stopped_by_flag(&flag, 0.0, state.config.max_steps) {
         return stopped;
     }
@@ -636,6 +709,18 @@ async fn build_database(
 /// first reason is the one reported.
 fn raise(flag: &AtomicU8, why: u8) {
     let _ = flag.compare_exchange(RUN, why, Ordering::SeqCst, Ordering::SeqCst);
+}
+
+/// The poll of a run between samples: raises the step limit past `max_steps`, and breaks
+/// once the flag asks to stop for any reason.
+fn within_budget(flag: &AtomicU8, steps: u64, max_steps: u64) -> ControlFlow<()> {
+    if steps > max_steps {
+        raise(flag, STOP_STEP_LIMIT);
+    }
+    if flag.load(Ordering::Relaxed) != RUN {
+        return ControlFlow::Break(());
+    }
+    ControlFlow::Continue(())
 }
 
 /// The outcome a stop flag asks for; None while it says RUN.
@@ -661,8 +746,8 @@ async fn finish(state: &AppState, owner: &str, claimed: &Claimed, outcome: Outco
     let store = &state.store;
     let failed = |msg: String| async move {
         tracing::warn!(error = %msg, "failed");
-        store
-            .finish_failed(id, owner, &msg)
+        let msg = msg.as_str();
+        until_stored(state, id, owner, || store.finish_failed(id, owner, msg))
             .await
             .unwrap_or_else(|e| store_failed(&e))
     };
@@ -675,13 +760,13 @@ async fn finish(state: &AppState, owner: &str, claimed: &Claimed, outcome: Outco
             Ok(stored) => record_success(state, owner, claimed, &stored).await,
             Err(e) => failed(format!("storing the result: {e}")).await,
         },
-        Outcome::Database(summary) => store
-            .finish_database(id, owner, &summary)
-            .await
-            .unwrap_or_else(|e| store_failed(&e)),
+        Outcome::Database(summary) => until_stored(state, id, owner, || {
+            store.finish_database(id, owner, &summary)
+        })
+        .await
+        .unwrap_or_else(|e| store_failed(&e)),
         Outcome::Failed(msg) => failed(msg).await,
-        Outcome::Cancelled => store
-            .finish_cancelled(id, owner)
+        Outcome::Cancelled => until_stored(state, id, owner, || store.finish_cancelled(id, owner))
             .await
             .unwrap_or_else(|e| store_failed(&e)),
         Outcome::Retry(msg) => retry(state, owner, claimed, &msg).await,
@@ -758,10 +843,11 @@ async fn retry(
             .unwrap_or_else(|e| store_failed(&e));
     }
     let backoff_ms = (1000i64 << claimed.job.attempts.clamp(0, 6)).min(60_000);
-    if let Err(e) = state
-        .store
-        .retry_later(id, owner, store::now_ms() + backoff_ms, msg)
-        .await
+    let not_before = store::now_ms() + backoff_ms;
+    if let Err(e) = until_stored(state, id, owner, || {
+        state.store.retry_later(id, owner, not_before, msg)
+    })
+    .await
     {
         store_failed(&e);
     }

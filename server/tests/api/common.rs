@@ -233,3 +233,13 @@ pub fn new_job(n: u32, priority: i64) -> capsubot_server::store::NewJob {
         max_attempts: 3,
     }
 }
+
+/// A server process killed when dropped: a test that panics leaves no process behind.
+pub struct KillOnDrop(pub std::process::Child);
+
+impl Drop for KillOnDrop {
+    fn drop(&mut self) {
+        let _ = self.0.kill();
+        let _ = self.0.wait();
+    }
+}

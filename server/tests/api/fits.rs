@@ -9,7 +9,7 @@ use serde_json::{Value, json};
 use crate::common::*;
 
 /// The shipped fit with its CSV data inline (the server takes no file names).
-fn fit_example() -> Value {
+pub(crate) fn fit_example() -> Value {
     let mut v: Value = serde_json::from_str(&example("fit_friction.json")).unwrap();
     let csv = example("fit_friction.csv");
     let mut lines = csv.lines();

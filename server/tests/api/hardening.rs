@@ -358,7 +358,19 @@ async fn read_authentication_guards_specs_results_and_the_dashboard() {
         cookie.contains("HttpOnly") && cookie.contains("SameSite=Strict"),
         "{cookie}"
     );
+    // A signed session that expires, never the token itself.
+    assert!(cookie.contains("Max-Age=43200"), "{cookie}");
+    assert!(!cookie.contains("s3cret"), "{cookie}");
     let pair = cookie.split(';').next().unwrap().to_string();
+    for forged in ["capsubot_token=s3cret", "capsubot_session=s3cret"] {
+        let r = bare
+            .get(format!("{base}/v1/jobs"))
+            .header("cookie", forged)
+            .send()
+            .await
+            .unwrap();
+        assert_eq!(r.status(), 401, "{forged}");
+    }
     let r = bare
         .get(format!("{base}/"))
         .header("cookie", &pair)
@@ -547,5 +559,85 @@ async fn synchronous_submission_returns_the_finished_job_or_the_queued_one() {
         .unwrap()
         .into_inner();
     assert_eq!(r.job.unwrap().state(), pb::JobState::Succeeded);
+    s.shutdown().await.unwrap();
+}
+
+/// With --auth-reads, gRPC server reflection needs the token (as /openapi.json does);
+/// health checking stays open.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn read_authentication_guards_grpc_reflection() {
+    let s = start_with(|c| {
+        c.auth_token = Some("s3cret".into());
+        c.auth_reads = true;
+    })
+    .await;
+    let base = format!("http://{}", s.addr);
+    let h2 = reqwest::Client::builder()
+        .http2_prior_knowledge()
+        .build()
+        .unwrap();
+    // One empty gRPC message frame: the guard answers before anything is decoded.
+    let call = |path: &str, token: Option<&str>| {
+        let mut r = h2
+            .post(format!("{base}{path}"))
+            .header("content-type", "application/grpc")
+            .header("te", "trailers")
+            .body(vec![0u8, 0, 0, 0, 0]);
+        if let Some(t) = token {
+            r = r.header("authorization", format!("Bearer {t}"));
+        }
+        r.send()
+    };
+    let status = |r: &reqwest::Response| {
+        r.headers()
+            .get("grpc-status")
+            .map(|v| v.to_str().unwrap().to_string())
+    };
+    for version in ["v1", "v1alpha"] {
+        let path = format!("/grpc.reflection.{version}.ServerReflection/ServerReflectionInfo");
+        let r = call(&path, None).await.unwrap();
+        assert_eq!(status(&r).as_deref(), Some("16"), "{path}: UNAUTHENTICATED");
+        let r = call(&path, Some("wrong")).await.unwrap();
+        assert_eq!(status(&r).as_deref(), Some("16"), "{path}: a wrong token");
+        let r = call(&path, Some("s3cret")).await.unwrap();
+        assert_ne!(status(&r).as_deref(), Some("16"), "{path} with the token");
+    }
+    let r = call("/grpc.health.v1.Health/Check", None).await.unwrap();
+    assert_ne!(status(&r).as_deref(), Some("16"), "health stays open");
+    s.shutdown().await.unwrap();
+}
+
+/// `/login` takes at most ten wrong tokens a minute from one address, then answers 429 with
+/// Retry-After (the right token too, until the window ends).
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn wrong_sign_ins_are_limited_per_client_address() {
+    let s = start_with(|c| {
+        c.auth_token = Some("s3cret".into());
+        c.auth_reads = true;
+    })
+    .await;
+    let base = format!("http://{}", s.addr);
+    let client = reqwest::Client::builder()
+        .redirect(reqwest::redirect::Policy::none())
+        .build()
+        .unwrap();
+    let login = |token: &'static str| {
+        client
+            .post(format!("{base}/login"))
+            .form(&[("token", token)])
+            .send()
+    };
+    for _ in 0..capsubot_server::guard::LOGIN_ATTEMPTS {
+        assert_eq!(login("wrong").await.unwrap().status(), 401);
+    }
+    let r = login("wrong").await.unwrap();
+    assert_eq!(r.status(), 429);
+    let retry: u64 = r.headers()["retry-after"]
+        .to_str()
+        .unwrap()
+        .parse()
+        .unwrap();
+    assert!((1..=60).contains(&retry), "{retry}");
+    assert_eq!(login("s3cret").await.unwrap().status(), 429);
     s.shutdown().await.unwrap();
 }

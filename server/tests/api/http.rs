@@ -762,3 +762,26 @@ async fn a_sampled_job_with_sensors_serves_its_readings() {
     assert_eq!(e["field"], "controller.delay", "{e}");
     s.shutdown().await.unwrap();
 }
+
+/// A frictionless contact with members it does not have is refused like any other law, in
+/// every body that takes friction (jobs, linearizations, databases), and nothing is stored.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_frictionless_block_with_unknown_members_is_refused_everywhere() {
+    let s = start().await;
+    let base = format!("http://{}", s.addr);
+    let none = serde_json::json!({"model": "none", "mu": 0.3, "bogus": 1});
+    for (path, example_file) in [
+        ("/v1/jobs", "utorque_forward_cycle.json"),
+        ("/v1/linearize", "linearize_coulomb.json"),
+        ("/v1/databases", "database_coulomb.json"),
+    ] {
+        let mut spec: Value = serde_json::from_str(&example(example_file)).unwrap();
+        spec["friction"]["inner"] = none.clone();
+        let r = post_body(format!("{base}{path}"), spec.to_string()).await;
+        assert_eq!(r.status(), 400, "{path}");
+        let body: Value = r.json().await.unwrap();
+        assert_eq!(body["field"], "friction.inner.bogus", "{path}: {body}");
+    }
+    assert_eq!(job_count(&base).await, 0);
+    s.shutdown().await.unwrap();
+}

@@ -37,7 +37,7 @@ async fn half_open_connections_are_closed_by_the_header_timeout_while_healthz_an
         .arg("-c")
         .arg(format!(
             "ulimit -S -n 1024 && exec {} --listen 127.0.0.1:0 --database {db} --workers 1 \
-             --header-timeout-seconds 2 --addr-file {}",
+             --header-timeout-seconds 2 --max-connections-per-client 4096 --addr-file {}",
             env!("CARGO_BIN_EXE_capsubot-server"),
             addr_file.display()
         ))
@@ -305,5 +305,227 @@ async fn the_server_recovers_when_its_postgres_connections_are_killed() {
     child.kill().unwrap();
     child.wait().unwrap();
     let _ = std::fs::remove_dir_all(&dir);
+    pg.drop_db().await;
+}
+
+/// A free loopback port (bound, then released for the server to bind).
+fn free_port() -> u16 {
+    std::net::TcpListener::bind("127.0.0.1:0")
+        .unwrap()
+        .local_addr()
+        .unwrap()
+        .port()
+}
+
+/// The first bytes the server answers on `s` within `within` (empty: closed or nothing).
+async fn answer_within(s: &mut TcpStream, within: Duration) -> String {
+    let mut buf = vec![0u8; 4096];
+    match tokio::time::timeout(within, s.read(&mut buf)).await {
+        Ok(Ok(n)) => String::from_utf8_lossy(&buf[..n]).into_owned(),
+        _ => String::new(),
+    }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn slow_bodies_are_cut_off_one_client_cannot_hold_every_connection_and_probes_answer() {
+    let (db, dir) = temp_db();
+    let addr_file = dir.join("addr");
+    let probe_port = free_port();
+    let _child = KillOnDrop(spawn_server_with(
+        &db,
+        &addr_file,
+        &[
+            "--max-connections-per-client",
+            "50",
+            "--body-timeout-seconds",
+            "2",
+            "--probe-listen",
+            &format!("127.0.0.1:{probe_port}"),
+        ],
+    ));
+    let base = address(&addr_file).await;
+    let addr = base.trim_start_matches("http://").to_string();
+    let head = "POST /v1/jobs HTTP/1.1\r\nHost: x\r\nContent-Type: application/json\r\nContent-Length: 100000\r\n\r\n";
+    let started = Instant::now();
+    let mut slow = Vec::new();
+    for _ in 0..50 {
+        let mut s = TcpStream::connect(&addr).await.unwrap();
+        s.write_all(head.as_bytes()).await.unwrap();
+        s.write_all(b"{").await.unwrap();
+        slow.push(s);
+    }
+    tokio::time::sleep(Duration::from_millis(200)).await;
+    // The 51st connection of this client is closed at once.
+    let mut extra = TcpStream::connect(&addr).await.unwrap();
+    assert!(closed_within(&mut extra, Duration::from_secs(1)).await);
+    // The probes answer on their own listener meanwhile, every time.
+    let probe = format!("http://127.0.0.1:{probe_port}");
+    for path in ["/healthz", "/readyz", "/metrics"] {
+        let r = reqwest::Client::new()
+            .get(format!("{probe}{path}"))
+            .timeout(Duration::from_secs(2))
+            .send()
+            .await
+            .unwrap();
+        assert_eq!(r.status(), 200, "{path}");
+    }
+    // Each slow body answers 408 by its deadline (2 s + 100000 B at 64 KiB/s), however
+    // often it sends a byte, and its connection closes.
+    let mut answers = Vec::new();
+    for s in &mut slow {
+        let _ = s.write_all(b" ").await;
+        let left = Duration::from_secs(8).saturating_sub(started.elapsed());
+        answers.push(answer_within(s, left).await);
+    }
+    let timed_out = answers
+        .iter()
+        .filter(|a| a.starts_with("HTTP/1.1 408"))
+        .count();
+    assert_eq!(timed_out, 50, "answers: {:?}", &answers[..3]);
+    assert!(
+        answers[0].contains("/problems/request-timeout"),
+        "{}",
+        answers[0]
+    );
+    for s in &mut slow {
+        assert!(closed_within(s, Duration::from_secs(2)).await);
+    }
+    drop(slow);
+    tokio::time::sleep(Duration::from_millis(200)).await;
+    let m = get(format!("{probe}/metrics")).await.text().await.unwrap();
+    assert!(
+        !m.contains("capsubot_connections_refused_per_client_total 0\n"),
+        "{m}"
+    );
+    // The main port serves again once the client let go.
+    assert_eq!(get(format!("{base}/healthz")).await.status(), 200);
+
+    // Expect: 100-continue with a body over the limit: 413 at once, never 100.
+    let mut s = TcpStream::connect(&addr).await.unwrap();
+    s.write_all(
+        b"POST /v1/jobs HTTP/1.1\r\nHost: x\r\nContent-Type: application/json\r\nContent-Length: 999999999\r\nExpect: 100-continue\r\n\r\n",
+    )
+    .await
+    .unwrap();
+    let a = answer_within(&mut s, Duration::from_secs(2)).await;
+    assert!(a.starts_with("HTTP/1.1 413"), "{a}");
+    // A POST to no route is 404, to a route without POST 405: routing comes before the
+    // content-type check.
+    let r = reqwest::Client::new()
+        .post(format!("{base}/v1/nowhere"))
+        .body("x")
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 404);
+    let r = reqwest::Client::new()
+        .post(format!("{base}/v1/schemas/job.json"))
+        .body("x")
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 405);
+}
+
+/// A worker paused past its lease (SIGSTOP) whose job another replica took sends no stale
+/// progress when it resumes: after the new worker's `started`, the watched simulated time
+/// never goes back. PostgreSQL, three real processes (an API replica and two workers).
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_paused_worker_that_lost_its_lease_sends_no_progress() {
+    let Some(pg) = postgres_db().await else {
+        return;
+    };
+    let (_, dir) = temp_db();
+    let file = |n: &str| dir.join(format!("addr-{n}"));
+    let paused = KillOnDrop(spawn_server_with(
+        &pg.url,
+        &file("a"),
+        &[
+            "--role",
+            "worker",
+            "--workers",
+            "1",
+            "--max-steps",
+            "300000000",
+        ],
+    ));
+    let _a = address(&file("a")).await;
+    let _api = KillOnDrop(spawn_server_with(
+        &pg.url,
+        &file("api"),
+        &["--role", "api", "--max-steps", "300000000"],
+    ));
+    let base = address(&file("api")).await;
+    // Ten seconds of work with a sample every millisecond of simulated time.
+    let mut spec: Value = serde_json::from_str(&slow_spec("paused")).unwrap();
+    spec["integrator"]["dt"] = Value::from(1e-7);
+    spec["integrator"]["max_steps"] = Value::from(200_000_000u64);
+    let id = submit_id(&base, &spec.to_string()).await;
+    wait_for(&base, &id, 30.0, |j| j["state"] == "running").await;
+    let events = get(format!("{base}/v1/jobs/{id}/events")).await;
+    let collected = tokio::spawn(async move {
+        use futures::StreamExt;
+        let mut body = events.bytes_stream();
+        let mut text = String::new();
+        let until = Instant::now() + Duration::from_secs(12);
+        while let Ok(Some(Ok(chunk))) =
+            tokio::time::timeout(until.saturating_duration_since(Instant::now()), body.next()).await
+        {
+            text.push_str(&String::from_utf8_lossy(&chunk));
+        }
+        text
+    });
+    tokio::time::sleep(Duration::from_secs(3)).await;
+    let pid = paused.0.id().to_string();
+    let signal = |sig: &str| {
+        assert!(
+            std::process::Command::new("kill")
+                .args([sig, &pid])
+                .status()
+                .unwrap()
+                .success()
+        )
+    };
+    signal("-STOP");
+    // Another worker takes the job once the paused one's 1 s lease has expired.
+    let _b = KillOnDrop(spawn_server_with(
+        &pg.url,
+        &file("b"),
+        &[
+            "--role",
+            "worker",
+            "--workers",
+            "1",
+            "--max-steps",
+            "300000000",
+        ],
+    ));
+    let taken = wait_for(&base, &id, 30.0, |j| {
+        j["attempts"] == 2 && j["state"] == "running"
+    })
+    .await;
+    tokio::time::sleep(Duration::from_millis(300)).await;
+    signal("-CONT");
+    let text = collected.await.unwrap();
+    // Progress after the last `started` (the new worker's) only moves forward.
+    let after = text
+        .rsplit_once("event: started")
+        .map(|(_, rest)| rest)
+        .unwrap_or_else(|| panic!("no started event: {text}"));
+    let times: Vec<f64> = after
+        .split("event: progress")
+        .skip(1)
+        .filter_map(|e| {
+            let data = e.lines().find_map(|l| l.strip_prefix("data: "))?;
+            serde_json::from_str::<Value>(data).ok()?["simulated_time"].as_f64()
+        })
+        .collect();
+    assert!(times.len() >= 3, "too few progress events: {times:?}");
+    for w in times.windows(2) {
+        assert!(
+            w[1] >= w[0],
+            "a stale progress event from the paused worker: {times:?} (taken over: {taken})"
+        );
+    }
     pg.drop_db().await;
 }
