@@ -91,89 +91,287 @@ pub fn write_json(columns: &str, len: usize, blob: &[u8], out: &mut Vec<u8>) -> 
 }
 
 /// Rows of CSV per chunk of [`csv_chunks`].
-const CSV_ROWS_PER_CHUNK: usize = 2048;
+/// Rows of a CSV download read and written at once.
+pub const CSV_ROWS_PER_PART: usize = 8192;
 
-/// The series as CSV, byte for byte what `Series::to_csv` writes, in chunks of a few
-/// thousand rows: a large result is sent while it is written, never held twice.
-pub fn csv_chunks(
-    columns: String,
-    len: usize,
-    blob: Vec<u8>,
-) -> Result<impl Iterator<Item = Vec<u8>> + Send, String> {
-    let n = names(&columns).len();
-    check(n, len, &blob)?;
-    let mut header = columns.into_bytes();
+/// The CSV header of a series with these (comma-separated) columns: `Series::to_csv`'s.
+pub fn csv_header(columns: &str) -> Vec<u8> {
+    let mut header = columns.as_bytes().to_vec();
     header.push(b'\n');
-    let value = move |row: usize, col: usize| {
-        let at = (col * len + row) * 8;
-        f64::from_le_bytes(blob[at..at + 8].try_into().expect("8 bytes"))
-    };
-    let rows = (0..len.div_ceil(CSV_ROWS_PER_CHUNK)).map(move |chunk| {
-        let from = chunk * CSV_ROWS_PER_CHUNK;
-        let to = (from + CSV_ROWS_PER_CHUNK).min(len);
-        let mut out = String::with_capacity((to - from) * n * 12);
-        for i in from..to {
-            for j in 0..n {
-                if j > 0 {
-                    out.push(',');
-                }
-                use std::fmt::Write;
-                let _ = write!(out, "{}", value(i, j));
-            }
-            out.push('\n');
-        }
-        out.into_bytes()
-    });
-    Ok(std::iter::once(header).chain(rows))
+    header
 }
 
-/// The samples a plot of `[t0, t1]` needs, at most about `points` of them: every sample in the
-/// window (and one beyond each edge, so lines reach the edges) when there are few enough;
-/// else the window cut into buckets, each sending its first and last sample and, for every
-/// column, the sample of its minimum and of its maximum: the envelope a plot draws, however
-/// narrow a peak. Indices ascending. `t` is sorted ascending.
-pub fn window(t: &[f64], columns: &[&[f64]], t0: f64, t1: f64, points: usize) -> Vec<usize> {
-    let lo = t.partition_point(|&x| x < t0).saturating_sub(1);
-    let hi = (t.partition_point(|&x| x <= t1) + 1).min(t.len());
-    if hi <= lo {
-        return Vec::new();
-    }
-    if hi - lo <= points {
-        return (lo..hi).collect();
-    }
-    let per_bucket = 2 + 2 * columns.len();
-    let buckets = (points / per_bucket).max(1);
-    let mut out = Vec::with_capacity(buckets * per_bucket);
-    for b in 0..buckets {
-        let a = lo + (hi - lo) * b / buckets;
-        let z = lo + (hi - lo) * (b + 1) / buckets;
-        if z <= a {
-            continue;
+/// Rows of a series as CSV, byte for byte what `Series::to_csv` writes of them: `part` holds
+/// the same samples of every column, in the stored order. A download is written part by
+/// part, each read as it is sent: never the whole series at once.
+pub fn csv_rows(part: &[Vec<f64>]) -> Vec<u8> {
+    let len = part.first().map_or(0, Vec::len);
+    let mut out = String::with_capacity(len * part.len() * 12);
+    for i in 0..len {
+        for (j, c) in part.iter().enumerate() {
+            if j > 0 {
+                out.push(',');
+            }
+            use std::fmt::Write;
+            let _ = write!(out, "{}", c[i]);
         }
-        out.push(a);
-        for c in columns {
-            let (mut min, mut max) = (a, a);
-            for i in a..z {
-                if c[i] < c[min] {
-                    min = i;
+        out.push('\n');
+    }
+    out.into_bytes()
+}
+
+/// The samples a plot needs of the samples `lo..hi` of a series, at most about `points` of
+/// them, computed from the series read part by part: every sample when there are few enough;
+/// else `lo..hi` cut into buckets, each sending its first and last sample and, for every
+/// column, the sample of its minimum and of its maximum: the envelope a plot draws, however
+/// narrow a peak. Never holds more of the series than the part it is fed, so a window over a
+/// long series costs the answer's memory, not the series'.
+#[derive(Debug)]
+pub struct Envelope {
+    lo: usize,
+    hi: usize,
+    /// Buckets, or None when every sample is kept.
+    buckets: Option<usize>,
+    /// The bucket being filled and its samples `a..z`.
+    bucket: usize,
+    a: usize,
+    z: usize,
+    /// Per column: the samples (index and row) of the bucket's minimum and maximum so far.
+    min: Vec<(usize, Vec<f64>)>,
+    max: Vec<(usize, Vec<f64>)>,
+    /// Kept samples: index and row (`t` first, then the columns).
+    kept: Vec<(usize, Vec<f64>)>,
+    next: usize,
+}
+
+impl Envelope {
+    /// An envelope of the samples `lo..hi` of `columns` columns besides `t`.
+    pub fn new(lo: usize, hi: usize, columns: usize, points: usize) -> Envelope {
+        let hi = hi.max(lo);
+        let per_bucket = 2 + 2 * columns;
+        let buckets = (hi - lo > points).then(|| (points / per_bucket).max(1));
+        let mut e = Envelope {
+            lo,
+            hi,
+            buckets,
+            bucket: 0,
+            a: lo,
+            z: lo,
+            min: vec![(0, Vec::new()); columns],
+            max: vec![(0, Vec::new()); columns],
+            kept: Vec::new(),
+            next: lo,
+        };
+        e.z = e.bucket_end(0);
+        e
+    }
+
+    fn bucket_end(&self, b: usize) -> usize {
+        match self.buckets {
+            Some(n) => self.lo + (self.hi - self.lo) * (b + 1) / n,
+            None => self.hi,
+        }
+    }
+
+    /// Feeds the samples `from..from + part[0].len()`, `part[0]` being `t` and the rest the
+    /// columns; parts come in order, each starting where the last ended.
+    pub fn feed(&mut self, from: usize, part: &[Vec<f64>]) {
+        debug_assert_eq!(from, self.next, "parts in order");
+        let len = part.first().map_or(0, Vec::len);
+        let row = |i: usize| -> Vec<f64> { part.iter().map(|c| c[i - from]).collect() };
+        let end = (from + len).min(self.hi);
+        let mut i = from.max(self.lo);
+        while i < end {
+            let Some(buckets) = self.buckets else {
+                self.kept.extend((i..end).map(|j| (j, row(j))));
+                break;
+            };
+            if i == self.a {
+                let r = row(i);
+                for c in 0..self.min.len() {
+                    self.min[c] = (i, r.clone());
+                    self.max[c] = (i, r.clone());
                 }
-                if c[i] > c[max] {
-                    max = i;
+                self.kept.push((i, r));
+            }
+            // The bucket's samples in this part, scanned as the whole-column window scans
+            // them (strict comparisons against the extreme so far); a row is copied only
+            // when this part holds a new extreme.
+            let stop = self.z.min(end);
+            for c in 0..self.min.len() {
+                let col = &part[c + 1][i - from..stop - from];
+                let (mut lo_v, mut lo_i) = (self.min[c].1[c + 1], None);
+                let (mut hi_v, mut hi_i) = (self.max[c].1[c + 1], None);
+                for (k, &v) in col.iter().enumerate() {
+                    if v < lo_v {
+                        (lo_v, lo_i) = (v, Some(i + k));
+                    }
+                    if v > hi_v {
+                        (hi_v, hi_i) = (v, Some(i + k));
+                    }
+                }
+                if let Some(j) = lo_i {
+                    self.min[c] = (j, row(j));
+                }
+                if let Some(j) = hi_i {
+                    self.max[c] = (j, row(j));
                 }
             }
-            out.push(min);
-            out.push(max);
+            i = stop;
+            if i == self.z {
+                for c in 0..self.min.len() {
+                    self.kept.push(std::mem::take(&mut self.min[c]));
+                    self.kept.push(std::mem::take(&mut self.max[c]));
+                }
+                self.kept.push((i - 1, row(i - 1)));
+                // The next bucket with samples (every bucket has some: buckets < hi - lo).
+                while self.bucket + 1 < buckets && self.bucket_end(self.bucket + 1) <= self.z {
+                    self.bucket += 1;
+                }
+                self.bucket += 1;
+                self.a = self.z;
+                self.z = self.bucket_end(self.bucket);
+            }
         }
-        out.push(z - 1);
+        self.next = from + len;
     }
-    out.sort_unstable();
-    out.dedup();
-    out
+
+    /// The kept samples' indices (ascending), and per column (`t` first) their values.
+    pub fn finish(mut self) -> (Vec<usize>, Vec<Vec<f64>>) {
+        self.kept.sort_unstable_by_key(|k| k.0);
+        self.kept.dedup_by_key(|k| k.0);
+        let width = self.min.len() + 1;
+        let mut values = vec![Vec::with_capacity(self.kept.len()); width];
+        for (_, row) in &self.kept {
+            for (c, v) in row.iter().enumerate() {
+                values[c].push(*v);
+            }
+        }
+        (self.kept.into_iter().map(|k| k.0).collect(), values)
+    }
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// The window over whole columns in memory, as the server computed it before it read
+    /// series part by part: the reference the envelope must reproduce.
+    /// (The samples a plot of `[t0, t1]` needs, at most about `points` of them: every sample in the
+    /// window (and one beyond each edge, so lines reach the edges) when there are few enough;
+    /// else the window cut into buckets, each sending its first and last sample and, for every
+    /// column, the sample of its minimum and of its maximum: the envelope a plot draws, however
+    /// narrow a peak. Indices ascending. `t` is sorted ascending.)
+    fn reference(t: &[f64], columns: &[&[f64]], t0: f64, t1: f64, points: usize) -> Vec<usize> {
+        let lo = t.partition_point(|&x| x < t0).saturating_sub(1);
+        let hi = (t.partition_point(|&x| x <= t1) + 1).min(t.len());
+        if hi <= lo {
+            return Vec::new();
+        }
+        if hi - lo <= points {
+            return (lo..hi).collect();
+        }
+        let per_bucket = 2 + 2 * columns.len();
+        let buckets = (points / per_bucket).max(1);
+        let mut out = Vec::with_capacity(buckets * per_bucket);
+        for b in 0..buckets {
+            let a = lo + (hi - lo) * b / buckets;
+            let z = lo + (hi - lo) * (b + 1) / buckets;
+            if z <= a {
+                continue;
+            }
+            out.push(a);
+            for c in columns {
+                let (mut min, mut max) = (a, a);
+                for i in a..z {
+                    if c[i] < c[min] {
+                        min = i;
+                    }
+                    if c[i] > c[max] {
+                        max = i;
+                    }
+                }
+                out.push(min);
+                out.push(max);
+            }
+            out.push(z - 1);
+        }
+        out.sort_unstable();
+        out.dedup();
+        out
+    }
+
+    /// [`Envelope`] over whole columns, fed in parts of `part` samples, with the window's
+    /// edges found as the server finds them.
+    fn window_in_parts(
+        t: &[f64],
+        columns: &[&[f64]],
+        t0: f64,
+        t1: f64,
+        points: usize,
+        part: usize,
+    ) -> (Vec<usize>, Vec<Vec<f64>>) {
+        let lo = t.partition_point(|&x| x < t0).saturating_sub(1);
+        let hi = (t.partition_point(|&x| x <= t1) + 1).min(t.len());
+        let mut e = Envelope::new(lo, hi, columns.len(), points);
+        let mut from = lo;
+        while from < hi {
+            let to = (from + part).min(hi);
+            let mut p = vec![t[from..to].to_vec()];
+            p.extend(columns.iter().map(|c| c[from..to].to_vec()));
+            e.feed(from, &p);
+            from = to;
+        }
+        e.finish()
+    }
+
+    fn window(t: &[f64], columns: &[&[f64]], t0: f64, t1: f64, points: usize) -> Vec<usize> {
+        window_in_parts(t, columns, t0, t1, points, 4096).0
+    }
+
+    /// Fed in parts of any size, the envelope keeps the samples (and values) that the window
+    /// over whole columns keeps: narrow and wide windows, ties, constant and spiky columns.
+    #[test]
+    fn the_envelope_read_in_parts_is_the_window_over_whole_columns() {
+        let n = 30_011;
+        let t: Vec<f64> = (0..n).map(|i| i as f64 * 1e-3).collect();
+        let mut state = 0x9e37_79b9_7f4a_7c15_u64;
+        let mut noise = || {
+            state ^= state << 13;
+            state ^= state >> 7;
+            state ^= state << 17;
+            (state >> 11) as f64 / (1u64 << 53) as f64
+        };
+        let a: Vec<f64> = (0..n).map(|_| noise()).collect();
+        let b: Vec<f64> = (0..n).map(|i| ((i / 700) % 3) as f64).collect();
+        let c: Vec<f64> = (0..n)
+            .map(|i| if i == 12_345 { 9.0 } else { 0.5 })
+            .collect();
+        let cols = [a.as_slice(), b.as_slice(), c.as_slice()];
+        for (t0, t1) in [
+            (0.0, 30.0),
+            (1.0, 2.0),
+            (5.0, 25.5),
+            (29.9, 40.0),
+            (-1.0, 0.1),
+        ] {
+            for points in [64, 1000, 4000, 20_000] {
+                let expected = reference(&t, &cols, t0, t1, points);
+                for part in [1, 7, 1000, 16_384, n] {
+                    let (kept, values) = window_in_parts(&t, &cols, t0, t1, points, part);
+                    assert_eq!(
+                        kept, expected,
+                        "{t0}..{t1}, {points} points, parts of {part}"
+                    );
+                    assert_eq!(values[0], kept.iter().map(|&i| t[i]).collect::<Vec<_>>());
+                    for (k, col) in cols.iter().enumerate() {
+                        let want: Vec<f64> = kept.iter().map(|&i| col[i]).collect();
+                        assert_eq!(values[k + 1], want, "column {k}");
+                    }
+                }
+            }
+        }
+    }
 
     /// A narrow window is sent whole (with one sample beyond each edge); a wide one is cut to
     /// the asked size yet keeps every column's extremes, here a one-sample spike.
@@ -237,10 +435,21 @@ mod tests {
     /// series' (several chunks, the last one partial).
     #[test]
     fn streamed_csv_is_the_series_csv() {
+        let in_parts = |s: &Series, rows: usize| -> String {
+            let (cols, len, blob) = encode(s);
+            let decoded = decode(&cols, len, &blob).unwrap();
+            let columns = decoded.columns();
+            let mut out = csv_header(&cols);
+            for from in (0..len).step_by(rows) {
+                let to = (from + rows).min(len);
+                let part: Vec<Vec<f64>> =
+                    columns.iter().map(|(_, c)| c[from..to].to_vec()).collect();
+                out.extend(csv_rows(&part));
+            }
+            String::from_utf8(out).unwrap()
+        };
         let s = series();
-        let (cols, len, blob) = encode(&s);
-        let streamed: Vec<u8> = csv_chunks(cols, len, blob).unwrap().flatten().collect();
-        assert_eq!(String::from_utf8(streamed).unwrap(), s.to_csv());
+        assert_eq!(in_parts(&s, CSV_ROWS_PER_PART), s.to_csv());
         let names: Vec<String> = s.columns().iter().map(|(n, _)| n.to_string()).collect();
         let long = Series::from_columns(
             names
@@ -250,9 +459,9 @@ mod tests {
                 .collect(),
         )
         .unwrap();
-        let (cols, len, blob) = encode(&long);
-        let streamed: Vec<u8> = csv_chunks(cols, len, blob).unwrap().flatten().collect();
-        assert_eq!(String::from_utf8(streamed).unwrap(), long.to_csv());
+        for rows in [1, 999, CSV_ROWS_PER_PART] {
+            assert_eq!(in_parts(&long, rows), long.to_csv(), "parts of {rows} rows");
+        }
     }
 
     /// The columns written as JSON are serde_json's own bytes for the series, with every
@@ -307,6 +516,5 @@ mod tests {
     #[test]
     fn a_blob_of_the_wrong_size_is_refused() {
         assert!(decode("t,capsule_position", 3, &[0u8; 40]).is_err());
-        assert!(csv_chunks("t".into(), 2, vec![0u8; 8]).is_err());
     }
 }

@@ -69,6 +69,12 @@ pub struct Config {
     /// submission (samples x columns, cycle records), enforced while running. Default 256 MiB.
     #[arg(long, env = "CAPSUBOT_MAX_RESULT_BYTES", default_value_t = 256 * 1024 * 1024)]
     pub max_result_bytes: u64,
+    /// Memory the reads of stored results may hold at once [bytes]: each whole result, CSV
+    /// download, plot window or dashboard page reserves its estimate before it reads, and
+    /// waits (5 s at most, then 503 `/problems/reads-busy`) while others hold the rest. A read
+    /// larger than this runs alone. Default 512 MiB, twice the default `--max-result-bytes`.
+    #[arg(long, env = "CAPSUBOT_READ_MEMORY_BYTES", default_value_t = 512 * 1024 * 1024, value_parser = clap::value_parser!(u64).range(1024..))]
+    pub read_memory_bytes: u64,
     /// Most rows of one profile database (both grids together), checked at submission.
     #[arg(long, env = "CAPSUBOT_MAX_DATABASE_ROWS", default_value_t = 100_000)]
     pub max_database_rows: u64,

@@ -557,7 +557,7 @@ async fn load_run(state: &AppState, id: &str) -> ApiResult<(JobView, JobSpec, Op
     let spec = JobSpec::from_json(&state.store.get_spec(id).await?)
         .map_err(|e| ApiError::Internal(e.to_string()))?;
     let result = if job.state == JobState::Succeeded {
-        state.store.get_result(id).await?
+        state.result_preview(id).await?
     } else {
         None
     };

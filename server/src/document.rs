@@ -49,6 +49,27 @@ impl ResultRecords {
             series,
         )
     }
+
+    /// The result of these records and `series`: [`ResultRecords::split`] undone.
+    pub fn join(self, series: Series) -> SimResult {
+        let ResultRecords {
+            spec_hash,
+            summary,
+            cycles,
+            segments,
+            events,
+            warnings,
+        } = self;
+        SimResult {
+            spec_hash,
+            summary,
+            cycles,
+            segments,
+            events,
+            warnings,
+            series,
+        }
+    }
 }
 
 /// The served document from the records' JSON (a JSON object) and the series' stored columns:

@@ -31,6 +31,10 @@ pub enum ApiError {
     /// nothing was read or written; worth a retry.
     #[error("the store is unreachable: {0}")]
     StoreUnavailable(String),
+    /// The reads in flight hold the server's read memory budget (`--read-memory-bytes`) and
+    /// did not free enough of it in time: nothing was read; worth a retry.
+    #[error("the server's read memory is taken by other reads: {0}")]
+    ReadsBusy(String),
     #[error("internal error: {0}")]
     Internal(String),
     /// An internal failure that would repeat with the same input (a result too large for the
@@ -131,6 +135,7 @@ impl ApiError {
             ApiError::Unavailable => Problem::Unavailable,
             ApiError::StorageFull(_) => Problem::InsufficientStorage,
             ApiError::StoreUnavailable(_) => Problem::StoreUnavailable,
+            ApiError::ReadsBusy(_) => Problem::ReadsBusy,
             ApiError::Internal(_) | ApiError::Deterministic(_) => Problem::Internal,
             ApiError::UnsupportedMediaType(_) => Problem::UnsupportedMediaType,
         }
@@ -190,7 +195,9 @@ impl ApiError {
                 tonic::Code::InvalidArgument
             }
             ApiError::NotFound(_) => tonic::Code::NotFound,
-            ApiError::QueueFull { .. } | ApiError::StorageFull(_) => tonic::Code::ResourceExhausted,
+            ApiError::QueueFull { .. } | ApiError::StorageFull(_) | ApiError::ReadsBusy(_) => {
+                tonic::Code::ResourceExhausted
+            }
             ApiError::Unauthenticated => tonic::Code::Unauthenticated,
             ApiError::Conflict(_) => tonic::Code::FailedPrecondition,
             ApiError::Unavailable | ApiError::StoreUnavailable(_) => tonic::Code::Unavailable,
@@ -210,7 +217,8 @@ impl IntoResponse for ApiError {
             ApiError::QueueFull { .. }
             | ApiError::Unavailable
             | ApiError::StorageFull(_)
-            | ApiError::StoreUnavailable(_) => {
+            | ApiError::StoreUnavailable(_)
+            | ApiError::ReadsBusy(_) => {
                 headers.insert(
                     header::RETRY_AFTER,
                     HeaderValue::from(RETRY_AFTER.as_secs()),
@@ -251,10 +259,11 @@ pub enum Problem {
     InsufficientStorage,
     StoreUnavailable,
     RequestTimeout,
+    ReadsBusy,
 }
 
 impl Problem {
-    pub const ALL: [Problem; 13] = [
+    pub const ALL: [Problem; 14] = [
         Problem::InvalidArgument,
         Problem::Unauthenticated,
         Problem::NotFound,
@@ -268,6 +277,7 @@ impl Problem {
         Problem::InsufficientStorage,
         Problem::StoreUnavailable,
         Problem::RequestTimeout,
+        Problem::ReadsBusy,
     ];
 
     /// The last path segment of the problem's `type` URL.
@@ -286,6 +296,7 @@ impl Problem {
             Problem::InsufficientStorage => "insufficient-storage",
             Problem::StoreUnavailable => "store-unavailable",
             Problem::RequestTimeout => "request-timeout",
+            Problem::ReadsBusy => "reads-busy",
         }
     }
 
@@ -313,6 +324,7 @@ impl Problem {
             Problem::InsufficientStorage => "Insufficient storage",
             Problem::StoreUnavailable => "Store unavailable",
             Problem::RequestTimeout => "Request timeout",
+            Problem::ReadsBusy => "Reads busy",
         }
     }
 
@@ -331,6 +343,7 @@ impl Problem {
             Problem::InsufficientStorage => StatusCode::INSUFFICIENT_STORAGE,
             Problem::StoreUnavailable => StatusCode::SERVICE_UNAVAILABLE,
             Problem::RequestTimeout => StatusCode::REQUEST_TIMEOUT,
+            Problem::ReadsBusy => StatusCode::SERVICE_UNAVAILABLE,
         }
     }
 
@@ -384,6 +397,12 @@ impl Problem {
                  `--body-timeout-seconds` plus its length at `--body-min-rate` bytes per second \
                  after its headers. Nothing was stored; the connection is closed."
             }
+            Problem::ReadsBusy => {
+                "Large reads in flight (whole results, CSV, plot windows, dashboard pages of long \
+                 series) hold the memory this server sets aside for them (`--read-memory-bytes`), \
+                 and not enough of it came free within a few seconds. Nothing was read. Retry \
+                 after the `Retry-After` seconds."
+            }
         }
     }
 
@@ -433,7 +452,8 @@ impl From<ApiError> for tonic::Status {
             ApiError::QueueFull { .. }
             | ApiError::Unavailable
             | ApiError::StorageFull(_)
-            | ApiError::StoreUnavailable(_) => {
+            | ApiError::StoreUnavailable(_)
+            | ApiError::ReadsBusy(_) => {
                 details.set_retry_info(Some(RETRY_AFTER));
             }
             _ => {}

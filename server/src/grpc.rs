@@ -184,6 +184,7 @@ fn result_messages(
         columns,
         rows,
         blob,
+        held,
     } = parts;
     let header = pb::ResultHeader {
         spec_hash: r.spec_hash,
@@ -203,6 +204,7 @@ fn result_messages(
     };
     let n_columns = columns.len();
     let chunks = (0..rows).step_by(chunk_rows).map(move |first| {
+        let _ = &held;
         let last = (first + chunk_rows).min(rows);
         let columns = (0..n_columns)
             .map(|c| pb::ColumnValues {
@@ -430,7 +432,14 @@ impl pb::simulation_service_server::SimulationService for GrpcService {
         };
         let (content_type, body) = match self.state.result_body(&r.id, format).await? {
             ResultBody::Json(bytes) => ("application/json", bytes),
-            ResultBody::Csv(chunks) => ("text/csv", chunks.flatten().collect()),
+            ResultBody::Csv(chunks) => (
+                "text/csv",
+                futures::TryStreamExt::try_collect::<Vec<Vec<u8>>>(chunks)
+                    .await?
+                    .into_iter()
+                    .flatten()
+                    .collect(),
+            ),
         };
         Ok(Response::new(pb::GetResultResponse {
             content_type: content_type.into(),

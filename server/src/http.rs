@@ -483,7 +483,14 @@ pub(crate) async fn result(
         )
             .into_response(),
         ResultBody::Csv(chunks) => {
-            let stream = futures::stream::iter(chunks.map(|c| Ok::<_, Infallible>(Bytes::from(c))));
+            // A part the store cannot read ends the download with an error (the client sees
+            // a truncated transfer, never a short file that looks whole).
+            let stream = chunks.map(|c| {
+                c.map(Bytes::from).map_err(|e| {
+                    e.log();
+                    std::io::Error::other(e.public_message())
+                })
+            });
             (
                 validators,
                 [(header::CONTENT_TYPE, "text/csv; charset=utf-8")],
@@ -553,12 +560,11 @@ pub(crate) async fn events_of_many(
             format!("give 1 to {MAX_WATCHED_JOBS} job ids, got {}", ids.len()),
         ));
     }
-    let mut streams = Vec::with_capacity(ids.len());
-    for id in ids {
-        let id = id.to_string();
-        let events = hub::watch(state.clone(), id.clone()).await?;
-        streams.push(events.map(move |ev| (id.clone(), ev)).boxed());
-    }
+    let streams: Vec<_> = hub::watch_many(state, &ids)
+        .await?
+        .into_iter()
+        .map(|(id, events)| events.map(move |ev| (id.clone(), ev)).boxed())
+        .collect();
     let stream = futures::stream::select_all(streams).map(|(id, ev)| {
         let mut data = ev.data();
         data["id"] = serde_json::Value::from(id);

@@ -12,7 +12,7 @@ use serde::{Deserialize, Serialize};
 use tokio::sync::{broadcast, mpsc};
 use tokio_stream::wrappers::ReceiverStream;
 
-use crate::error::ApiResult;
+use crate::error::{ApiError, ApiResult};
 use crate::job::JobState;
 use crate::service::{AppState, JobView};
 
@@ -100,10 +100,16 @@ pub struct Hub {
     outbox: OnceLock<mpsc::UnboundedSender<crate::notify::Outgoing>>,
 }
 
-const CAPACITY: usize = 64;
+/// Events a job's channel holds for a slow watcher, which then skips progress ticks (never the
+/// terminal event, the last one sent). Every watched job's channel allocates its slots at
+/// once (about 130 B each): 20 000 watched jobs at 64 slots held 170 MB, at 16 about 40 MB.
+const CAPACITY: usize = 16;
 
-/// How often a watcher asks the store whether its job has ended.
+/// How often the store is asked which watched jobs have ended.
 const STORE_CHECK: Duration = Duration::from_secs(2);
+
+/// Watched jobs asked about in one statement.
+const CHECK_BATCH: usize = 500;
 
 impl Hub {
     fn sender(&self, id: &str) -> broadcast::Sender<JobEvent> {
@@ -151,6 +157,17 @@ impl Hub {
             .is_some_and(|tx| tx.receiver_count() > 0)
     }
 
+    /// The jobs someone on this replica watches.
+    pub fn watched_ids(&self) -> Vec<String> {
+        self.channels
+            .lock()
+            .expect("hub lock")
+            .iter()
+            .filter(|(_, tx)| tx.receiver_count() > 0)
+            .map(|(id, _)| id.clone())
+            .collect()
+    }
+
     /// Sends what other replicas must hear (a queued job, a cancel) when there are any.
     pub fn tell_replicas(&self, msg: crate::notify::Outgoing) {
         if let Some(out) = self.outbox.get() {
@@ -183,14 +200,57 @@ impl Hub {
 pub async fn watch(state: AppState, id: String) -> ApiResult<ReceiverStream<JobEvent>> {
     // Subscribe before reading, so that an end between the two is not missed.
     let live = state.hub.subscribe(&id);
-    let snapshot = match state.job_view(&id).await {
-        Ok(s) => s,
+    match state.job_view(&id).await {
+        Ok(snapshot) => Ok(follow(state, id, live, snapshot)),
         Err(e) => {
             drop(live);
             state.hub.forget_unwatched(&id);
+            Err(e)
+        }
+    }
+}
+
+/// [`watch`] for several jobs, with their snapshots read in one statement; an unknown id is an
+/// error before any stream exists.
+pub async fn watch_many(
+    state: AppState,
+    ids: &[&str],
+) -> ApiResult<Vec<(String, ReceiverStream<JobEvent>)>> {
+    let live: Vec<_> = ids.iter().map(|id| state.hub.subscribe(id)).collect();
+    let read = state.store.jobs_among(ids, false).await;
+    let rows: HashMap<String, crate::store::JobRow> = match read {
+        Ok(rows) => rows.into_iter().map(|r| (r.id.clone(), r)).collect(),
+        Err(e) => {
+            drop(live);
+            ids.iter().for_each(|id| state.hub.forget_unwatched(id));
             return Err(e);
         }
     };
+    if let Some(missing) = ids.iter().find(|id| !rows.contains_key(**id)) {
+        let missing = ApiError::NotFound(format!("job {missing}"));
+        drop(live);
+        ids.iter().for_each(|id| state.hub.forget_unwatched(id));
+        return Err(missing);
+    }
+    Ok(ids
+        .iter()
+        .zip(live)
+        .map(|(id, live)| {
+            // (An id given twice is followed twice, as before.)
+            let snapshot = JobView::from(rows[*id].clone());
+            let id = id.to_string();
+            (id.clone(), follow(state.clone(), id, live, snapshot))
+        })
+        .collect())
+}
+
+/// The events of a job after its `snapshot`, read after `live` was subscribed.
+fn follow(
+    state: AppState,
+    id: String,
+    live: broadcast::Receiver<JobEvent>,
+    snapshot: JobView,
+) -> ReceiverStream<JobEvent> {
     let (tx, rx) = mpsc::channel(16);
     if snapshot.state.is_terminal() {
         drop(live);
@@ -198,7 +258,7 @@ pub async fn watch(state: AppState, id: String) -> ApiResult<ReceiverStream<JobE
         let finished = JobEvent::finished_from(&snapshot);
         let _ = tx.try_send(JobEvent::Snapshot(Box::new(snapshot)));
         let _ = tx.try_send(finished);
-        return Ok(ReceiverStream::new(rx));
+        return ReceiverStream::new(rx);
     }
     tokio::spawn(async move {
         if tx
@@ -216,22 +276,50 @@ pub async fn watch(state: AppState, id: String) -> ApiResult<ReceiverStream<JobE
             }
         }
     });
-    Ok(ReceiverStream::new(rx))
+    ReceiverStream::new(rx)
+}
+
+/// Asks the store, every [`STORE_CHECK`], which of the jobs watched on this replica have
+/// ended, and sends each one's terminal event to its watchers: the end of a job run by another
+/// replica whose message was lost (NOTIFY keeps nothing), or one that ended while its channel
+/// was being made. One statement per [`CHECK_BATCH`] watched jobs, however many watch them:
+/// 200 streams of 100 jobs each used to ask 10 000 times a second.
+pub async fn check_watched(state: AppState) {
+    let mut tick = tokio::time::interval(STORE_CHECK);
+    tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
+    loop {
+        tick.tick().await;
+        let ids = state.hub.watched_ids();
+        for batch in ids.chunks(CHECK_BATCH) {
+            let batch: Vec<&str> = batch.iter().map(String::as_str).collect();
+            match state.store.jobs_among(&batch, true).await {
+                Ok(ended) => {
+                    for row in ended {
+                        let job = JobView::from(row);
+                        state
+                            .hub
+                            .publish_local(&job.id, JobEvent::finished_from(&job));
+                        state.hub.close(&job.id);
+                    }
+                }
+                Err(e) => {
+                    tracing::warn!(error = %e, "checking watched jobs failed; retrying");
+                    break;
+                }
+            }
+        }
+    }
 }
 
 /// The next event of a job that had not ended when `live` was subscribed: a live event, or
-/// the terminal event (from the channel, or from the store: a terminal event from another
-/// replica may be lost, NOTIFY keeps nothing, so the store is asked every few seconds too).
-/// None when the job vanished or the store cannot be read.
+/// the terminal event (from this replica's worker, from another replica, or from
+/// [`check_watched`]). None when the job vanished, the store cannot be read, or the server is
+/// shutting down.
 pub async fn next_event(
     state: &AppState,
     id: &str,
     live: &mut broadcast::Receiver<JobEvent>,
 ) -> Option<JobEvent> {
-    // Not `interval`: its first tick is a timer too, and the timer wheel's millisecond
-    // granularity would delay every event by up to a millisecond.
-    let mut check =
-        tokio::time::interval_at(tokio::time::Instant::now() + STORE_CHECK, STORE_CHECK);
     let mut stop = state.stop.clone();
     loop {
         let next = tokio::select! {
@@ -243,13 +331,6 @@ pub async fn next_event(
                     std::future::pending::<()>().await;
                 }
             } => return None,
-            _ = check.tick() => {
-                match state.job_view(id).await {
-                    Ok(job) if job.state.is_terminal() => return Some(JobEvent::finished_from(&job)),
-                    Ok(_) => continue,
-                    Err(_) => return None,
-                }
-            }
         };
         match next {
             Ok(ev) => return Some(ev),

@@ -18,6 +18,7 @@ pub mod listener;
 pub mod metrics;
 pub mod notify;
 pub mod openapi;
+mod reads;
 pub mod service;
 pub mod store;
 pub mod worker;
@@ -160,6 +161,7 @@ pub async fn start(config: Config) -> anyhow::Result<RunningServer> {
         shutting_down: AtomicBool::new(false),
         logins: guard::Logins::default(),
         stop: stop_rx.clone(),
+        reads: reads::ReadBudget::new(config.read_memory_bytes),
         config,
     });
     let listener = tokio::net::TcpListener::bind(state.config.listen).await?;
@@ -199,6 +201,9 @@ pub async fn start(config: Config) -> anyhow::Result<RunningServer> {
             }
         })
     };
+
+    // One check of the store for all the jobs watched here, not one per watcher.
+    let watched = tokio::spawn(hub::check_watched(state.clone()));
 
     // While a write was refused for want of space, probe every second: the first write that
     // commits makes the server ready again without waiting for a client to try.
@@ -296,6 +301,7 @@ pub async fn start(config: Config) -> anyhow::Result<RunningServer> {
                 all.await;
             }
             sweeper.abort();
+            watched.abort();
             checkpoints.abort();
             probes.abort();
             // Open streams (SSE, WatchJob) would hold the listener: give them a moment.

@@ -13,6 +13,7 @@ use capsubot_sim::footprint;
 use capsubot_sim::linearize::{self, LinearizeSpec};
 use capsubot_sim::profile::DesignSpec;
 use capsubot_sim::simulate::estimate_min_steps;
+use futures::StreamExt;
 use serde::{Deserialize, Serialize};
 use tokio::sync::Notify;
 
@@ -96,6 +97,8 @@ pub struct Shared {
     pub logins: crate::guard::Logins,
     /// Turns true when the server starts shutting down: watches and `?wait`s end on it.
     pub stop: tokio::sync::watch::Receiver<bool>,
+    /// The memory reads of stored results may hold at once (`--read-memory-bytes`).
+    pub reads: crate::reads::ReadBudget,
 }
 
 pub type AppState = Arc<Shared>;
@@ -223,8 +226,8 @@ impl ResultFormat {
 pub enum ResultBody {
     /// `application/json`: the stored document.
     Json(Vec<u8>),
-    /// `text/csv`: the series, chunk by chunk.
-    Csv(Box<dyn Iterator<Item = Vec<u8>> + Send>),
+    /// `text/csv`: the series, part by part, each read from the store as it is sent.
+    Csv(futures::stream::BoxStream<'static, ApiResult<Vec<u8>>>),
 }
 
 impl std::fmt::Debug for ResultBody {
@@ -243,12 +246,16 @@ pub struct ResultParts {
     pub columns: Vec<String>,
     pub rows: usize,
     pub blob: Vec<u8>,
+    /// Its share of the read budget, held until the last part is sent.
+    pub held: Option<tokio::sync::OwnedSemaphorePermit>,
 }
 
 /// Bounds of a series window request: samples sent, columns asked.
 pub const MIN_POINTS: usize = 10;
 pub const MAX_POINTS: usize = 20_000;
 pub const MAX_COLUMNS: usize = 16;
+/// Samples of each column a series window reads at once (128 KiB a column).
+const SERIES_PART: usize = 16_384;
 
 /// `GET /v1/jobs/{id}/series`: which columns, over which window [s], at about how many
 /// samples.
@@ -742,10 +749,51 @@ impl Shared {
         Ok(stored)
     }
 
+    /// The result as served. A whole JSON document is read within its share of the read
+    /// budget (the stored series, and the document written from it); a CSV download holds
+    /// one part of the series at a time (read as it is sent) and its share until it ends.
     pub async fn result_body(&self, id: &str, format: ResultFormat) -> ApiResult<ResultBody> {
-        let stored = self
-            .stored_result(id, format, format == ResultFormat::Json)
-            .await?;
+        let missing = || ApiError::Internal(format!("result of succeeded job {id} is missing"));
+        if format == ResultFormat::Csv {
+            self.stored_result(id, format, false).await?;
+            let at = self.store.series_location(id).await?.ok_or_else(missing)?;
+            let width = at.names.len() as u64;
+            let held = self
+                .reads
+                .reserve(
+                    width * crate::columns::CSV_ROWS_PER_PART as u64 * 48,
+                    "a CSV download",
+                )
+                .await?;
+            let header = crate::columns::csv_header(&at.names.join(","));
+            let all: Vec<usize> = (0..at.names.len()).collect();
+            let reader = std::sync::Arc::new(self.store.series_reader(&at));
+            let rows = at.rows;
+            let parts = futures::stream::try_unfold(0, move |from| {
+                let (reader, all) = (reader.clone(), all.clone());
+                async move {
+                    if from >= rows {
+                        return Ok(None);
+                    }
+                    let to = (from + crate::columns::CSV_ROWS_PER_PART).min(rows);
+                    let part = reader.part(&all, from, to).await?;
+                    Ok(Some((crate::columns::csv_rows(&part), to)))
+                }
+            });
+            let chunks = futures::stream::once(async { Ok(header) })
+                .chain(parts)
+                .map(move |chunk| {
+                    let _ = &held;
+                    chunk
+                });
+            return Ok(ResultBody::Csv(Box::pin(chunks)));
+        }
+        let held = match self.store.series_location(id).await? {
+            // The series, the document written from it (about 2.5 bytes of text a byte).
+            Some(at) => Some(self.reads.reserve(at.bytes() * 4, "a whole result").await?),
+            None => None,
+        };
+        let stored = self.stored_result(id, format, true).await?;
         if stored.kind == JobKind::Database {
             let body = self
                 .store
@@ -754,24 +802,23 @@ impl Shared {
                 .ok_or_else(|| ApiError::Internal(format!("database of job {id} is missing")))?;
             return Ok(ResultBody::Json(body.into_bytes()));
         }
-        let missing = || ApiError::Internal(format!("result of succeeded job {id} is missing"));
-        match format {
-            ResultFormat::Json => Ok(ResultBody::Json(
-                stored.body.ok_or_else(missing)?.into_document()?,
-            )),
-            ResultFormat::Csv => {
-                let (columns, len, blob) =
-                    self.store.series_columns(id).await?.ok_or_else(missing)?;
-                let chunks =
-                    crate::columns::csv_chunks(columns, len, blob).map_err(ApiError::Internal)?;
-                Ok(ResultBody::Csv(Box::new(chunks)))
-            }
-        }
+        let document = stored.body.ok_or_else(missing)?.into_document()?;
+        drop(held);
+        Ok(ResultBody::Json(document))
     }
 
     /// A simulation job's result in the parts the typed gRPC stream sends: the records (the
     /// stored document read without its series) and the series' stored columns.
     pub async fn result_parts(&self, id: &str) -> ApiResult<ResultParts> {
+        let held = match self.store.series_location(id).await? {
+            // The series, and one message's share of it at a time.
+            Some(at) => Some(
+                self.reads
+                    .reserve(at.bytes() * 2, "a result stream")
+                    .await?,
+            ),
+            None => None,
+        };
         let stored = self.stored_result(id, ResultFormat::Json, true).await?;
         match stored.kind {
             JobKind::Simulation => {}
@@ -816,6 +863,7 @@ impl Shared {
             columns,
             rows,
             blob,
+            held,
         })
     }
 
@@ -845,26 +893,7 @@ impl Shared {
             )));
         }
         let missing = || ApiError::Internal(format!("series of succeeded job {id} is missing"));
-        let (names, rows, blob) = self.store.series_columns(id).await?.ok_or_else(missing)?;
-        let names: Vec<&str> = names.split(',').filter(|n| !n.is_empty()).collect();
-        if blob.len() != names.len() * rows * 8 {
-            return Err(missing());
-        }
-        let column = |name: &str| -> ApiResult<Vec<f64>> {
-            let i = names.iter().position(|n| *n == name).ok_or_else(|| {
-                ApiError::invalid(
-                    "columns",
-                    format!(
-                        "this result has no column {name:?}; it has {}",
-                        names.join(", ")
-                    ),
-                )
-            })?;
-            Ok(blob[i * rows * 8..(i + 1) * rows * 8]
-                .chunks_exact(8)
-                .map(|b| f64::from_le_bytes(b.try_into().expect("8 bytes")))
-                .collect())
-        };
+        let at = self.store.series_location(id).await?.ok_or_else(missing)?;
         let mut wanted: Vec<&str> = vec!["t"];
         for c in q
             .columns
@@ -882,19 +911,104 @@ impl Shared {
                 format!("at most {MAX_COLUMNS} columns, got {}", wanted.len() - 1),
             ));
         }
-        let values: Vec<Vec<f64>> = wanted.iter().map(|c| column(c)).collect::<ApiResult<_>>()?;
-        let refs: Vec<&[f64]> = values[1..].iter().map(Vec::as_slice).collect();
-        let keep = crate::columns::window(&values[0], &refs, q.t0, q.t1, q.points);
+        let columns: Vec<usize> = wanted
+            .iter()
+            .map(|name| {
+                at.column(name).ok_or_else(|| {
+                    ApiError::invalid(
+                        "columns",
+                        format!(
+                            "this result has no column {name:?}; it has {}",
+                            at.names.join(", ")
+                        ),
+                    )
+                })
+            })
+            .collect::<ApiResult<_>>()?;
+        let (keep, values) = self
+            .series_envelope(&at, &columns, q.t0, q.t1, q.points)
+            .await?;
         let decimated = keep.windows(2).any(|w| w[1] != w[0] + 1);
         Ok(SeriesWindow {
-            rows,
+            rows: at.rows,
             decimated,
             columns: wanted
                 .iter()
-                .zip(&values)
-                .map(|(n, v)| (n.to_string(), keep.iter().map(|&i| v[i]).collect()))
+                .zip(values)
+                .map(|(n, v)| (n.to_string(), v))
                 .collect(),
         })
+    }
+
+    /// A succeeded simulation's result for a page: its records whole, its series cut to the
+    /// envelope of about [`MAX_POINTS`] samples (every sample of a shorter run), so that a
+    /// page of a long run never holds its whole series. None when it has no result.
+    pub async fn result_preview(&self, id: &str) -> ApiResult<Option<capsubot_sim::SimResult>> {
+        let Some(at) = self.store.series_location(id).await? else {
+            return Ok(None);
+        };
+        // A whole document (stored before results were kept apart) carries its series as
+        // JSON too: its share is its size, twice (bytes, then parsed records).
+        let records_bytes = self.store.result_records_bytes(id).await?;
+        let _held = self
+            .reads
+            .reserve(records_bytes * 2, "a result's records")
+            .await?;
+        let Some(records) = self.store.result_records(id).await? else {
+            return Ok(None);
+        };
+        let records: crate::document::ResultRecords = serde_json::from_slice(&records)?;
+        let all: Vec<usize> = (0..at.names.len()).collect();
+        let t = at
+            .column("t")
+            .ok_or_else(|| ApiError::Internal(format!("series of job {id} has no t")))?;
+        let mut columns = vec![t];
+        columns.extend(all.into_iter().filter(|&c| c != t));
+        let (_, values) = self
+            .series_envelope(&at, &columns, f64::NEG_INFINITY, f64::INFINITY, MAX_POINTS)
+            .await?;
+        let series = capsubot_sim::result::Series::from_columns(
+            columns
+                .iter()
+                .map(|&c| at.names[c].clone())
+                .zip(values)
+                .collect(),
+        )
+        .map_err(ApiError::Internal)?;
+        Ok(Some(records.join(series)))
+    }
+
+    /// The samples of `[t0, t1]` [s] a plot of `columns` (indices into the series, `t` first)
+    /// needs at about `points` samples ([`crate::columns::Envelope`]): the kept indices and
+    /// each column's values there. Reads the series part by part, holding one part at a time,
+    /// within its share of the read budget.
+    async fn series_envelope(
+        &self,
+        at: &crate::store::SeriesLocation,
+        columns: &[usize],
+        t0: f64,
+        t1: f64,
+        points: usize,
+    ) -> ApiResult<(Vec<usize>, Vec<Vec<f64>>)> {
+        let width = columns.len() as u64;
+        // A part as bytes and as values, and the kept rows twice (rows, then columns).
+        let bytes = width * (SERIES_PART as u64 * 16 + points as u64 * 16);
+        let _held = self.reads.reserve(bytes, "a series window").await?;
+        let t = columns[0];
+        let reader = self.store.series_reader(at);
+        let lo = series_partition(&reader, at.rows, t, |x| x < t0)
+            .await?
+            .saturating_sub(1);
+        let hi = (series_partition(&reader, at.rows, t, |x| x <= t1).await? + 1).min(at.rows);
+        let mut envelope = crate::columns::Envelope::new(lo, hi, columns.len() - 1, points);
+        let mut from = lo;
+        while from < hi {
+            let to = (from + SERIES_PART).min(hi);
+            let part = reader.part(columns, from, to).await?;
+            envelope.feed(from, &part);
+            from = to;
+        }
+        Ok(envelope.finish())
     }
 
     pub async fn design(&self, text: &str) -> ApiResult<String> {
@@ -1314,6 +1428,29 @@ pub fn check_idempotency_key(k: &str) -> ApiResult<()> {
         ));
     }
     Ok(())
+}
+
+/// `partition_point` over the stored column `column` (ascending, as `t` is) of a series of
+/// `rows` samples: the first index where `pred` is false. Bisects with single samples down to
+/// one part, then reads that part.
+async fn series_partition(
+    reader: &crate::store::SeriesReader,
+    rows: usize,
+    column: usize,
+    pred: impl Fn(f64) -> bool,
+) -> ApiResult<usize> {
+    let (mut lo, mut hi) = (0, rows);
+    while hi - lo > SERIES_PART {
+        let mid = lo + (hi - lo) / 2;
+        let v = reader.part(&[column], mid, mid + 1).await?[0][0];
+        if pred(v) {
+            lo = mid + 1;
+        } else {
+            hi = mid;
+        }
+    }
+    let part = reader.part(&[column], lo, hi).await?;
+    Ok(lo + part[0].partition_point(|&x| pred(x)))
 }
 
 #[cfg(test)]

@@ -29,6 +29,9 @@ use sqlx::sqlite::{
     SqliteSynchronous,
 };
 
+mod series;
+pub use series::{SeriesLocation, SeriesReader};
+
 use crate::columns;
 use crate::document::{self, ResultRecords};
 use crate::error::{ApiError, ApiResult};
@@ -151,6 +154,8 @@ enum Pools {
         read: SqlitePool,
         /// Runs the WAL checkpoints, off the writer's path.
         checkpointer: std::sync::Arc<tokio::sync::Mutex<SqliteConnection>>,
+        /// Reads parts of stored series in place.
+        blobs: std::sync::Arc<series::BlobReaders>,
     },
     Postgres(PgPool),
 }
@@ -579,6 +584,7 @@ impl Store {
         let checkpointer = std::sync::Arc::new(tokio::sync::Mutex::new(
             SqliteConnection::connect_with(&opts).await?,
         ));
+        let blobs = std::sync::Arc::new(series::BlobReaders::new(opts.get_filename()));
         let read = SqlitePoolOptions::new()
             .max_connections(4)
             .connect_with(opts.read_only(true))
@@ -589,6 +595,7 @@ impl Store {
                 write,
                 read,
                 checkpointer,
+                blobs,
             },
             dialect: &SQLITE,
             replica_notice: None,
@@ -898,6 +905,33 @@ impl Store {
     pub async fn get_job(&self, id: &str) -> ApiResult<JobRow> {
         on_reader!(self, |r| {
             job_by_id!(r, id)?.ok_or_else(|| ApiError::NotFound(format!("job {id}")))
+        })
+    }
+
+    /// The jobs among `ids` that exist (and, with `ended`, have ended), in one statement: the
+    /// snapshots of a stream that follows many jobs, and the shared check of every watched
+    /// job's end. Order unspecified.
+    pub async fn jobs_among(&self, ids: &[&str], ended: bool) -> ApiResult<Vec<JobRow>> {
+        if ids.is_empty() {
+            return Ok(Vec::new());
+        }
+        let list = if self.dialect.sqlite {
+            "SELECT value FROM json_each($1)"
+        } else {
+            "SELECT json_array_elements_text($1::json)"
+        };
+        let also = if ended {
+            " AND state IN ('succeeded', 'failed', 'cancelled')"
+        } else {
+            ""
+        };
+        let q = format!("SELECT {JOB_COLUMNS} FROM jobs WHERE id IN ({list}){also}");
+        let ids = serde_json::to_string(ids)?;
+        on_reader!(self, |r| {
+            Ok(sqlx::query_as::<_, JobRow>(sqlx::AssertSqlSafe(q))
+                .bind(&ids)
+                .fetch_all(r)
+                .await?)
         })
     }
 
@@ -1411,7 +1445,8 @@ impl Store {
             let row: Option<Row> = sqlx::query_as(
                 "SELECT j.state, j.kind, j.spec_hash, CASE WHEN $2 THEN r.document END, \
                  CASE WHEN $2 AND r.document IS NULL THEN r.result END, r.series_columns, r.series_len, \
-                 CASE WHEN $2 AND (r.document IS NULL OR r.series_apart) THEN r.series END, r.series_apart \
+                 CASE WHEN $2 AND (r.document IS NULL OR r.series_apart) THEN r.series END, \
+                 CASE WHEN $2 THEN r.series_apart END \
                  FROM jobs j LEFT JOIN results r ON r.job_id = j.id WHERE j.id = $1",
             )
             .bind(id)
@@ -1449,6 +1484,37 @@ impl Store {
                 spec_hash,
                 body,
             }))
+        })
+    }
+
+    /// The records of a stored result (everything but its series) as JSON: the document of a
+    /// result stored apart, a whole document (whose series a reader of the records skips), or
+    /// the result of a row written before documents were stored; None without a result row.
+    /// Reads only columns stored before the series: on SQLite a column after a large value
+    /// (`series_apart`) is reached by walking all of that value's pages.
+    pub async fn result_records(&self, id: &str) -> ApiResult<Option<Vec<u8>>> {
+        on_reader!(self, |r| {
+            let row: Option<(Option<Vec<u8>>, Option<String>)> = sqlx::query_as(
+                "SELECT document, CASE WHEN document IS NULL THEN result END FROM results WHERE job_id = $1",
+            )
+            .bind(id)
+            .fetch_optional(r)
+            .await?;
+            Ok(row.and_then(|(document, rest)| document.or(rest.map(String::into_bytes))))
+        })
+    }
+
+    /// Bytes of a stored result's records column [B] (see [`Store::result_records`]), read
+    /// without the value.
+    pub async fn result_records_bytes(&self, id: &str) -> ApiResult<u64> {
+        on_reader!(self, |r| {
+            let n: Option<i64> = sqlx::query_scalar(
+                "SELECT CAST(COALESCE(length(document), length(result)) AS BIGINT) FROM results WHERE job_id = $1",
+            )
+            .bind(id)
+            .fetch_optional(r)
+            .await?;
+            Ok(n.unwrap_or(0).max(0) as u64)
         })
     }
 

@@ -17,5 +17,6 @@ mod observability;
 mod outage;
 mod processes;
 mod readme;
+mod reads;
 mod replicas;
 mod stopping;
