@@ -160,12 +160,104 @@ async fn a_full_disk_never_acknowledges_a_job_it_did_not_store() {
     };
     let db = format!("sqlite://{}", fs.dir.join("capsubot.db").display());
     let addr_file = fs.dir.parent().unwrap().join("addr");
-    let _child = KillOnDrop(spawn_server_with(
+    let child = KillOnDrop(spawn_server_with(
         &db,
         &addr_file,
         &["--lease-seconds", "3"],
     ));
     let base = address(&addr_file).await;
+    fill_and_check(&base, &fs).await;
+    drop(child);
+}
+
+/// PostgreSQL with its database in a tablespace on the small file system (its WAL stays on
+/// the machine's disk, as with a full data volume): a relation that cannot grow is
+/// `disk_full` (53100), and the same promises hold.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_full_postgres_tablespace_never_acknowledges_a_job_it_did_not_store() {
+    let Some(pg) = postgres_db().await else {
+        return;
+    };
+    let Some(fs) = SmallFs::mount(24 << 20) else {
+        pg.drop_db().await;
+        return;
+    };
+    let ok = |c: &mut Command| c.status().is_ok_and(|s| s.success());
+    assert!(
+        ok(Command::new("chown").arg("postgres:postgres").arg(&fs.dir)),
+        "chown the tablespace"
+    );
+    let name = pg.url.rsplit('/').next().unwrap().to_string();
+    let space = format!("{name}_space");
+    let full = format!("{name}_full");
+    let admin = std::env::var(PG_ENV).unwrap();
+    {
+        use sqlx::Connection;
+        let mut conn = sqlx::PgConnection::connect(&admin).await.unwrap();
+        for q in [
+            format!("CREATE TABLESPACE {space} LOCATION '{}'", fs.dir.display()),
+            format!("CREATE DATABASE {full} TABLESPACE {space}"),
+        ] {
+            sqlx::query(sqlx::AssertSqlSafe(q))
+                .execute(&mut conn)
+                .await
+                .unwrap();
+        }
+    }
+    let cleanup = PgCleanup {
+        admin: admin.clone(),
+        statements: vec![
+            format!("DROP DATABASE IF EXISTS {full} WITH (FORCE)"),
+            format!("DROP TABLESPACE IF EXISTS {space}"),
+        ],
+    };
+    let db = format!("{}/{full}", admin.rsplit_once('/').unwrap().0);
+    let addr_file = fs.dir.parent().unwrap().join("addr");
+    let child = KillOnDrop(spawn_server_with(
+        &db,
+        &addr_file,
+        &["--lease-seconds", "3"],
+    ));
+    let base = address(&addr_file).await;
+    fill_and_check(&base, &fs).await;
+    drop(child);
+    drop(cleanup);
+    pg.drop_db().await;
+}
+
+/// Drops what a test made on the PostgreSQL server, also when it fails: statements run by a
+/// fresh connection on a runtime of its own.
+struct PgCleanup {
+    admin: String,
+    statements: Vec<String>,
+}
+
+impl Drop for PgCleanup {
+    fn drop(&mut self) {
+        let (admin, statements) = (self.admin.clone(), std::mem::take(&mut self.statements));
+        let _ = std::thread::spawn(move || {
+            let rt = tokio::runtime::Builder::new_current_thread()
+                .enable_all()
+                .build()
+                .unwrap();
+            rt.block_on(async {
+                use sqlx::Connection;
+                if let Ok(mut conn) = sqlx::PgConnection::connect(&admin).await {
+                    for q in statements {
+                        let _ = sqlx::query(sqlx::AssertSqlSafe(q)).execute(&mut conn).await;
+                    }
+                }
+            });
+        })
+        .join();
+    }
+}
+
+/// Fills the file system under a running server (`base`) and checks every promise: no 2xx
+/// for what was not stored, 507 problem documents, `/readyz` not ready, every acknowledged id
+/// readable, and after space returns, recovery without a restart and every job succeeded.
+async fn fill_and_check(base: &str, fs: &SmallFs) {
+    let base = base.to_string();
     let mut ids: Vec<String> = Vec::new();
     // Before: stored and run as usual.
     ids.push(submit_id(&base, &spec("before")).await);
