@@ -20,7 +20,7 @@ use serde::{Deserialize, Serialize};
 use crate::error::{Result, SimError};
 use crate::runner::{Observer, Progress, nominal_duration};
 use crate::simulate::simulate_with;
-use crate::spec::{self, JobSpec};
+use crate::spec::{self, FrictionSpec, JobSpec};
 
 /// Most parameters one fit may estimate.
 pub const MAX_PARAMETERS: usize = 8;
@@ -264,6 +264,7 @@ impl FitSpec {
             .collect();
         // An error in an estimated field is the parameter's; any other the job's.
         let parameters = &self.parameters;
+        let absent = absent_static_coefficients(&self.job);
         self.job = with_values(&self.job, starts).map_err(|e| match e {
             SimError::InvalidSpec { path, reason } if parameters.contains_key(&path) => {
                 SimError::invalid(format!("parameters.{path}"), reason)
@@ -273,6 +274,15 @@ impl FitSpec {
             }
             other => other,
         })?;
+        // A default the user left out keeps meaning what the docs say at every trial: an
+        // absent mu_static is mu, whatever mu the fit tries (normalizing filled it in once,
+        // from the start, and a trial would then have moved mu against a fixed mu_static).
+        let laws = [&mut self.job.friction.ground, &mut self.job.friction.inner];
+        for (law, absent) in laws.into_iter().zip(absent) {
+            if absent {
+                clear_static_coefficient(law);
+            }
+        }
         // Both ends of each box must make a valid job (so that no step can leave it).
         for (path, p) in &self.parameters {
             for v in [p.min, p.max] {
@@ -352,6 +362,35 @@ fn field_of(path: &str) -> Option<&str> {
         .strip_prefix("friction.ground.")
         .or_else(|| path.strip_prefix("friction.inner."))?;
     (!rest.is_empty() && rest != "model" && !rest.contains('.')).then_some(rest)
+}
+
+/// The friction laws of a job (ground, inner) whose `mu_static` is absent: the derived
+/// default "mu". The laws' other defaults are constants, which filling in cannot change.
+fn absent_static_coefficients(job: &JobSpec) -> [bool; 2] {
+    [&job.friction.ground, &job.friction.inner].map(|law| {
+        matches!(
+            law,
+            FrictionSpec::Coulomb {
+                mu_static: None,
+                ..
+            } | FrictionSpec::Stribeck {
+                mu_static: None,
+                ..
+            } | FrictionSpec::Lugre {
+                mu_static: None,
+                ..
+            }
+        )
+    })
+}
+
+fn clear_static_coefficient(law: &mut FrictionSpec) {
+    match law {
+        FrictionSpec::Coulomb { mu_static, .. }
+        | FrictionSpec::Stribeck { mu_static, .. }
+        | FrictionSpec::Lugre { mu_static, .. } => *mu_static = None,
+        FrictionSpec::None {} => {}
+    }
 }
 
 /// The job with the named friction fields set, normalized.

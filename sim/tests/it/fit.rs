@@ -339,3 +339,54 @@ fn a_fit_reports_its_iterations_and_stops_inside_a_simulation() {
     );
     assert_eq!(stop.polls.into_inner(), 1, "at its first poll");
 }
+
+/// A Coulomb or Stribeck ground whose `mu_static` is left out (docs/spec.md: "Default: mu")
+/// keeps that meaning at every trial: mu fitted alone over [0.01, 1], a box whose top is far
+/// above the start, is accepted and recovered within two standard errors (10 um of noise on
+/// 101 points). Regression: the default was filled in once from the start value and then held
+/// fixed, so any box above the start was refused ("mu_static: must be >= mu"). A box crossing
+/// a mu_static the user gave is still refused (`fit_specs_are_validated`).
+#[test]
+fn a_coefficient_whose_static_default_follows_it_is_fitted_alone() {
+    let (mu, sd) = (0.1, 1e-5);
+    for law in [
+        json!({"model": "coulomb"}),
+        json!({"model": "stribeck", "stribeck_velocity": 1e-3, "viscous": 0.3}),
+    ] {
+        let job = |m: f64| {
+            let mut v = experiment(m, 0.0);
+            let mut ground = law.clone();
+            ground["mu"] = json!(m);
+            v["friction"]["ground"] = ground;
+            v
+        };
+        let data = measured(&job(mu), sd, 5);
+        let spec = fit_spec(
+            job(0.05),
+            data,
+            json!({"friction.ground.mu": {"initial": 0.05, "min": 0.01, "max": 1.0}}),
+        );
+        let normalized = spec.clone().normalize().unwrap();
+        assert_eq!(
+            normalized.job.friction.ground.coefficients(),
+            (0.05, 0.05),
+            "{law}: mu_static stays the default"
+        );
+        assert_eq!(
+            serde_json::to_value(&normalized.job).unwrap()["friction"]["ground"]["mu_static"],
+            Value::Null,
+            "{law}: and stays absent"
+        );
+        let r = fit(&spec).unwrap();
+        assert!(r.converged, "{law}: {}", r.message);
+        let (got, se) = (
+            r.parameters["friction.ground.mu"],
+            r.standard_errors["friction.ground.mu"].unwrap(),
+        );
+        assert!(se > 0.0 && se < 0.05 * mu, "{law}: se {se}");
+        assert!(
+            (got - mu).abs() < 2.0 * se,
+            "{law}: {got} vs {mu} (se {se})"
+        );
+    }
+}
