@@ -254,7 +254,7 @@ pub(crate) async fn submit(
            ("dedupe" = Option<bool>, Query, description = "Return an existing fit with the same spec hash"),
            ("wait" = Option<f64>, Query, description = "Seconds (0..=300) to wait for the fit to end: 200 with the finished job if it does, else 202"),
            ("Idempotency-Key" = Option<String>, Header, description = "The same key returns the same job")),
-    request_body(content = Object, description = "A capsubot fit spec (/v1/schemas/fit.json), data inline", content_type = "application/json"),
+    request_body(content = Object, description = "A capsubot fit spec (/v1/schemas/fit.json, the FitSpec schema), data inline: a file name is the CLI's and answers 400 here", content_type = "application/json"),
     responses((status = 202, description = "Queued", body = JobView), (status = 200, description = "Finished within `wait`, or an existing job (idempotency key or dedupe)", body = JobView),
               (status = 400, description = "Invalid fit: error.field is the JSON path", body = ErrorBody, content_type = "application/problem+json"), (status = 401, description = "Missing or wrong bearer token", body = ErrorBody, content_type = "application/problem+json"),
               (status = 409, description = "Idempotency key used with another spec", body = ErrorBody, content_type = "application/problem+json"), (status = 429, description = "Queue full", body = ErrorBody, content_type = "application/problem+json")),

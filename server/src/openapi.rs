@@ -55,6 +55,7 @@ pub fn document() -> Value {
         ("/v1/linearize", SpecKind::Linearize),
         ("/v1/databases", SpecKind::Database),
         ("/v1/database", SpecKind::Database),
+        ("/v1/fits", SpecKind::Fit),
     ] {
         let body = &mut doc["paths"][path]["post"]["requestBody"]["content"]["application/json"];
         if body.is_object() {

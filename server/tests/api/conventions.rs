@@ -234,6 +234,13 @@ async fn spec_schemas_are_served_and_type_the_openapi_request_bodies() {
             ["$ref"],
         "#/components/schemas/DatabaseSpec"
     );
+    // The fit's body too (it was an untyped object: schemathesis and generated clients
+    // could not build one).
+    assert_eq!(
+        doc["paths"]["/v1/fits"]["post"]["requestBody"]["content"]["application/json"]["schema"]["$ref"],
+        "#/components/schemas/FitSpec"
+    );
+    assert!(doc["components"]["schemas"]["FitSpec"]["properties"]["parameters"].is_object());
     let job = &doc["components"]["schemas"]["JobSpec"];
     assert!(job["properties"]["plant"].is_object(), "{job}");
     assert_eq!(
