@@ -33,26 +33,36 @@ pub fn load(source: &str) -> anyhow::Result<FitSpec> {
     FitSpec::from_json(&doc.to_string()).map_err(input_err(source))
 }
 
+/// The data columns of a CSV file (RFC 4180 by the `csv` crate: quoted fields and header
+/// names, CRLF or LF line ends, a UTF-8 byte-order mark, blank lines ignored).
 fn read_csv(text: &str) -> Result<Value, String> {
-    let mut lines = text.lines().filter(|l| !l.trim().is_empty());
-    let header: Vec<&str> = lines
-        .next()
-        .ok_or("the file is empty")?
-        .split(',')
-        .map(str::trim)
+    let text = text.strip_prefix('\u{feff}').unwrap_or(text);
+    let mut reader = csv::ReaderBuilder::new()
+        .trim(csv::Trim::All)
+        .flexible(true)
+        .from_reader(text.as_bytes());
+    let header: Vec<String> = reader
+        .headers()
+        .map_err(|e| e.to_string())?
+        .iter()
+        .map(String::from)
         .collect();
-    let col = |name: &str| header.iter().position(|h| *h == name);
+    if header.iter().all(String::is_empty) {
+        return Err("the file is empty".into());
+    }
+    let col = |name: &str| header.iter().position(|h| h == name);
     let t = col("t").ok_or("no column t")?;
     let x = col("capsule_position").ok_or("no column capsule_position")?;
     let xi = col("inner_position");
     let (mut ts, mut xs, mut xis) = (Vec::new(), Vec::new(), Vec::new());
-    for (n, line) in lines.enumerate() {
-        let cells: Vec<&str> = line.split(',').map(str::trim).collect();
+    for record in reader.records() {
+        let record = record.map_err(|e| e.to_string())?;
+        let line = record.position().map_or(0, |p| p.line());
         let num = |i: usize, name: &str| -> Result<f64, String> {
-            cells
+            record
                 .get(i)
                 .and_then(|c| c.parse::<f64>().ok())
-                .ok_or_else(|| format!("line {}: {name} is not a number", n + 2))
+                .ok_or_else(|| format!("line {line}: {name} is not a number"))
         };
         ts.push(num(t, "t")?);
         xs.push(num(x, "capsule_position")?);
@@ -90,4 +100,28 @@ pub fn run(source: &str) -> anyhow::Result<String> {
     }
     .map_err(input_err(source))?;
     Ok(serde_json::to_string_pretty(&result)?)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A spreadsheet's export: a byte-order mark, CRLF line ends, quoted header names, an
+    /// extra quoted column with a comma, and a blank last line.
+    #[test]
+    fn a_data_file_as_spreadsheets_write_it_is_read() {
+        let text = "\u{feff}\"t\",\"note\",\"capsule_position\"\r\n0,\"a, b\",0.5\r\n0.01,\"say \"\"hi\"\"\",0.25\r\n\r\n";
+        let data = read_csv(text).unwrap();
+        assert_eq!(
+            data,
+            json!({"t": [0.0, 0.01], "capsule_position": [0.5, 0.25]})
+        );
+        let err = read_csv("t,capsule_position\n0,x\n").unwrap_err();
+        assert!(
+            err.contains("line 2") && err.contains("capsule_position"),
+            "{err}"
+        );
+        assert_eq!(read_csv("").unwrap_err(), "the file is empty");
+        assert_eq!(read_csv("x,y\n1,2\n").unwrap_err(), "no column t");
+    }
 }

@@ -259,13 +259,14 @@ pub fn load(path: &Path) -> anyhow::Result<(SweepFile, Vec<Point>)> {
     Ok((sweep, points))
 }
 
-/// The CSV of a finished (or interrupted) sweep: one row per job.
+/// The CSV of a finished (or interrupted) sweep: one row per job (RFC 4180 by the `csv`
+/// crate: a field with a comma, a quote, CR or LF is quoted, quotes doubled). A parameter's
+/// value is written as itself: a string without JSON's quotes, a number as JSON writes it.
 pub fn csv(
     sweep: &SweepFile,
     points: &[Point],
     jobs: &BTreeMap<usize, capsubot_proto::v1::Job>,
 ) -> String {
-    let mut out = String::new();
     let mut header: Vec<String> = sweep.parameters.iter().map(|p| p.path.clone()).collect();
     header.extend(
         [
@@ -283,10 +284,17 @@ pub fn csv(
         ]
         .map(String::from),
     );
-    out.push_str(&header.join(","));
-    out.push('\n');
+    let mut out = csv::Writer::from_writer(Vec::new());
+    let mut rows = vec![header];
     for (i, p) in points.iter().enumerate() {
-        let mut row: Vec<String> = p.values.iter().map(|v| csv_field(&v.to_string())).collect();
+        let mut row: Vec<String> = p
+            .values
+            .iter()
+            .map(|v| match v {
+                Value::String(s) => s.clone(),
+                other => other.to_string(),
+            })
+            .collect();
         match jobs.get(&i) {
             Some(j) => {
                 let s = crate::summary_json(j);
@@ -306,26 +314,19 @@ pub fn csv(
                         .unwrap_or_default(),
                 );
                 row.push(wall_time(j));
-                row.push(csv_field(j.error.as_deref().unwrap_or_default()));
+                row.push(j.error.clone().unwrap_or_default());
             }
-            None => row.extend([
-                "".into(),
-                "not submitted".into(),
-                "".into(),
-                "".into(),
-                "".into(),
-                "".into(),
-                "".into(),
-                "".into(),
-                "".into(),
-                "".into(),
-                "".into(),
-            ]),
+            None => {
+                row.extend(["".into(), "not submitted".into()]);
+                row.extend(std::iter::repeat_n(String::new(), 9));
+            }
         }
-        out.push_str(&row.join(","));
-        out.push('\n');
+        rows.push(row);
     }
-    out
+    for row in rows {
+        out.write_record(&row).expect("writing to memory");
+    }
+    String::from_utf8(out.into_inner().expect("writing to memory")).expect("fields are UTF-8")
 }
 
 fn wall_time(j: &capsubot_proto::v1::Job) -> String {
@@ -334,10 +335,57 @@ fn wall_time(j: &capsubot_proto::v1::Job) -> String {
         .unwrap_or_default()
 }
 
-fn csv_field(s: &str) -> String {
-    if s.contains([',', '"', '\n']) {
-        format!("\"{}\"", s.replace('"', "\"\""))
-    } else {
-        s.to_string()
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use serde_json::json;
+
+    /// Parameter values as a spreadsheet must read them back: a string as itself (not with
+    /// JSON's quotes, quoted once more by CSV), commas, quotes, CR and LF quoted, non-ASCII
+    /// as it is; a number as JSON writes it. Read back by the `csv` crate, every field is the
+    /// value written.
+    #[test]
+    fn awkward_parameter_values_survive_a_round_trip_through_the_csv() {
+        let values = [
+            json!("none"),
+            json!("a, b"),
+            json!("say \"hi\""),
+            json!("line\r\nbreak"),
+            json!("µ = 0.1 — Reibung"),
+            json!(0.25),
+        ];
+        let sweep = SweepFile {
+            name: "awkward".into(),
+            base: json!({}),
+            combine: Combine::Zip,
+            parameters: vec![Parameter {
+                path: "friction.ground.model".into(),
+                values: Some(values.to_vec()),
+                range: None,
+                random: None,
+            }],
+            seed: 0,
+        };
+        let points: Vec<Point> = values
+            .iter()
+            .map(|v| Point {
+                values: vec![v.clone()],
+                spec: json!({}),
+                key: String::new(),
+            })
+            .collect();
+        let text = csv(&sweep, &points, &BTreeMap::new());
+        assert!(!text.contains("\"\"\"none\"\"\""), "{text}");
+        let mut reader = ::csv::Reader::from_reader(text.as_bytes());
+        assert_eq!(&reader.headers().unwrap()[0], "friction.ground.model");
+        let read: Vec<String> = reader
+            .records()
+            .map(|r| r.unwrap()[0].to_string())
+            .collect();
+        let want: Vec<String> = values
+            .iter()
+            .map(|v| v.as_str().map_or_else(|| v.to_string(), String::from))
+            .collect();
+        assert_eq!(read, want);
     }
 }
