@@ -181,9 +181,18 @@ impl ApiError {
     pub fn body(&self) -> serde_json::Value {
         self.log();
         let mut body = self.problem().document(&self.public_message());
-        if let ApiError::InvalidArgument { field, reason } = self {
-            body["field"] = json!(field);
-            body["reason"] = json!(reason);
+        match self {
+            ApiError::InvalidArgument { field, reason } => {
+                body["field"] = json!(field);
+                body["reason"] = json!(reason);
+            }
+            // So that a client can tell a request that can never fit (split it) from one that
+            // must wait.
+            ApiError::QueueFull { queued, limit } => {
+                body["queued"] = json!(queued);
+                body["limit"] = json!(limit);
+            }
+            _ => {}
         }
         body
     }
@@ -480,4 +489,9 @@ pub struct ErrorBody {
     pub field: Option<String>,
     /// Why the field is bad (invalid-argument only).
     pub reason: Option<String>,
+    /// Jobs queued now, committed ones only (queue-full only).
+    pub queued: Option<u64>,
+    /// The server's `--queue-limit` (queue-full only): a batch with more new jobs than this
+    /// never fits; split it.
+    pub limit: Option<u64>,
 }

@@ -739,6 +739,7 @@ impl Store {
                 }
             }
             let mut queued: Option<u64> = None;
+            let mut inserted = 0u64;
             let mut out = Vec::with_capacity(news.len());
             for new in news {
                 if let Some(key) = &new.idempotency_key {
@@ -784,12 +785,15 @@ impl Store {
                     }
                 };
                 if n >= queue_limit {
+                    // The count said is the committed jobs': this batch's own inserts roll
+                    // back with it.
                     return Err(ApiError::QueueFull {
-                        queued: n,
+                        queued: n - inserted,
                         limit: queue_limit,
                     });
                 }
                 queued = Some(n + 1);
+                inserted += 1;
                 let q = format!(
                     "INSERT INTO jobs (id, name, state, priority, spec, spec_hash, idempotency_key, ground_friction, \
                      inner_friction, created_at, max_attempts, kind) \

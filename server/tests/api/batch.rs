@@ -78,13 +78,31 @@ async fn a_batch_is_stored_whole_or_not_at_all() {
     .await;
     let base = format!("http://{}", s.addr);
     let four = json!({"jobs": (0..4).map(|i| json!({"spec": tiny(&format!("j{i}"))})).collect::<Vec<_>>()});
-    let r = batch(&base, four).await;
+    let r = batch(&base, four.clone()).await;
     assert_eq!(r.status(), 429);
     assert_eq!(
         job_count(&base).await,
         0,
         "nothing of a refused batch is stored"
     );
+    // The refusal counts the committed jobs, not the batch's own rolled-back inserts (it
+    // used to say "3 jobs are queued (limit 3)" with none stored), and says both numbers.
+    let e: Value = r.json().await.unwrap();
+    assert_eq!(
+        (e["queued"].as_u64(), e["limit"].as_u64()),
+        (Some(0), Some(3)),
+        "{e}"
+    );
+    assert!(
+        e["detail"]
+            .as_str()
+            .unwrap()
+            .contains("0 jobs are queued (limit 3)"),
+        "{e}"
+    );
+    submit(&base, &tiny("one").to_string()).await;
+    let e: Value = batch(&base, four).await.json().await.unwrap();
+    assert_eq!(e["queued"], 1, "{e}");
     let five = json!({"jobs": (0..5).map(|i| json!({"spec": tiny(&format!("j{i}"))})).collect::<Vec<_>>()});
     let r = batch(&base, five).await;
     assert_eq!(r.status(), 400);
@@ -108,8 +126,9 @@ async fn a_batch_is_stored_whole_or_not_at_all() {
             "{body}: {e}"
         );
     }
-    let three = json!({"jobs": (0..3).map(|i| json!({"spec": tiny(&format!("j{i}"))})).collect::<Vec<_>>()});
-    let r = batch(&base, three).await;
+    // With the one queued above, two more fill the queue.
+    let two = json!({"jobs": (0..2).map(|i| json!({"spec": tiny(&format!("j{i}"))})).collect::<Vec<_>>()});
+    let r = batch(&base, two).await;
     assert_eq!(r.status(), 200);
     assert_eq!(job_count(&base).await, 3);
     s.shutdown().await.unwrap();
