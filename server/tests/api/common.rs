@@ -38,6 +38,27 @@ pub async fn start() -> RunningServer {
     start_with(|_| {}).await
 }
 
+/// A directory under `dir` holding the `dialect`'s migrations of an older release: those
+/// before the first whose name contains `first_new`.
+pub fn migrations_before(
+    dir: &std::path::Path,
+    dialect: &str,
+    first_new: &str,
+) -> std::path::PathBuf {
+    let src = format!("{}/../migrations/{dialect}", env!("CARGO_MANIFEST_DIR"));
+    let old = dir.join(format!("old-{dialect}"));
+    std::fs::create_dir_all(&old).unwrap();
+    let mut names: Vec<String> = std::fs::read_dir(&src)
+        .unwrap()
+        .map(|e| e.unwrap().file_name().into_string().unwrap())
+        .collect();
+    names.sort();
+    for name in names.iter().take_while(|n| !n.contains(first_new)) {
+        std::fs::copy(format!("{src}/{name}"), old.join(name)).unwrap();
+    }
+    old
+}
+
 pub fn example(name: &str) -> String {
     std::fs::read_to_string(format!("{}/../examples/{name}", env!("CARGO_MANIFEST_DIR"))).unwrap()
 }

@@ -411,19 +411,8 @@ async fn an_older_database_migrates_to_the_fit_kind_with_its_rows() {
         targets.push((db.url.clone(), "postgres"));
     }
     for (url, dialect) in targets {
-        // The migrations of the release before, from a copy of their directory.
-        let src = format!("{}/../migrations/{dialect}", env!("CARGO_MANIFEST_DIR"));
-        let old = dir.join(format!("old-{dialect}"));
-        std::fs::create_dir_all(&old).unwrap();
-        let mut names: Vec<String> = std::fs::read_dir(&src)
-            .unwrap()
-            .map(|e| e.unwrap().file_name().into_string().unwrap())
-            .collect();
-        names.sort();
-        // Those before the fit kind, not the ones after it either.
-        for name in names.iter().take_while(|n| !n.contains("fit_kind")) {
-            std::fs::copy(format!("{src}/{name}"), old.join(name)).unwrap();
-        }
+        // The migrations of the release before the fit kind (not the ones after it either).
+        let old = migrations_before(&dir, dialect, "fit_kind");
         let db = Db::connect(&url).await;
         db.migrate(&old).await;
         for (id, state, kind) in [

@@ -159,15 +159,7 @@ async fn a_full_disk_never_acknowledges_a_job_it_did_not_store() {
         return;
     };
     let db = format!("sqlite://{}", fs.dir.join("capsubot.db").display());
-    let addr_file = fs.dir.parent().unwrap().join("addr");
-    let child = KillOnDrop(spawn_server_with(
-        &db,
-        &addr_file,
-        &["--lease-seconds", "3"],
-    ));
-    let base = address(&addr_file).await;
-    fill_and_check(&base, &fs).await;
-    drop(child);
+    fill_and_check(&db, &fs).await;
 }
 
 /// PostgreSQL with its database in a tablespace on the small file system (its WAL stays on
@@ -212,15 +204,7 @@ async fn a_full_postgres_tablespace_never_acknowledges_a_job_it_did_not_store() 
         ],
     };
     let db = format!("{}/{full}", admin.rsplit_once('/').unwrap().0);
-    let addr_file = fs.dir.parent().unwrap().join("addr");
-    let child = KillOnDrop(spawn_server_with(
-        &db,
-        &addr_file,
-        &["--lease-seconds", "3"],
-    ));
-    let base = address(&addr_file).await;
-    fill_and_check(&base, &fs).await;
-    drop(child);
+    fill_and_check(&db, &fs).await;
     drop(cleanup);
     pg.drop_db().await;
 }
@@ -253,11 +237,14 @@ impl Drop for PgCleanup {
     }
 }
 
-/// Fills the file system under a running server (`base`) and checks every promise: no 2xx
-/// for what was not stored, 507 problem documents, `/readyz` not ready, every acknowledged id
-/// readable, and after space returns, recovery without a restart and every job succeeded.
-async fn fill_and_check(base: &str, fs: &SmallFs) {
-    let base = base.to_string();
+/// Runs the real server on `db` (whose data lie on `fs`), fills the file system under it and
+/// checks every promise: no 2xx for what was not stored, 507 problem documents, `/readyz`
+/// not ready, every acknowledged id readable, and after space returns, recovery without a
+/// restart and every job succeeded.
+async fn fill_and_check(db: &str, fs: &SmallFs) {
+    let addr_file = fs.dir.parent().unwrap().join("addr");
+    let _child = KillOnDrop(spawn_server_with(db, &addr_file, &["--lease-seconds", "3"]));
+    let base = address(&addr_file).await;
     let mut ids: Vec<String> = Vec::new();
     // Before: stored and run as usual.
     ids.push(submit_id(&base, &spec("before")).await);

@@ -216,17 +216,7 @@ async fn watchers_learn_of_an_unannounced_end_from_the_shared_store_check() {
 async fn results_stored_before_the_series_moved_last_are_served_after_the_rebuild() {
     use sqlx::Row;
     let (url, dir) = temp_db();
-    let src = format!("{}/../migrations/sqlite", env!("CARGO_MANIFEST_DIR"));
-    let old = dir.join("old");
-    std::fs::create_dir_all(&old).unwrap();
-    let mut names: Vec<String> = std::fs::read_dir(&src)
-        .unwrap()
-        .map(|e| e.unwrap().file_name().into_string().unwrap())
-        .collect();
-    names.sort();
-    for name in names.iter().take_while(|n| !n.contains("series_last")) {
-        std::fs::copy(format!("{src}/{name}"), old.join(name)).unwrap();
-    }
+    let old = migrations_before(&dir, "sqlite", "series_last");
     let pool = sqlx::SqlitePool::connect(&format!("{url}?mode=rwc"))
         .await
         .unwrap();
