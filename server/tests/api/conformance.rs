@@ -510,13 +510,14 @@ async fn batch_inserts_answer_in_order_and_are_all_or_nothing_for_the_queue() {
         assert_eq!(ok(5).0.id, batch[5].id, "{be}");
         let stored = store.list_jobs(None, None, 100, None).await.unwrap();
         assert_eq!(stored.len(), 3, "{be}");
-        // 3 queued, limit 5: two more fit, three do not, and then none of them is stored.
+        // 3 queued, limit 5: two more fit, three do not, and then none of them is stored; the
+        // refusal counts the 3 committed jobs, not the batch's two rolled-back inserts.
         let more: Vec<NewJob> = (10..13).map(|n| new_job(n, 0)).collect();
         assert!(
             matches!(
                 store.insert_jobs(&more, 5).await,
                 Err(ApiError::QueueFull {
-                    queued: 5,
+                    queued: 3,
                     limit: 5
                 })
             ),
