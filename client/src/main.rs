@@ -6,6 +6,7 @@ mod fit;
 mod local;
 mod plot;
 mod remote;
+mod retry;
 mod sweep;
 
 use std::collections::BTreeMap;
@@ -40,6 +41,14 @@ struct Cli {
     /// certificate, trusted beside the system's roots.
     #[arg(long, global = true, env = "CAPSUBOT_CA_CERT")]
     ca_cert: Option<PathBuf>,
+    /// Retries of a remote call the server refused for now (429-like RESOURCE_EXHAUSTED: a
+    /// full queue; UNAVAILABLE: shutting down, store outage) and, for calls safe to repeat,
+    /// of a failed connection; 0: none. Waits as the server asks, else exponential backoff.
+    #[arg(long, global = true, env = "CAPSUBOT_RETRIES", default_value_t = 10)]
+    retries: u32,
+    /// The most seconds one remote call may take with its retries.
+    #[arg(long, global = true, env = "CAPSUBOT_RETRY_DEADLINE", default_value_t = 120.0, value_parser = deadline_seconds)]
+    retry_deadline: f64,
     /// Output of the job commands: a table for people, JSON for scripts.
     #[arg(long = "output", id = "output_mode", global = true, value_enum, default_value_t = Output::Table)]
     output_mode: Output,
@@ -272,6 +281,22 @@ fn target(cli: &Cli) -> remote::Target {
         server: cli.server.clone(),
         token: cli.token.clone(),
         ca_cert: cli.ca_cert.clone(),
+        policy: retry::Policy {
+            retries: cli.retries,
+            deadline: std::time::Duration::from_secs_f64(cli.retry_deadline),
+        },
+    }
+}
+
+/// `--retry-deadline`: seconds, finite, 0..=86400.
+fn deadline_seconds(s: &str) -> Result<f64, String> {
+    let v: f64 = s
+        .parse()
+        .map_err(|_| format!("{s:?} is not a number of seconds"))?;
+    if (0.0..=86_400.0).contains(&v) {
+        Ok(v)
+    } else {
+        Err(format!("must be within 0..=86400 s, got {s}"))
     }
 }
 
@@ -338,6 +363,7 @@ fn job_json(j: &pb::Job) -> serde_json::Value {
         })).collect::<Vec<_>>(),
         "ground_friction": j.ground_friction, "inner_friction": j.inner_friction,
         "summary": summary_json(j),
+        "engine": j.engine.as_ref().map(|e| serde_json::json!({"revision": e.revision, "version": e.version})),
     })
 }
 

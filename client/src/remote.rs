@@ -10,6 +10,7 @@ use tonic::service::interceptor::InterceptedService;
 use tonic::transport::{Certificate, Channel, ClientTlsConfig};
 
 use crate::error::status;
+use crate::retry::{self, GaveUp, Policy, Safety};
 
 /// Adds `authorization: Bearer <token>` to every call when a token is configured.
 #[derive(Debug, Clone)]
@@ -29,11 +30,12 @@ pub type Client = SimulationServiceClient<InterceptedService<Channel, Auth>>;
 /// Jobs per batch request: below the server's default max-batch-jobs (1000).
 pub const BATCH: usize = 500;
 
-/// A connected client and the address it talks to (for messages).
+/// A connected client, the address it talks to (for messages) and how it retries.
 #[derive(Debug, Clone)]
 pub struct Remote {
     pub client: Client,
     pub server: String,
+    pub policy: Policy,
 }
 
 /// Where the remote commands go: the `--server`, `--token` and `--ca-cert` of the command line.
@@ -42,21 +44,29 @@ pub struct Target {
     pub server: String,
     pub token: Option<String>,
     pub ca_cert: Option<std::path::PathBuf>,
+    pub policy: Policy,
 }
 
 impl Target {
     pub async fn connect(&self) -> anyhow::Result<Remote> {
-        connect(&self.server, self.token.as_deref(), self.ca_cert.as_deref()).await
+        connect(
+            &self.server,
+            self.token.as_deref(),
+            self.ca_cert.as_deref(),
+            self.policy,
+        )
+        .await
     }
 }
 
 /// Connects to `server` (`http://` or `https://`). Over TLS the server's certificate is
 /// checked against the system's roots, and the PEM certificates of `ca_cert` beside them (a
-/// private CA).
+/// private CA). A connection refused, reset or timed out is retried as the policy says.
 pub async fn connect(
     server: &str,
     token: Option<&str>,
     ca_cert: Option<&std::path::Path>,
+    policy: Policy,
 ) -> anyhow::Result<Remote> {
     let mut endpoint = Channel::from_shared(server.to_string())
         .map_err(|e| crate::error::bad(format!("--server {server}: {e}")))?
@@ -76,9 +86,43 @@ pub async fn connect(
             "--ca-cert is for an https:// server, not {server}"
         )));
     }
-    let channel = endpoint.connect().await.map_err(|e| {
-        anyhow::anyhow!("cannot reach the server at {server}: {}", source_chain(&e))
-    })?;
+    let start = std::time::Instant::now();
+    let mut tried = 0;
+    let channel = loop {
+        let e = match endpoint.connect().await {
+            Ok(c) => break c,
+            Err(e) => e,
+        };
+        let message = format!("cannot reach the server at {server}: {}", source_chain(&e));
+        if !retry::connect_failed_for_now(&e) {
+            anyhow::bail!("{message}");
+        }
+        if tried >= policy.retries {
+            if tried == 0 {
+                anyhow::bail!("{message}");
+            }
+            anyhow::bail!(
+                "{message}; gave up after {} attempts (--retries {})",
+                tried + 1,
+                policy.retries
+            );
+        }
+        tried += 1;
+        let wait = retry::delay(tried, None, retry::jitter());
+        if start.elapsed() + wait > policy.deadline {
+            anyhow::bail!(
+                "{message}; gave up after {tried} attempts in {:.1} s (--retry-deadline {} s)",
+                start.elapsed().as_secs_f64(),
+                policy.deadline.as_secs_f64()
+            );
+        }
+        eprintln!(
+            "capsubot: {message}; retrying in {:.1} s (retry {tried} of {})",
+            wait.as_secs_f64(),
+            policy.retries
+        );
+        tokio::time::sleep(wait).await;
+    };
     let auth = match token {
         Some(t) => Some(
             format!("Bearer {t}")
@@ -92,6 +136,7 @@ pub async fn connect(
     Ok(Remote {
         client,
         server: server.to_string(),
+        policy,
     })
 }
 
@@ -107,23 +152,68 @@ fn source_chain(e: &dyn std::error::Error) -> String {
 }
 
 impl Remote {
+    /// The error of a call that gave up: its status as one line, and why it stopped waiting.
+    fn failed(&self, g: GaveUp) -> anyhow::Error {
+        let e = status(&self.server, g.status);
+        match g.reason {
+            Some(r) => anyhow::anyhow!("{e}; {r}"),
+            None => e,
+        }
+    }
+
+    /// Runs one unary call with the retry policy.
+    async fn call<T, F, Fut>(&self, safety: Safety, f: F) -> anyhow::Result<T>
+    where
+        F: FnMut(Client) -> Fut,
+        Fut: std::future::Future<Output = Result<tonic::Response<T>, tonic::Status>>,
+    {
+        let mut f = f;
+        retry::run(&self.policy, safety, |_| false, || f(self.client.clone()))
+            .await
+            .map(tonic::Response::into_inner)
+            .map_err(|g| self.failed(g))
+    }
+
     /// Submits jobs in batches of [`BATCH`] (one transaction each on the server), answering
-    /// one result per job in order.
+    /// one result per job in order. A batch the queue refuses is retried; one larger than the
+    /// server's queue limit (which could never fit) is split into batches of that size first.
     pub async fn submit_batch(
         &mut self,
         jobs: Vec<pb::BatchJob>,
     ) -> anyhow::Result<Vec<anyhow::Result<(pb::Job, bool)>>> {
         let mut out = Vec::with_capacity(jobs.len());
-        let mut jobs = jobs.into_iter().peekable();
-        while jobs.peek().is_some() {
-            let chunk: Vec<pb::BatchJob> = jobs.by_ref().take(BATCH).collect();
+        let mut pending: std::collections::VecDeque<Vec<pb::BatchJob>> =
+            jobs.chunks(BATCH).map(<[pb::BatchJob]>::to_vec).collect();
+        while let Some(chunk) = pending.pop_front() {
             let n = chunk.len();
-            let r = self
-                .client
-                .submit_jobs(pb::SubmitJobsRequest { jobs: chunk })
-                .await
-                .map_err(|s| status(&self.server, s))?
-                .into_inner();
+            let safety = if chunk.iter().all(|j| j.idempotency_key.is_some()) {
+                Safety::Repeatable
+            } else {
+                Safety::RefusalsOnly
+            };
+            let never_fits = |s: &tonic::Status| queue_limit(s).is_some_and(|l| n as u64 > l);
+            let answer = retry::run(&self.policy, safety, never_fits, || {
+                let mut c = self.client.clone();
+                let jobs = chunk.clone();
+                async move { c.submit_jobs(pb::SubmitJobsRequest { jobs }).await }
+            })
+            .await;
+            let r = match answer {
+                Ok(r) => r.into_inner(),
+                Err(g) => match queue_limit(&g.status) {
+                    Some(limit) if n as u64 > limit => {
+                        let size = usize::try_from(limit.max(1)).unwrap_or(1);
+                        eprintln!(
+                            "capsubot: a batch of {n} jobs cannot fit the server's queue limit of {limit}: sending it in batches of {size}"
+                        );
+                        for piece in chunk.chunks(size).rev() {
+                            pending.push_front(piece.to_vec());
+                        }
+                        continue;
+                    }
+                    _ => return Err(self.failed(g)),
+                },
+            };
             if r.results.len() != n {
                 anyhow::bail!("server answered {} results for {n} jobs", r.results.len());
             }
@@ -145,13 +235,13 @@ impl Remote {
     }
 
     pub async fn job(&mut self, id: &str) -> anyhow::Result<pb::Job> {
-        self.client
-            .get_job(pb::GetJobRequest { id: id.into() })
-            .await
-            .map_err(|s| status(&self.server, s))?
-            .into_inner()
-            .job
-            .ok_or_else(|| anyhow::anyhow!("server sent no job"))
+        self.call(Safety::Repeatable, |mut c| {
+            let id = id.to_string();
+            async move { c.get_job(pb::GetJobRequest { id }).await }
+        })
+        .await?
+        .job
+        .ok_or_else(|| anyhow::anyhow!("server sent no job"))
     }
 
     /// The newest `page_size` jobs (in `state`, when given).
@@ -166,77 +256,82 @@ impl Remote {
             page_token: String::new(),
         };
         Ok(self
-            .client
-            .list_jobs(req)
-            .await
-            .map_err(|s| status(&self.server, s))?
-            .into_inner()
+            .call(Safety::Repeatable, |mut c| {
+                let req = req.clone();
+                async move { c.list_jobs(req).await }
+            })
+            .await?
             .jobs)
     }
 
     pub async fn cancel(&mut self, id: &str) -> anyhow::Result<pb::Job> {
-        self.client
-            .cancel_job(pb::CancelJobRequest { id: id.into() })
-            .await
-            .map_err(|s| status(&self.server, s))?
-            .into_inner()
-            .job
-            .ok_or_else(|| anyhow::anyhow!("server sent no job"))
+        self.call(Safety::Repeatable, |mut c| {
+            let id = id.to_string();
+            async move { c.cancel_job(pb::CancelJobRequest { id }).await }
+        })
+        .await?
+        .job
+        .ok_or_else(|| anyhow::anyhow!("server sent no job"))
     }
 
     pub async fn result(&mut self, id: &str, format: pb::ResultFormat) -> anyhow::Result<Vec<u8>> {
-        let r = self
-            .client
-            .get_result(pb::GetResultRequest {
-                id: id.into(),
-                format: format as i32,
+        Ok(self
+            .call(Safety::Repeatable, |mut c| {
+                let req = pb::GetResultRequest {
+                    id: id.into(),
+                    format: format as i32,
+                };
+                async move { c.get_result(req).await }
             })
-            .await
-            .map_err(|s| status(&self.server, s))?;
-        Ok(r.into_inner().body)
+            .await?
+            .body)
     }
 
     /// Queues a fit (data inline) and returns its job.
     pub async fn submit_fit(&mut self, fit_json: String) -> anyhow::Result<pb::Job> {
-        self.client
-            .submit_fit(pb::SubmitFitRequest {
-                fit_json,
+        self.call(Safety::RefusalsOnly, |mut c| {
+            let req = pb::SubmitFitRequest {
+                fit_json: fit_json.clone(),
                 ..Default::default()
-            })
-            .await
-            .map_err(|s| status(&self.server, s))?
-            .into_inner()
-            .job
-            .ok_or_else(|| anyhow::anyhow!("the server answered SubmitFit without a job"))
+            };
+            async move { c.submit_fit(req).await }
+        })
+        .await?
+        .job
+        .ok_or_else(|| anyhow::anyhow!("the server answered SubmitFit without a job"))
     }
 
     pub async fn design(&mut self, spec_json: String) -> anyhow::Result<String> {
         Ok(self
-            .client
-            .design(pb::DesignRequest { spec_json })
-            .await
-            .map_err(|s| status(&self.server, s))?
-            .into_inner()
+            .call(Safety::Repeatable, |mut c| {
+                let spec_json = spec_json.clone();
+                async move { c.design(pb::DesignRequest { spec_json }).await }
+            })
+            .await?
             .result_json)
     }
 
+    /// A database build is keyed by its spec on the server: repeating it joins the build.
     pub async fn database(&mut self, spec_json: String) -> anyhow::Result<String> {
         Ok(self
-            .client
-            .build_database(pb::BuildDatabaseRequest { spec_json })
-            .await
-            .map_err(|s| status(&self.server, s))?
-            .into_inner()
+            .call(Safety::Repeatable, |mut c| {
+                let spec_json = spec_json.clone();
+                async move {
+                    c.build_database(pb::BuildDatabaseRequest { spec_json })
+                        .await
+                }
+            })
+            .await?
             .database_json)
     }
 
     pub async fn linearize(&mut self, spec_json: String) -> anyhow::Result<String> {
         Ok(self
-            .client
-            .linearize(pb::LinearizeRequest { spec_json })
-            .await
-            .map_err(|s| status(&self.server, s))?
-            .into_inner()
+            .call(Safety::Repeatable, |mut c| {
+                let spec_json = spec_json.clone();
+                async move { c.linearize(pb::LinearizeRequest { spec_json }).await }
+            })
+            .await?
             .result_json)
     }
 
@@ -248,11 +343,11 @@ impl Remote {
         bar: &ProgressBar,
     ) -> anyhow::Result<(pb::JobState, String)> {
         let mut stream = self
-            .client
-            .watch_job(pb::WatchJobRequest { id: id.into() })
-            .await
-            .map_err(|s| status(&self.server, s))?
-            .into_inner();
+            .call(Safety::Repeatable, |mut c| {
+                let id = id.to_string();
+                async move { c.watch_job(pb::WatchJobRequest { id }).await }
+            })
+            .await?;
         while let Some(ev) = stream
             .message()
             .await
@@ -300,6 +395,15 @@ impl Remote {
         }
         anyhow::bail!("the event stream of job {id} ended without a terminal event")
     }
+}
+
+/// The server's queue limit, from a queue-full refusal's `ErrorInfo` metadata.
+fn queue_limit(s: &tonic::Status) -> Option<u64> {
+    use tonic_types::StatusExt;
+    let info = s.get_details_error_info()?;
+    (info.domain == "capsubot" && info.reason == "QUEUE_FULL")
+        .then(|| info.metadata.get("limit")?.parse().ok())
+        .flatten()
 }
 
 /// A progress bar per job (hidden when stderr is not a terminal).

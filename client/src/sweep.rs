@@ -281,6 +281,8 @@ pub fn csv(
             "steps",
             "wall_time",
             "error",
+            "engine_revision",
+            "engine_version",
         ]
         .map(String::from),
     );
@@ -315,10 +317,16 @@ pub fn csv(
                 );
                 row.push(wall_time(j));
                 row.push(j.error.clone().unwrap_or_default());
+                let (revision, version) = j
+                    .engine
+                    .as_ref()
+                    .map(|e| (e.revision.to_string(), e.version.clone()))
+                    .unwrap_or_default();
+                row.extend([revision, version]);
             }
             None => {
                 row.extend(["".into(), "not submitted".into()]);
-                row.extend(std::iter::repeat_n(String::new(), 9));
+                row.extend(std::iter::repeat_n(String::new(), 11));
             }
         }
         rows.push(row);

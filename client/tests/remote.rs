@@ -147,8 +147,8 @@ async fn cancel_and_clear_errors() {
     assert_eq!(o.status.code(), Some(1), "a cancelled job is not a success");
     assert!(out(&o).contains("cancelled"), "{}", out(&o));
     s.shutdown().await.unwrap();
-    // Server down: one clear line, non-zero.
-    let o = cli(&addr, &["list"]).await;
+    // Server down, no retries: one clear line, non-zero.
+    let o = cli(&addr, &["--retries", "0", "list"]).await;
     assert_eq!(o.status.code(), Some(1));
     assert!(
         err(&o).starts_with("capsubot: cannot reach the server at"),
@@ -156,6 +156,98 @@ async fn cancel_and_clear_errors() {
         err(&o)
     );
     assert_eq!(err(&o).trim().lines().count(), 1);
+    // With retries: a line per wait, then the error and why it stopped.
+    let o = cli(&addr, &["--retries", "2", "list"]).await;
+    assert_eq!(o.status.code(), Some(1));
+    let e = err(&o);
+    let lines: Vec<&str> = e.trim().lines().collect();
+    assert_eq!(lines.len(), 3, "{e}");
+    assert!(lines[..2].iter().all(|l| l.contains("retrying in")), "{e}");
+    assert!(
+        lines[2].starts_with("capsubot: cannot reach the server at")
+            && lines[2].ends_with("gave up after 3 attempts (--retries 2)"),
+        "{e}"
+    );
+    // And the total deadline ends a long series of retries.
+    let t0 = std::time::Instant::now();
+    let o = cli(
+        &addr,
+        &["--retries", "100", "--retry-deadline", "2", "list"],
+    )
+    .await;
+    assert_eq!(o.status.code(), Some(1));
+    assert!(
+        err(&o).trim().ends_with("(--retry-deadline 2 s)"),
+        "{}",
+        err(&o)
+    );
+    assert!(t0.elapsed() < std::time::Duration::from_secs(30));
+    let o = cli(&addr, &["--retry-deadline", "-1", "list"]).await;
+    assert_eq!(o.status.code(), Some(2), "a bad deadline is bad input");
+}
+
+/// A sweep of 200 jobs against a queue limit of 10 with 50 jobs in flight: every batch of
+/// 50 can never fit, so it is split into batches of 10, and each refused batch waits as the
+/// server says instead of failing: every row ends succeeded.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_sweep_larger_than_the_queue_waits_and_splits_instead_of_failing() {
+    let s = server("queue-limit", |c| {
+        c.workers = Some(2);
+        c.queue_limit = 10;
+    })
+    .await;
+    let addr = format!("http://{}", s.addr);
+    let dir = tmp("queue-limit");
+    let base: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(format!("{}/examples/utorque_forward_cycle.json", root()))
+            .unwrap(),
+    )
+    .unwrap();
+    let values: Vec<f64> = (0..200).map(|i| 0.1 + 0.001 * f64::from(i)).collect();
+    let sweep = serde_json::json!({
+        "name": "queue limit",
+        "base": base,
+        "parameters": [{"path": "friction.ground.mu", "values": values}]
+    });
+    let file = dir.join("sweep.json");
+    std::fs::write(&file, sweep.to_string()).unwrap();
+    let csv = dir.join("results.csv");
+    let o = cli(
+        &addr,
+        &[
+            "sweep",
+            file.to_str().unwrap(),
+            "--concurrency",
+            "50",
+            "-o",
+            csv.to_str().unwrap(),
+        ],
+    )
+    .await;
+    let e = err(&o);
+    assert!(o.status.success(), "{e}");
+    assert!(
+        e.contains("a batch of 50 jobs cannot fit the server's queue limit of 10"),
+        "{e}"
+    );
+    assert!(
+        e.contains("retrying in"),
+        "a full queue was waited for: {e}"
+    );
+    let mut rows = csv::Reader::from_path(&csv).unwrap();
+    let header = rows.headers().unwrap().clone();
+    let state = header.iter().position(|h| h == "state").unwrap();
+    let revision = header.iter().position(|h| h == "engine_revision").unwrap();
+    let records: Vec<csv::StringRecord> = rows.records().map(Result::unwrap).collect();
+    assert_eq!(records.len(), 200);
+    assert!(records.iter().all(|r| &r[state] == "succeeded"));
+    assert!(
+        records
+            .iter()
+            .all(|r| r[revision] == capsubot_sim::ENGINE_REVISION.to_string()),
+        "every row names the engine revision"
+    );
+    s.shutdown().await.unwrap();
 }
 
 fn sweep_file(dir: &std::path::Path) -> std::path::PathBuf {

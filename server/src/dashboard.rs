@@ -417,6 +417,7 @@ async fn fit_job_page(state: &AppState, job: &JobView) -> ApiResult<Html<String>
         let _ = write!(b, " &mdash; <span class=\"failed\">{}</span>", esc(e));
     }
     b.push_str("</p>");
+    let _ = write!(b, "<p>Engine: {}</p>", engine_cell(job));
     attempts_table(&mut b, job);
     let _ = write!(
         b,
@@ -523,6 +524,14 @@ async fn fit_job_page(state: &AppState, job: &JobView) -> ApiResult<Html<String>
     Ok(Html(html))
 }
 
+/// "revision N (release x.y.z)", or a dash before the job ended.
+fn engine_cell(job: &JobView) -> String {
+    match &job.engine {
+        Some(e) => format!("revision {} (release {})", e.revision, esc(&e.version)),
+        None => "&mdash;".to_string(),
+    }
+}
+
 fn attempts_table(b: &mut String, job: &JobView) {
     if job.errors.is_empty() {
         return;
@@ -610,7 +619,8 @@ async fn job_page(
         b,
         "<table><tbody><tr><th scope=\"row\">Created</th><td>{}</td></tr><tr><th scope=\"row\">Started</th><td>{}</td></tr>\
          <tr><th scope=\"row\">Finished</th><td>{}</td></tr><tr><th scope=\"row\">Worker</th><td>{}</td></tr><tr><th scope=\"row\">Attempts</th><td>{} of {}</td></tr>\
-         <tr><th scope=\"row\">Friction</th><td>ground {}, inner {}</td></tr><tr><th scope=\"row\">Spec hash</th><td><code>{}</code></td></tr></tbody></table>",
+         <tr><th scope=\"row\">Friction</th><td>ground {}, inner {}</td></tr><tr><th scope=\"row\">Spec hash</th><td><code>{}</code></td></tr>\
+         <tr><th scope=\"row\">Engine</th><td>{}</td></tr></tbody></table>",
         esc(&job.created_at),
         esc(job.started_at.as_deref().unwrap_or("")),
         esc(job.finished_at.as_deref().unwrap_or("")),
@@ -619,7 +629,8 @@ async fn job_page(
         job.max_attempts,
         esc(&job.ground_friction),
         esc(&job.inner_friction),
-        esc(&job.spec_hash)
+        esc(&job.spec_hash),
+        engine_cell(&job)
     );
     attempts_table(&mut b, &job);
     let spec_json = serde_json::to_string_pretty(&spec).unwrap_or_default();
@@ -830,15 +841,16 @@ async fn compare(
 async fn databases(State(state): State<AppState>) -> ApiResult<Html<String>> {
     let list = state.store.list_databases().await?;
     let mut b = String::from(
-        "<h2>Profile databases</h2><table><thead><tr><th scope=\"col\">Key</th><th scope=\"col\">Source</th><th scope=\"col\">Rows</th><th scope=\"col\">Created</th></tr></thead><tbody>",
+        "<h2>Profile databases</h2><table><thead><tr><th scope=\"col\">Key</th><th scope=\"col\">Source</th><th scope=\"col\">Rows</th><th scope=\"col\">Created</th><th scope=\"col\">Engine</th></tr></thead><tbody>",
     );
     for d in &list {
         let _ = write!(
             b,
-            "<tr><td><a href=\"/databases/{k}\"><code>{short}</code></a></td><td>{}</td><td class=\"num\">{}</td><td>{}</td></tr>",
+            "<tr><td><a href=\"/databases/{k}\"><code>{short}</code></a></td><td>{}</td><td class=\"num\">{}</td><td>{}</td><td>revision {}</td></tr>",
             esc(&d.source),
             d.rows,
             crate::service::rfc3339(d.created_at),
+            d.engine_revision,
             k = esc(&d.key),
             short = esc(&d.key[..16.min(d.key.len())])
         );

@@ -17,6 +17,9 @@ use crate::columns;
 #[derive(Debug, Serialize, Deserialize)]
 pub struct ResultRecords {
     pub spec_hash: String,
+    /// Absent from records stored before results named their engine (revision 1).
+    #[serde(default)]
+    pub engine: capsubot_sim::Engine,
     pub summary: Summary,
     pub cycles: Vec<CycleRecord>,
     pub segments: Vec<SegmentRecord>,
@@ -30,6 +33,7 @@ impl ResultRecords {
     pub fn split(result: SimResult) -> (ResultRecords, Series) {
         let SimResult {
             spec_hash,
+            engine,
             summary,
             cycles,
             segments,
@@ -40,6 +44,7 @@ impl ResultRecords {
         (
             ResultRecords {
                 spec_hash,
+                engine,
                 summary,
                 cycles,
                 segments,
@@ -54,6 +59,7 @@ impl ResultRecords {
     pub fn join(self, series: Series) -> SimResult {
         let ResultRecords {
             spec_hash,
+            engine,
             summary,
             cycles,
             segments,
@@ -62,6 +68,7 @@ impl ResultRecords {
         } = self;
         SimResult {
             spec_hash,
+            engine,
             summary,
             cycles,
             segments,

@@ -453,7 +453,16 @@ impl From<ApiError> for tonic::Status {
         e.log();
         let mut details = ErrorDetails::new();
         let reason = e.problem().slug().replace('-', "_").to_ascii_uppercase();
-        details.set_error_info(reason, "capsubot", std::collections::HashMap::new());
+        // A queue-full refusal says the counts the HTTP problem document carries, so that a
+        // client can tell a batch that never fits (more new jobs than `limit`) and split it.
+        let metadata = match &e {
+            ApiError::QueueFull { queued, limit } => std::collections::HashMap::from([
+                ("queued".to_string(), queued.to_string()),
+                ("limit".to_string(), limit.to_string()),
+            ]),
+            _ => std::collections::HashMap::new(),
+        };
+        details.set_error_info(reason, "capsubot", metadata);
         match &e {
             ApiError::InvalidArgument { field, reason } => {
                 details.add_bad_request_violation(field.clone(), reason.clone());

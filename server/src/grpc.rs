@@ -116,6 +116,10 @@ fn job_pb(j: JobView) -> pb::Job {
             SummaryPb::Fit(f) => S::FitSummary(f),
             SummaryPb::Database(d) => S::DatabaseSummary(d),
         }),
+        engine: j.engine.map(|e| pb::Engine {
+            revision: e.revision,
+            version: e.version,
+        }),
     }
 }
 

@@ -122,6 +122,14 @@ impl Default for Metrics {
             g
         };
         let r = &mut registry;
+        r.register(
+            "build",
+            "The release version and the engine revision (capsubot_sim::ENGINE_REVISION: bumped whenever a result's bytes change) of this server",
+            prometheus_client::metrics::info::Info::new(vec![
+                ("version", capsubot_sim::ENGINE_VERSION.to_string()),
+                ("revision", capsubot_sim::ENGINE_REVISION.to_string()),
+            ]),
+        );
         let submitted = counter(r, "jobs_submitted", "Jobs accepted");
         let deduplicated = counter(
             r,

@@ -112,6 +112,8 @@ pub struct JobView {
     pub state: JobState,
     pub priority: i64,
     pub spec_hash: String,
+    /// The engine that ended the job (succeeded or failed); absent before.
+    pub engine: Option<EngineView>,
     pub ground_friction: String,
     pub inner_friction: String,
     pub created_at: String,
@@ -129,6 +131,40 @@ pub struct JobView {
     /// The result's summary (succeeded jobs).
     #[schema(value_type = Option<Object>)]
     pub summary: Option<serde_json::Value>,
+}
+
+/// The engine that made a result: `capsubot_sim::ENGINE_REVISION` (bumped whenever a result's
+/// bytes change for the same spec) and the release version.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, serde::Deserialize, utoipa::ToSchema)]
+pub struct EngineView {
+    pub revision: u32,
+    pub version: String,
+}
+
+impl EngineView {
+    /// A job row's engine: present once the job succeeded or failed. A revision-1 row (stored
+    /// before engines were recorded) is release 0.1.0; a later row without a version was
+    /// ended by no engine (its lease expired), so it has none.
+    fn of(r: &JobRow) -> Option<EngineView> {
+        if !matches!(r.state, JobState::Succeeded | JobState::Failed) {
+            return None;
+        }
+        let revision = u32::try_from(r.engine_revision).ok()?;
+        match (&r.engine_version, revision) {
+            (Some(v), _) => Some(EngineView {
+                revision,
+                version: v.clone(),
+            }),
+            (None, 1) => {
+                let e = capsubot_sim::Engine::default();
+                Some(EngineView {
+                    revision: e.revision,
+                    version: e.version,
+                })
+            }
+            (None, _) => None,
+        }
+    }
 }
 
 /// True when an `Authorization` value is `Bearer <token>`; compared in constant time, the
@@ -149,6 +185,7 @@ pub fn rfc3339(ms: i64) -> String {
 impl From<JobRow> for JobView {
     fn from(r: JobRow) -> Self {
         JobView {
+            engine: EngineView::of(&r),
             run_seconds: match (r.started_at, r.finished_at) {
                 (Some(s), Some(f)) => Some((f - s) as f64 / 1e3),
                 _ => None,

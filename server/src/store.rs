@@ -18,9 +18,9 @@
 use std::str::FromStr;
 use std::time::Duration;
 
-use capsubot_sim::SimResult;
 use capsubot_sim::database::Database;
 use capsubot_sim::fit::FitResult;
+use capsubot_sim::{ENGINE_REVISION, SimResult};
 use serde::Serialize;
 use sqlx::Connection;
 use sqlx::postgres::{PgConnectOptions, PgPool, PgPoolOptions};
@@ -62,6 +62,11 @@ pub struct JobRow {
     pub errors: String,
     pub summary: Option<String>,
     pub cancel_requested: bool,
+    /// The engine revision: the submitting replica's until the job ends, then the one that
+    /// ran it (migration 0010/0008).
+    pub engine_revision: i64,
+    /// The release that ended the job; None before it ends and for revision-1 rows.
+    pub engine_version: Option<String>,
 }
 
 /// One element of `jobs.errors`.
@@ -80,7 +85,8 @@ pub struct StoredAttemptError {
 const MMAP_SIZE: u64 = 1 << 30;
 
 const JOB_COLUMNS: &str = "id, kind, name, state, priority, spec_hash, idempotency_key, ground_friction, inner_friction, \
-     created_at, started_at, finished_at, worker, attempts, max_attempts, error, errors, summary, cancel_requested";
+     created_at, started_at, finished_at, worker, attempts, max_attempts, error, errors, summary, cancel_requested, \
+     engine_revision, engine_version";
 
 /// What the two SQL dialects spell differently.
 #[derive(Debug)]
@@ -448,6 +454,10 @@ pub struct DatabaseInfo {
     pub source: String,
     pub rows: i64,
     pub created_at: i64,
+    /// The engine revision that computed the rows (1 for databases stored before revisions).
+    pub engine_revision: i64,
+    /// Its release version; None for revision 1 (release 0.1.0).
+    pub engine_version: Option<String>,
 }
 
 /// Whether the store takes writes, for `/readyz`, the metrics and the write probe: set by a
@@ -762,8 +772,8 @@ impl Store {
                 }
                 if new.dedupe {
                     let q = format!(
-                        "SELECT {JOB_COLUMNS} FROM jobs WHERE spec_hash = $1 AND state IN ('queued', 'running', 'succeeded') \
-                         ORDER BY id DESC LIMIT 1"
+                        "SELECT {JOB_COLUMNS} FROM jobs WHERE spec_hash = $1 AND engine_revision = {ENGINE_REVISION} \
+                         AND state IN ('queued', 'running', 'succeeded') ORDER BY id DESC LIMIT 1"
                     );
                     if let Some(row) = sqlx::query_as::<_, JobRow>(sqlx::AssertSqlSafe(q))
                         .bind(&new.spec_hash)
@@ -796,8 +806,8 @@ impl Store {
                 inserted += 1;
                 let q = format!(
                     "INSERT INTO jobs (id, name, state, priority, spec, spec_hash, idempotency_key, ground_friction, \
-                     inner_friction, created_at, max_attempts, kind) \
-                     VALUES ($1, $2, 'queued', $3, $4, $5, $11, $6, $7, $8, $9, $10) RETURNING {JOB_COLUMNS}"
+                     inner_friction, created_at, max_attempts, kind, engine_revision) \
+                     VALUES ($1, $2, 'queued', $3, $4, $5, $11, $6, $7, $8, $9, $10, {ENGINE_REVISION}) RETURNING {JOB_COLUMNS}"
                 );
                 let row = written!(
                     bind_new_job!(sqlx::query_as::<_, JobRow>(sqlx::AssertSqlSafe(q)), new)
@@ -818,8 +828,8 @@ impl Store {
         let row: Option<JobRow> = on_pools!(self, |w, r| {
             let q = format!(
                 "INSERT INTO jobs (id, name, state, priority, spec, spec_hash, idempotency_key, ground_friction, \
-                 inner_friction, created_at, max_attempts, kind) \
-                 SELECT $1, $2, 'queued', $3, $4, $5, NULL, $6, $7, $8, $9, $10 \
+                 inner_friction, created_at, max_attempts, kind, engine_revision) \
+                 SELECT $1, $2, 'queued', $3, $4, $5, NULL, $6, $7, $8, $9, $10, {ENGINE_REVISION} \
                  WHERE (SELECT COUNT(*) FROM jobs WHERE state = 'queued') < $11 RETURNING {JOB_COLUMNS}"
             );
             Ok::<_, ApiError>(written!(
@@ -869,10 +879,11 @@ impl Store {
             let now = now_ms();
             let q = format!(
                 "INSERT INTO jobs (id, name, state, priority, spec, spec_hash, idempotency_key, ground_friction, \
-                 inner_friction, created_at, max_attempts, kind, lease_owner, worker, lease_expires_at, started_at, attempts) \
+                 inner_friction, created_at, max_attempts, kind, lease_owner, worker, lease_expires_at, started_at, attempts, \
+                 engine_revision) \
                  SELECT $1, $2, CASE WHEN h.free THEN 'running' ELSE 'queued' END, $3, $4, $5, NULL, $6, $7, $8, $9, $10, \
                  CASE WHEN h.free THEN $12 END, CASE WHEN h.free THEN $12 END, CASE WHEN h.free THEN $13 END, \
-                 CASE WHEN h.free THEN $14 END, CASE WHEN h.free THEN 1 ELSE 0 END \
+                 CASE WHEN h.free THEN $14 END, CASE WHEN h.free THEN 1 ELSE 0 END, {ENGINE_REVISION} \
                  FROM (SELECT NOT EXISTS (SELECT 1 FROM jobs WHERE state = 'queued' AND not_before <= $14 \
                        AND priority >= $3) AS free) AS h \
                  WHERE (SELECT COUNT(*) FROM jobs WHERE state = 'queued') < $11 RETURNING {JOB_COLUMNS}"
@@ -1195,13 +1206,14 @@ impl Store {
             "WITH items AS (SELECT * FROM unnest($2::text[], $3::text[], $4::text[], $5::bytea[], $6::text[], \
              $7::bigint[], $8::bytea[], $9::bool[]) AS i(i_id, i_owner, i_summary, i_document, i_columns, i_len, i_series, i_apart)), \
              done AS (UPDATE jobs SET state = 'succeeded', finished_at = $1, summary = items.i_summary, error = NULL, \
-             lease_owner = NULL, lease_expires_at = NULL FROM items \
+             lease_owner = NULL, lease_expires_at = NULL, {ENDED_BY} FROM items \
              WHERE jobs.id = items.i_id AND jobs.lease_owner = items.i_owner AND jobs.state = 'running' \
              RETURNING {JOB_COLUMNS}), \
              stored AS (INSERT INTO results (job_id, result, document, series_columns, series_len, series, series_apart) \
              SELECT i_id, '', i_document, i_columns, i_len, i_series, i_apart FROM items JOIN done ON done.id = items.i_id \
              {RESULT_UPSERT}) \
-             SELECT done.* FROM done{told}"
+             SELECT done.* FROM done{told}",
+            ENDED_BY = &*ENDED_BY
         );
         let mut query = sqlx::query_as::<_, JobRow>(sqlx::AssertSqlSafe(q))
             .bind(now)
@@ -1565,14 +1577,16 @@ impl Store {
                 .as_str()
                 .unwrap_or_default()
                 .to_string();
-            let r = sqlx::query("INSERT INTO databases (key, spec, body, source, rows, created_at) VALUES ($1, $2, $3, $4, $5, $6) \
-             ON CONFLICT (key) DO NOTHING")
+            let r = sqlx::query("INSERT INTO databases (key, spec, body, source, rows, created_at, engine_revision, engine_version) \
+             VALUES ($1, $2, $3, $4, $5, $6, $7, $8) ON CONFLICT (key) DO NOTHING")
             .bind(&db.key)
             .bind(spec_json)
             .bind(&body)
             .bind(source)
             .bind((db.utorque.len() + db.contrarium.len()) as i64)
             .bind(now_ms())
+            .bind(i64::from(db.engine.revision))
+            .bind(&db.engine.version)
             .execute(&mut *w)
             .await?;
             Ok(r.rows_affected() == 1)
@@ -1582,7 +1596,7 @@ impl Store {
     pub async fn list_databases(&self) -> ApiResult<Vec<DatabaseInfo>> {
         on_reader!(self, |r| {
             Ok(sqlx::query_as::<_, DatabaseInfo>(
-                "SELECT key, source, rows, created_at FROM databases ORDER BY created_at, key",
+                "SELECT key, source, rows, created_at, engine_revision, engine_version FROM databases ORDER BY created_at, key",
             )
             .fetch_all(r)
             .await?)
@@ -1595,6 +1609,15 @@ impl Store {
 const RESULT_UPSERT: &str = "ON CONFLICT (job_id) DO UPDATE SET result = excluded.result, document = excluded.document, \
      series_columns = excluded.series_columns, series_len = excluded.series_len, series = excluded.series, \
      series_apart = excluded.series_apart";
+
+/// The columns that say which engine ended a job: this binary's (its revision and version are
+/// constants of the build, not input, so they are written into the statement).
+static ENDED_BY: std::sync::LazyLock<String> = std::sync::LazyLock::new(|| {
+    format!(
+        "engine_revision = {ENGINE_REVISION}, engine_version = '{}'",
+        capsubot_sim::ENGINE_VERSION.replace('\'', "''")
+    )
+});
 
 /// The columns a succeeded job ends with ($1 = now [unix ms], $2 = its summary JSON).
 const SUCCEEDED: &str = "state = 'succeeded', finished_at = $1, summary = $2, error = NULL";
@@ -1627,8 +1650,9 @@ fn started_notice_sql(rows: &str, channel: &str, origin: &str) -> String {
 /// it returns the final row.
 fn end_running_sql(set: &str, also: &str) -> String {
     format!(
-        "UPDATE jobs SET {set}, lease_owner = NULL, lease_expires_at = NULL \
-         WHERE id = $3 AND lease_owner = $4 AND state = 'running'{also} RETURNING {JOB_COLUMNS}"
+        "UPDATE jobs SET {set}, lease_owner = NULL, lease_expires_at = NULL, {ENDED_BY} \
+         WHERE id = $3 AND lease_owner = $4 AND state = 'running'{also} RETURNING {JOB_COLUMNS}",
+        ENDED_BY = &*ENDED_BY
     )
 }
 

@@ -15,6 +15,8 @@
 //! error exactly (log-log between that run and the looser one before it).
 //! `cargo bench ... -- c_floors` runs only that.
 
+// Error ratios and log-log interpolation of the measurements, not the core's numerics.
+#![allow(clippy::disallowed_methods)]
 use std::time::Instant;
 
 use capsubot_sim::spec::Method;

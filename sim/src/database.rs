@@ -70,14 +70,23 @@ impl DatabaseSpec {
     /// Key of the database: the hash of what determines its rows. No row depends on the
     /// inner friction (analytic rows ignore it, simulated rows run the ideal drive, under
     /// which it does not move the shell) and analytic rows not on the integrator, so those
-    /// are left out of the key.
+    /// are left out of the key. The engine revision is in it: rows of another revision are
+    /// another database (a cache keyed by this never serves them to this engine).
     pub fn key(&self) -> String {
+        #[derive(Serialize)]
+        struct Keyed<'a> {
+            engine_revision: u32,
+            spec: &'a DatabaseSpec,
+        }
         let mut k = self.clone();
         k.friction.inner = FrictionSpec::None {};
         if k.source == DatabaseSource::Analytic {
             k.integrator = IntegratorSpec::default();
         }
-        spec::hash_json(&k)
+        spec::hash_json(&Keyed {
+            engine_revision: crate::ENGINE_REVISION,
+            spec: &k,
+        })
     }
 }
 
@@ -104,8 +113,12 @@ pub struct Row {
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Database {
-    /// Hash of the normalized [`DatabaseSpec`] parts that determine the rows.
+    /// Hash of the normalized [`DatabaseSpec`] parts that determine the rows and of the
+    /// engine revision that computed them.
     pub key: String,
+    /// The engine that computed the rows.
+    #[serde(default)]
+    pub engine: crate::result::Engine,
     pub source: DatabaseSource,
     pub design: DesignKind,
     /// Utorque rows (A1 = A4 = small, A2 = A3 = big), small-major order.
@@ -199,6 +212,7 @@ pub fn build_observed(spec: &DatabaseSpec, observer: &dyn BuildObserver) -> Resu
     let contrarium = rows.split_off(n_u);
     Ok(Database {
         key: spec.key(),
+        engine: crate::result::Engine::current(),
         source: spec.source,
         design: spec.design,
         utorque: rows,

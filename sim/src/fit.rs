@@ -85,6 +85,9 @@ pub struct ParameterSpec {
 /// What a fit found.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct FitResult {
+    /// The engine that made this result.
+    #[serde(default)]
+    pub engine: crate::result::Engine,
     /// The estimates [field's unit], by path.
     pub parameters: BTreeMap<String, f64>,
     /// One standard error of each estimate [field's unit]; null when the data do not
@@ -488,7 +491,8 @@ fn hermite(t: &[f64], x: &[f64], v: &[f64], at: &[f64]) -> Vec<f64> {
             let (t0, t1) = (t[k - 1], t[k]);
             let h = t1 - t0;
             let s = (q - t0) / h;
-            let (h00, h10) = ((1.0 + 2.0 * s) * (1.0 - s).powi(2), s * (1.0 - s).powi(2));
+            let r2 = (1.0 - s) * (1.0 - s);
+            let (h00, h10) = ((1.0 + 2.0 * s) * r2, s * r2);
             let (h01, h11) = (s * s * (3.0 - 2.0 * s), s * s * (s - 1.0));
             h00 * x[k - 1] + h10 * h * v[k - 1] + h01 * x[k] + h11 * h * v[k]
         })
@@ -782,6 +786,7 @@ fn summarize(
         .collect();
     let measured = &p.data.capsule_position;
     FitResult {
+        engine: crate::result::Engine::current(),
         parameters,
         standard_errors,
         names: p.names.iter().map(|s| s.to_string()).collect(),

@@ -261,9 +261,9 @@ mod tests {
             // logarithmic down to 1e-30.
             for x in [
                 SERIES_BOUND * (i as f64 / n as f64),
-                SERIES_BOUND * 10f64.powf(-28.0 * i as f64 / n as f64),
+                SERIES_BOUND * crate::math::powf(10.0, -28.0 * i as f64 / n as f64),
             ] {
-                let (series, libm) = (exp_neg(x), (-x).exp());
+                let (series, libm) = (exp_neg(x), crate::math::exp(-x));
                 assert!(
                     x >= SERIES_BOUND || (series - libm).abs() <= ulp(libm),
                     "{x}"

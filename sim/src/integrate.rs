@@ -17,6 +17,7 @@
 use std::ops::ControlFlow;
 
 use crate::error::{Result, SimError};
+use crate::math;
 use crate::model::{
     AWORK, Guards, N, N_CONTROLLED, NG, Reads, State, VI, VM, WORK, XI, XM, ZG, ZI,
 };
@@ -313,7 +314,7 @@ impl Integrator {
         Integrator {
             method,
             h,
-            ln_err_old: PI_ERR_FLOOR.ln(),
+            ln_err_old: math::ln(PI_ERR_FLOOR),
             rejected_last: false,
             max_steps,
             stats: Stats::default(),
@@ -670,7 +671,7 @@ impl Integrator {
                         self.stats.rejected += 1;
                         self.rejected_last = true;
                         let factor = if err.is_finite() {
-                            (0.9 * err.powf(-0.2)).clamp(0.1, 0.9)
+                            (0.9 * math::powf(err, -0.2)).clamp(0.1, 0.9)
                         } else {
                             0.1
                         };
@@ -686,8 +687,8 @@ impl Integrator {
                         continue;
                     }
                     check_finite(t, y, &y1)?;
-                    let ln_err = err.max(PI_ERR_FLOOR).ln();
-                    let factor = (0.9 * (PI_BETA * self.ln_err_old - PI_ALPHA * ln_err).exp())
+                    let ln_err = math::ln(err.max(PI_ERR_FLOOR));
+                    let factor = (0.9 * math::exp(PI_BETA * self.ln_err_old - PI_ALPHA * ln_err))
                         .clamp(0.2, if self.rejected_last { 1.0 } else { 5.0 });
                     self.ln_err_old = ln_err;
                     self.rejected_last = false;
@@ -830,7 +831,7 @@ impl Integrator {
         self.rejected_last = true;
         let growth = match self.active() {
             Active::Rodas4(_) => inverse_fourth_root(err),
-            _ => err.powf(-0.2),
+            _ => math::powf(err, -0.2),
         };
         let factor = if err.is_finite() {
             (0.9 * growth).clamp(0.1, 0.9)

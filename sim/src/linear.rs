@@ -17,6 +17,7 @@ use std::collections::BTreeMap;
 use nalgebra::{DMatrix, DVector};
 
 use crate::linearize::{self, LinearizeSpec};
+use crate::math;
 use crate::model::{self, State};
 use crate::result::{LinearComparison, Series};
 use crate::spec::{JobSpec, LinearComparisonSpec};
@@ -110,7 +111,7 @@ pub(crate) fn compare(
             if h > 0.0 {
                 let e = propagators
                     .entry(h.to_bits())
-                    .or_insert_with(|| (&generator * h).exp());
+                    .or_insert_with(|| math::expm(&(&generator * h)));
                 z.rows_mut(0, n).copy_from(&dx);
                 z[n] = q.force - op.force;
                 z[n + 1] = (du - z[n]) / h;

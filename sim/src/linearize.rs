@@ -12,6 +12,7 @@ use serde::{Deserialize, Serialize};
 use crate::bounds;
 use crate::error::Result;
 use crate::friction::Law;
+use crate::math;
 use crate::scalar::{Dual, Scalar};
 pub use crate::spec::OperatingPoint;
 use crate::spec::{self, FrictionPair, PlantSpec, default_sharpness};
@@ -75,13 +76,13 @@ pub fn smooth_sign(x: f64, k: f64) -> f64 {
     } else if x <= -1.0 {
         -1.0
     } else {
-        (k * x.atanh()).tanh()
+        math::tanh(k * math::atanh(x))
     }
 }
 
 /// (3.35) as printed, for checking `smooth_sign` (valid for |x| < 1).
 pub fn smooth_sign_thesis(x: f64, k: f64) -> f64 {
-    let (a, b) = ((1.0 + x).powf(k), (1.0 - x).powf(k));
+    let (a, b) = (math::powf(1.0 + x, k), math::powf(1.0 - x, k));
     (a - b) / (a + b)
 }
 

@@ -5,10 +5,48 @@ use serde::{Deserialize, Serialize};
 
 use crate::spec::ProfileKind;
 
+/// The engine that made a result: [`crate::ENGINE_REVISION`] and [`crate::ENGINE_VERSION`].
+/// A result stored before results named their engine reads as revision 1, version 0.1.0
+/// (the only release of revision 1).
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+pub struct Engine {
+    pub revision: u32,
+    pub version: String,
+}
+
+impl Engine {
+    /// This build's engine.
+    pub fn current() -> Engine {
+        Engine {
+            revision: crate::ENGINE_REVISION,
+            version: crate::ENGINE_VERSION.to_string(),
+        }
+    }
+
+    /// The engine of a revision as stored: `version` when the store kept it, else the
+    /// version revision 1 shipped in (later revisions always store theirs).
+    pub fn stored(revision: u32, version: Option<String>) -> Engine {
+        Engine {
+            revision,
+            version: version.unwrap_or_else(|| "0.1.0".to_string()),
+        }
+    }
+}
+
+impl Default for Engine {
+    /// What a result without an `engine` field was made by.
+    fn default() -> Engine {
+        Engine::stored(1, None)
+    }
+}
+
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct SimResult {
     /// SHA-256 of the normalized spec.
     pub spec_hash: String,
+    /// The engine that made this result.
+    #[serde(default)]
+    pub engine: Engine,
     pub summary: Summary,
     /// One row per executed cycle.
     pub cycles: Vec<CycleRecord>,

@@ -2,7 +2,8 @@
 //! integrator driven piece by piece between breakpoints and events, the modes re-decided at
 //! each, the samples and records kept by a [`Recorder`]. Below the profile database and the
 //! planner (which call it, the database to simulate one cycle a row) and free of clocks and
-//! I/O, so the same normalized spec gives the same bytes on any machine and thread count.
+//! I/O, so the same normalized spec gives the same bytes on any machine and thread count
+//! (its transcendental functions come from `crate::math`, the same on every target).
 
 use std::ops::ControlFlow;
 
@@ -996,6 +997,7 @@ impl<'a> Runner<'a> {
         };
         SimResult {
             spec_hash: String::new(),
+            engine: crate::result::Engine::current(),
             summary,
             cycles: self.rec.cycles,
             segments: self.rec.segments,

@@ -5,6 +5,8 @@
 
 use std::ops::{Add, Div, Mul, Neg, Sub};
 
+use crate::math;
+
 /// Field operations plus the few functions the friction laws use. Products and quotients
 /// with a plain `f64` constant are operations of their own: in jets they scale the
 /// derivatives (K multiplications) instead of multiplying out a constant's zero derivatives
@@ -38,10 +40,10 @@ impl Scalar for f64 {
         self
     }
     fn exp(self) -> Self {
-        f64::exp(self)
+        math::exp(self)
     }
     fn powf(self, e: f64) -> Self {
-        f64::powf(self, e)
+        math::powf(self, e)
     }
     fn abs(self) -> Self {
         f64::abs(self)
@@ -134,7 +136,7 @@ impl Scalar for Dual {
         self.re
     }
     fn exp(self) -> Self {
-        let e = self.re.exp();
+        let e = math::exp(self.re);
         Dual {
             re: e,
             du: e * self.du,
@@ -145,10 +147,10 @@ impl Scalar for Dual {
         let du = if self.re == 0.0 {
             if e > 1.0 { 0.0 } else { self.du }
         } else {
-            e * self.re.powf(e - 1.0) * self.du
+            e * math::powf(self.re, e - 1.0) * self.du
         };
         Dual {
-            re: self.re.powf(e),
+            re: math::powf(self.re, e),
             du,
         }
     }
@@ -278,7 +280,7 @@ impl<const K: usize> Scalar for Jet<K> {
         self.re
     }
     fn exp(self) -> Self {
-        let e = self.re.exp();
+        let e = math::exp(self.re);
         self.scaled(e, e)
     }
     fn powf(self, e: f64) -> Self {
@@ -286,9 +288,9 @@ impl<const K: usize> Scalar for Jet<K> {
         let slope = if self.re == 0.0 {
             if e > 1.0 { 0.0 } else { 1.0 }
         } else {
-            e * self.re.powf(e - 1.0)
+            e * math::powf(self.re, e - 1.0)
         };
-        self.scaled(self.re.powf(e), slope)
+        self.scaled(math::powf(self.re, e), slope)
     }
     fn abs(self) -> Self {
         if self.re < 0.0 { -self } else { self }

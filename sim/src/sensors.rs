@@ -8,6 +8,7 @@
 
 use std::collections::VecDeque;
 
+use crate::math;
 use crate::spec::SensorSpec;
 
 /// SplitMix64 (Steele, Lea and Flood 2014): a small, full-period generator whose output
@@ -33,7 +34,7 @@ impl Rng {
     /// reading consumes the same two draws).
     fn normal(&mut self) -> f64 {
         let (u1, u2) = (self.uniform(), self.uniform());
-        (-2.0 * u1.ln()).sqrt() * (std::f64::consts::TAU * u2).cos()
+        (-2.0 * math::ln(u1)).sqrt() * math::cos(std::f64::consts::TAU * u2)
     }
 }
 

@@ -264,3 +264,54 @@ impl Drop for KillOnDrop {
         let _ = self.0.wait();
     }
 }
+
+/// A connection pool of either backend, for the statements of the migration tests.
+pub enum Db {
+    Sqlite(sqlx::SqlitePool),
+    Postgres(sqlx::PgPool),
+}
+
+impl Db {
+    pub async fn connect(url: &str) -> Db {
+        if url.starts_with("postgres") {
+            Db::Postgres(sqlx::PgPool::connect(url).await.unwrap())
+        } else {
+            Db::Sqlite(
+                sqlx::SqlitePool::connect(&format!("{url}?mode=rwc"))
+                    .await
+                    .unwrap(),
+            )
+        }
+    }
+
+    pub async fn migrate(&self, dir: &std::path::Path) {
+        let m = sqlx::migrate::Migrator::new(dir).await.unwrap();
+        match self {
+            Db::Sqlite(p) => m.run(p).await.unwrap(),
+            Db::Postgres(p) => m.run(p).await.unwrap(),
+        }
+    }
+
+    pub async fn exec(&self, sql: &str) -> Result<(), sqlx::Error> {
+        let q = || sqlx::AssertSqlSafe(sql.to_string());
+        match self {
+            Db::Sqlite(p) => sqlx::query(q()).execute(p).await.map(drop),
+            Db::Postgres(p) => sqlx::query(q()).execute(p).await.map(drop),
+        }
+    }
+
+    /// A byte-string literal of this dialect.
+    pub fn bytes(&self, hex: &str) -> String {
+        match self {
+            Db::Sqlite(_) => format!("X'{hex}'"),
+            Db::Postgres(_) => format!("'\\x{hex}'::bytea"),
+        }
+    }
+
+    pub async fn close(self) {
+        match self {
+            Db::Sqlite(p) => p.close().await,
+            Db::Postgres(p) => p.close().await,
+        }
+    }
+}

@@ -348,57 +348,6 @@ async fn sse_events(url: &str) -> Vec<(String, Value)> {
     panic!("the stream ended without a finished event: {out:?}");
 }
 
-/// A connection pool of either backend, for the statements of the migration test.
-enum Db {
-    Sqlite(sqlx::SqlitePool),
-    Postgres(sqlx::PgPool),
-}
-
-impl Db {
-    async fn connect(url: &str) -> Db {
-        if url.starts_with("postgres") {
-            Db::Postgres(sqlx::PgPool::connect(url).await.unwrap())
-        } else {
-            Db::Sqlite(
-                sqlx::SqlitePool::connect(&format!("{url}?mode=rwc"))
-                    .await
-                    .unwrap(),
-            )
-        }
-    }
-
-    async fn migrate(&self, dir: &std::path::Path) {
-        let m = sqlx::migrate::Migrator::new(dir).await.unwrap();
-        match self {
-            Db::Sqlite(p) => m.run(p).await.unwrap(),
-            Db::Postgres(p) => m.run(p).await.unwrap(),
-        }
-    }
-
-    async fn exec(&self, sql: &str) -> Result<(), sqlx::Error> {
-        let q = || sqlx::AssertSqlSafe(sql.to_string());
-        match self {
-            Db::Sqlite(p) => sqlx::query(q()).execute(p).await.map(drop),
-            Db::Postgres(p) => sqlx::query(q()).execute(p).await.map(drop),
-        }
-    }
-
-    /// A byte-string literal of this dialect.
-    fn bytes(&self, hex: &str) -> String {
-        match self {
-            Db::Sqlite(_) => format!("X'{hex}'"),
-            Db::Postgres(_) => format!("'\\x{hex}'::bytea"),
-        }
-    }
-
-    async fn close(self) {
-        match self {
-            Db::Sqlite(p) => p.close().await,
-            Db::Postgres(p) => p.close().await,
-        }
-    }
-}
-
 const OLD_SUCCEEDED: &str = "00000000-0000-7000-8000-000000000001";
 const OLD_QUEUED: &str = "00000000-0000-7000-8000-000000000002";
 

@@ -387,7 +387,16 @@ async fn grpc_queue_full_is_resource_exhausted() {
     assert_eq!(e.code(), Code::ResourceExhausted);
     let retry = e.get_details_retry_info().expect("a RetryInfo detail");
     assert_eq!(retry.retry_delay, Some(std::time::Duration::from_secs(1)));
-    assert_eq!(e.get_details_error_info().unwrap().reason, "QUEUE_FULL");
+    let info = e.get_details_error_info().unwrap();
+    assert_eq!(info.reason, "QUEUE_FULL");
+    // The counts of the HTTP problem document, for a client to split a batch that never fits.
+    assert_eq!(
+        (
+            info.metadata["queued"].as_str(),
+            info.metadata["limit"].as_str()
+        ),
+        ("1", "1")
+    );
     for id in [a.id, b.id] {
         c.cancel_job(pb::CancelJobRequest { id }).await.unwrap();
     }

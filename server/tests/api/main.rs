@@ -16,6 +16,7 @@ mod http;
 mod observability;
 mod outage;
 mod processes;
+mod provenance;
 mod readme;
 mod reads;
 mod replicas;

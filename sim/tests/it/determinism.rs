@@ -37,10 +37,6 @@ fn simulated_database_is_independent_of_thread_count() {
     assert_eq!(build(1), build(2));
 }
 
-/// Golden bytes: one Coulomb cycle (its dynamics use only +, -, *, / and sqrt, all
-/// correctly rounded in IEEE 754; the step-size controller's exp and ln come from the
-/// platform's libm, so another libm may move a step). A change here means
-/// the numerics changed: check why before updating the hash.
 /// A result names the normalized spec it came from, on both paths through `simulate` (a
 /// motion job and a path job, whose database rows run unhashed jobs of their own).
 #[test]
@@ -53,12 +49,22 @@ fn a_result_carries_the_hash_of_its_normalized_spec() {
     }
 }
 
+/// Golden bytes: one Coulomb cycle (its dynamics use only +, -, *, / and sqrt, all
+/// correctly rounded in IEEE 754; the step-size controller's exp and ln come from the
+/// pure-Rust libm, the same on every target). A change here means the numerics changed:
+/// check why, bump `ENGINE_REVISION`, and update both together.
+/// The pair (engine revision, hash of the result's bytes) is pinned, so that the numerics
+/// cannot change without a new revision, nor the revision without a reason. The release
+/// version is blanked before hashing: a release that changes no number keeps the hash.
 #[test]
 fn golden_result_hash() {
     let spec = JobSpec::from_json(&example("utorque_forward_cycle.json")).unwrap();
-    let digest = Sha256::digest(bytes(&spec));
+    let mut result = simulate(&spec).unwrap();
+    assert_eq!(result.engine, capsubot_sim::Engine::current());
+    result.engine.version.clear();
+    let digest = Sha256::digest(serde_json::to_vec(&result).unwrap());
     let hex: String = digest.iter().map(|b| format!("{b:02x}")).collect();
-    assert_eq!(hex, GOLDEN);
+    assert_eq!((capsubot_sim::ENGINE_REVISION, hex.as_str()), GOLDEN);
 }
 
 /// `auto` on a problem that never becomes stiff is Dormand-Prince step for step: the same
@@ -99,7 +105,14 @@ fn auto_is_dopri5_on_a_non_stiff_job() {
 /// integrated one rounded to -3.3e-16, so the inner contact's sliding guard crosses at the
 /// last step's end: the event list gains the `slide+` that every cycle's end but the run's last
 /// already recorded (a 5-cycle run: 20 -> 21 events, the other 20 unchanged).
-const GOLDEN: &str = "7b6bee01ead0e8ab54f27d1a3b72d13e67d99144172449fb3a1982afbaedaafc";
+/// Changed on 2026-12-22 (from 7b6bee01..., now revision 2): the result names its engine
+/// (`"engine": {"revision": 2, "version": ""}` once the version is blanked), and the step-size
+/// controller's exp, ln and powf come from the pure-Rust libm instead of the platform's
+/// (see the revision's entry in CHANGELOG.md for what moved).
+const GOLDEN: (u32, &str) = (
+    2,
+    "9a92da4956de5360b187dee5267e1f0e83876a63a5f81d7b03fc7fdf88545ca7",
+);
 
 /// Numerical breakdown is an error that says where: y' = y^2 from y(0) = 1 blows up at t = 1.
 #[test]

@@ -5,6 +5,7 @@
 /// From the bottom up. `lib` (the facade) may use everything.
 const LAYERS: &[&str] = &[
     "error",
+    "math",
     "bounds",
     "spec",
     "scalar",
