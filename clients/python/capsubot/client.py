@@ -1,15 +1,33 @@
 """The client, its jobs and their results, over the server's HTTP/JSON API."""
 
+import http.client
 import json
+import logging
 import os
+import random
+import threading
 import time
-import urllib.error
 import urllib.parse
-import urllib.request
 
 from . import errors
 
 _TERMINAL = ("succeeded", "failed", "cancelled")
+
+_log = logging.getLogger("capsubot")
+
+# Backoff without a server delay: 0.25 s doubled per retry up to 10 s, drawn from the upper
+# half (jitter, so that many clients do not come back in step).
+_BACKOFF_FIRST = 0.25
+_BACKOFF_CAP = 10.0
+
+# A kept-alive connection idle longer than this is replaced before a request that is not safe
+# to repeat: the server may have closed it meanwhile, and a request lost on a closed
+# connection could not be told from one the server stored.
+_FRESH_FOR = 4.0
+
+
+class _Lost(Exception):
+    """A request whose connection failed (refused, reset, closed, timed out)."""
 
 
 def _spec_text(spec):
@@ -27,38 +45,147 @@ def _spec_text(spec):
 class Client:
     """A capsubot-server at `url` (e.g. `http://127.0.0.1:8080`). `token` is its
     --auth-token, sent as `Authorization: Bearer` with every request. `timeout` [s] bounds
-    each request (not a job's run: see Job.wait)."""
+    each request (not a job's run: see Job.wait).
 
-    def __init__(self, url, token=None, timeout=30.0):
+    `retries` (default 10) and `retry_deadline` [s] (default 120) govern retries: a 429 or
+    503 (a full queue, a replica shutting down, a store outage: the server stored nothing) is
+    retried for any call after the server's Retry-After, else after capped exponential
+    backoff with jitter; a failed connection only for calls safe to repeat (reads, cancels,
+    submissions with an idempotency key). Each wait is logged on the `capsubot` logger.
+    One HTTP/1.1 connection is kept alive per thread."""
+
+    def __init__(self, url, token=None, timeout=30.0, retries=10, retry_deadline=120.0):
         if "://" not in url:
             url = "http://" + url  # host:port, as --addr-file writes it
         self.url = url.rstrip("/")
+        parts = urllib.parse.urlsplit(self.url)
+        if parts.scheme not in ("http", "https") or not parts.hostname:
+            raise ValueError(f"url: an http:// or https:// address, got {url!r}")
+        self._https = parts.scheme == "https"
+        self._host, self._port = parts.hostname, parts.port
+        self._prefix = parts.path
         self.token = token
         self.timeout = timeout
+        if int(retries) != retries or retries < 0:
+            raise ValueError(f"retries: a whole number >= 0, got {retries!r}")
+        if not 0 <= retry_deadline <= 86400:
+            raise ValueError(f"retry_deadline: seconds within 0..86400, got {retry_deadline!r}")
+        self.retries = int(retries)
+        self.retry_deadline = float(retry_deadline)
+        self._local = threading.local()
 
     def __repr__(self):
         return f"Client({self.url!r})"
 
     # -- transport
 
-    def _open(self, method, path, body=None, headers=None, timeout=None):
+    def _connect(self, timeout):
+        cls = http.client.HTTPSConnection if self._https else http.client.HTTPConnection
+        return cls(self._host, self._port, timeout=timeout)
+
+    def _connection(self, timeout, safe):
+        """This thread's kept-alive connection (a new one when there is none, or when it has
+        idled past _FRESH_FOR before an unsafe request)."""
+        conn = getattr(self._local, "conn", None)
+        idle = time.monotonic() - getattr(self._local, "used", 0.0)
+        if conn is not None and not safe and idle > _FRESH_FOR:
+            conn.close()
+            conn = None
+        if conn is None:
+            conn = self._local.conn = self._connect(timeout)
+        conn.timeout = timeout
+        if conn.sock is not None:
+            conn.sock.settimeout(timeout)
+        return conn
+
+    def _drop_connection(self):
+        conn = getattr(self._local, "conn", None)
+        if conn is not None:
+            conn.close()
+        self._local.conn = None
+
+    def _headers(self, body, headers):
         h = {"Accept": "application/json"}
         if body is not None:
             h["Content-Type"] = "application/json"
         if self.token:
             h["Authorization"] = f"Bearer {self.token}"
         h.update(headers or {})
-        req = urllib.request.Request(self.url + path, data=body, headers=h, method=method)
-        try:
-            return urllib.request.urlopen(req, timeout=timeout or self.timeout)
-        except urllib.error.HTTPError as e:
-            raise errors.from_answer(e.code, e.read(), e.headers) from None
-        except urllib.error.URLError as e:
-            raise errors.ServerError(f"cannot reach {self.url}: {e.reason}") from None
+        return h
 
-    def _json(self, method, path, body=None, headers=None, timeout=None):
-        with self._open(method, path, body, headers, timeout) as r:
-            return json.loads(r.read())
+    def _once(self, method, path, body, headers, timeout, safe):
+        """One request on the kept-alive connection: (status, headers, body)."""
+        conn = self._connection(timeout, safe)
+        try:
+            conn.request(method, self._prefix + path, body=body, headers=self._headers(body, headers))
+            r = conn.getresponse()
+            data = r.read()
+        except (OSError, http.client.HTTPException) as e:
+            self._drop_connection()
+            raise _Lost(str(e) or type(e).__name__) from e
+        self._local.used = time.monotonic()
+        if r.will_close:
+            self._drop_connection()
+        return r.status, r.headers, data
+
+    def _request(self, method, path, body=None, headers=None, timeout=None, safe=True, hopeless=None):
+        """The body of a 2xx answer, retrying as the class says (not a refusal `hopeless`
+        says waiting cannot mend); raises the answer's error."""
+        timeout = timeout or self.timeout
+        start, n = time.monotonic(), 0
+        while True:
+            try:
+                status, h, data = self._once(method, path, body, headers, timeout, safe)
+            except _Lost as e:
+                if not safe:
+                    raise errors.ServerError(f"cannot reach {self.url}: {e}") from None
+                error, server_delay = errors.ServerError(f"cannot reach {self.url}: {e}"), None
+            else:
+                if status < 300:
+                    return data
+                error = errors.from_answer(status, data, h)
+                if status not in (429, 503) or (hopeless is not None and hopeless(error)):
+                    raise error
+                retry = h.get("Retry-After")
+                server_delay = float(retry) if retry and retry.strip().isdigit() else None
+            if n >= self.retries:
+                if n:
+                    error.args = (f"{error.args[0]}; gave up after {n + 1} attempts (retries={self.retries})",)
+                    error.detail = error.args[0]
+                raise error
+            n += 1
+            if server_delay is not None:
+                wait = server_delay * (1 + 0.25 * random.random())
+            else:
+                wait = min(_BACKOFF_FIRST * 2 ** (n - 1), _BACKOFF_CAP) * (0.5 + 0.5 * random.random())
+            elapsed = time.monotonic() - start
+            if elapsed + wait > self.retry_deadline:
+                error.args = (f"{error.args[0]}; gave up after {n} attempts in {elapsed:.1f} s "
+                              f"(retry_deadline={self.retry_deadline:g} s)",)
+                error.detail = error.args[0]
+                raise error
+            _log.warning("%s; retrying in %.1f s (retry %d of %d)", error.args[0], wait, n, self.retries)
+            time.sleep(wait)
+
+    def _open(self, method, path, body=None, headers=None, timeout=None):
+        """A streaming answer (server-sent events) on a connection of its own, closed with
+        the answer."""
+        timeout = timeout or self.timeout
+        conn = self._connect(timeout)
+        try:
+            conn.request(method, self._prefix + path, body=body, headers=self._headers(body, headers))
+            r = conn.getresponse()
+        except (OSError, http.client.HTTPException) as e:
+            conn.close()
+            raise errors.ServerError(f"cannot reach {self.url}: {e}") from None
+        if r.status >= 300:
+            data = r.read()
+            conn.close()
+            raise errors.from_answer(r.status, data, r.headers)
+        return _Stream(conn, r)
+
+    def _json(self, method, path, body=None, headers=None, timeout=None, safe=True, hopeless=None):
+        return json.loads(self._request(method, path, body, headers, timeout, safe, hopeless))
 
     # -- jobs
 
@@ -82,17 +209,38 @@ class Client:
             q["wait"] = wait
         headers = {"Idempotency-Key": idempotency_key} if idempotency_key else None
         timeout = self.timeout + (wait or 0)
-        view = self._json("POST", path + "?" + urllib.parse.urlencode(q), text.encode(), headers, timeout)
+        view = self._json("POST", path + "?" + urllib.parse.urlencode(q), text.encode(), headers, timeout,
+                          safe=bool(idempotency_key))
         return Job(self, view)
 
     def submit_many(self, specs, priority=0):
-        """Queues several specs in one transaction (the batch endpoint). Answers, in order,
-        a Job for each queued spec and the CapsubotError (InvalidSpec, ...) of each refused
-        one."""
+        """Queues several specs, in one transaction (the batch endpoint) when they fit the
+        server's queue limit, else in batches of that size, each retried while the queue is
+        full. Answers, in order, a Job for each queued spec and the CapsubotError
+        (InvalidSpec, ...) of each refused one."""
         jobs = [{"spec": json.loads(_spec_text(s)), "priority": priority} for s in specs]
-        answer = self._json("POST", "/v1/jobs:batch", json.dumps({"jobs": jobs}).encode())
+        pending, items = [jobs], []
+        while pending:
+            batch = pending.pop(0)
+            def never_fits(e, n=len(batch)):
+                limit = e.problem.get("limit")
+                return isinstance(e, errors.QueueFull) and isinstance(limit, int) and n > max(limit, 1)
+
+            try:
+                answer = self._json("POST", "/v1/jobs:batch", json.dumps({"jobs": batch}).encode(),
+                                    safe=False, hopeless=never_fits)
+            except errors.QueueFull as e:
+                if not never_fits(e):
+                    raise
+                limit = e.problem["limit"]
+                size = max(limit, 1)
+                _log.warning("a batch of %d jobs cannot fit the queue limit of %d: sending batches of %d",
+                             len(batch), limit, size)
+                pending[:0] = [batch[i:i + size] for i in range(0, len(batch), size)]
+                continue
+            items += answer["jobs"]
         out = []
-        for item in answer["jobs"]:
+        for item in items:
             if "id" not in item:  # a refused spec: {"error": problem}
                 p = item["error"]
                 out.append(errors.from_answer(p.get("status", 400), json.dumps(p).encode(), {}))
@@ -218,6 +366,26 @@ class Job:
         running job is still `running` until its worker stops it, moments later: `wait()`)."""
         self._view = self._client._json("POST", f"/v1/jobs/{self.id}/cancel", b"{}")
         return self
+
+
+class _Stream:
+    """A streaming answer that closes its own connection."""
+
+    def __init__(self, conn, response):
+        self._conn, self._response = conn, response
+
+    def __iter__(self):
+        return iter(self._response)
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+    def close(self):
+        self._response.close()
+        self._conn.close()
 
 
 class Result:

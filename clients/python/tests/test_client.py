@@ -174,3 +174,54 @@ def test_a_fit_runs_on_the_server(server):
     with pytest.raises(capsubot.InvalidSpec) as e:
         client.fit(fit)
     assert e.value.field == "parameters.friction.ground.mu.initial"
+
+
+def test_one_connection_is_kept_alive_across_calls(server):
+    client = capsubot.Client(server)
+    job = client.submit(example("utorque_forward_cycle.json"), wait=30)
+    port = client._local.conn.sock.getsockname()[1]
+    for _ in range(20):
+        job.refresh()
+        client.jobs(limit=5)
+    job.result()
+    assert client._local.conn.sock.getsockname()[1] == port, "the same TCP connection"
+
+
+def test_submit_many_waits_for_a_full_queue_and_splits_a_batch_that_never_fits(caplog):
+    specs = []
+    for i in range(200):
+        spec = example("utorque_forward_cycle.json")
+        spec["friction"]["ground"]["mu"] = 0.1 + 0.001 * i
+        specs.append(spec)
+    with capsubot_server.running(os.environ["CAPSUBOT_SERVER_BIN"], "--queue-limit", "10") as addr:
+        client = capsubot.Client("http://" + addr)
+        with caplog.at_level("WARNING", logger="capsubot"):
+            jobs = client.submit_many(specs)
+        assert len(jobs) == 200
+        assert all(isinstance(j, capsubot.Job) for j in jobs), [j for j in jobs if not isinstance(j, capsubot.Job)]
+        messages = [r.getMessage() for r in caplog.records]
+        assert any("cannot fit the queue limit of 10" in m for m in messages), messages
+        assert any("retrying in" in m for m in messages), messages
+        for j in jobs:
+            assert j.wait(timeout=60).state == "succeeded"
+        assert jobs[0].engine["revision"] == raw("http://" + addr + "/v1/jobs/" + jobs[0].id)["engine"]["revision"]
+
+
+def test_a_server_that_stays_down_ends_with_a_clear_error_after_the_deadline():
+    import socket
+    import time as _time
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    client = capsubot.Client(f"http://127.0.0.1:{port}", retries=100, retry_deadline=1.5)
+    t0 = _time.monotonic()
+    with pytest.raises(capsubot.ServerError) as e:
+        client.jobs()
+    assert "cannot reach" in str(e.value) and "retry_deadline=1.5 s" in str(e.value), str(e.value)
+    assert _time.monotonic() - t0 < 10
+    with pytest.raises(capsubot.ServerError) as e:
+        capsubot.Client(f"http://127.0.0.1:{port}", retries=0).submit(example("utorque_forward_cycle.json"))
+    assert "gave up" not in str(e.value), "no retries: the first error as it is"
+    with pytest.raises(ValueError):
+        capsubot.Client("http://127.0.0.1:1", retries=-1)
