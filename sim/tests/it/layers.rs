@@ -48,6 +48,23 @@ fn uses(text: &str) -> Vec<String> {
     out
 }
 
+/// A module's source: its file, or every file of its directory.
+fn source(path: &std::path::Path) -> String {
+    if path.is_dir() {
+        let mut files: Vec<_> = std::fs::read_dir(path)
+            .unwrap()
+            .map(|e| e.unwrap().path())
+            .collect();
+        files.sort();
+        files
+            .iter()
+            .map(|f| std::fs::read_to_string(f).unwrap())
+            .collect()
+    } else {
+        std::fs::read_to_string(path).unwrap()
+    }
+}
+
 #[test]
 fn modules_depend_on_each_other_in_one_direction() {
     let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("src");
@@ -62,7 +79,7 @@ fn modules_depend_on_each_other_in_one_direction() {
             .iter()
             .position(|m| *m == module)
             .unwrap_or_else(|| panic!("module {module} is not in LAYERS"));
-        for used in uses(&std::fs::read_to_string(&path).unwrap()) {
+        for used in uses(&source(&path)) {
             if used == module {
                 continue;
             }
@@ -81,5 +98,59 @@ fn modules_depend_on_each_other_in_one_direction() {
         seen.len(),
         LAYERS.len(),
         "every listed module exists: {seen:?}"
+    );
+}
+
+/// The integrator's files, from the bottom up, as diffsol splits its solvers: what every
+/// method shares, the Jacobian, the LU, each method, the switch of `auto`; `mod.rs` (the
+/// driver and event location) uses them all.
+const INTEGRATE: &[&str] = &["ode", "jacobian", "lu", "dopri5", "rodas4", "stiffness"];
+
+/// The sibling files a file of a directory module names (`super::<file>` or
+/// `crate::integrate::<file>`).
+fn sibling_uses(text: &str) -> Vec<String> {
+    let mut out = Vec::new();
+    for prefix in ["super::", "crate::integrate::"] {
+        for (i, _) in text.match_indices(prefix) {
+            let name: String = text[i + prefix.len()..]
+                .chars()
+                .take_while(|c| c.is_ascii_lowercase() || c.is_ascii_digit() || *c == '_')
+                .collect();
+            if INTEGRATE.contains(&name.as_str()) && !out.contains(&name) {
+                out.push(name);
+            }
+        }
+    }
+    out
+}
+
+#[test]
+fn the_integrators_files_depend_on_each_other_in_one_direction() {
+    let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("src/integrate");
+    let mut seen = Vec::new();
+    for entry in std::fs::read_dir(&dir).unwrap() {
+        let path = entry.unwrap().path();
+        let file = path.file_stem().unwrap().to_str().unwrap().to_string();
+        if file == "mod" {
+            continue;
+        }
+        let level = INTEGRATE
+            .iter()
+            .position(|m| *m == file)
+            .unwrap_or_else(|| panic!("integrate/{file}.rs is not in INTEGRATE"));
+        let text = std::fs::read_to_string(&path).unwrap();
+        for used in sibling_uses(&text) {
+            let at = INTEGRATE.iter().position(|m| *m == used).unwrap();
+            assert!(
+                at <= level,
+                "integrate/{file}.rs uses {used}, which is above it in INTEGRATE"
+            );
+        }
+        seen.push(file);
+    }
+    assert_eq!(
+        seen.len(),
+        INTEGRATE.len(),
+        "every listed file exists: {seen:?}"
     );
 }
