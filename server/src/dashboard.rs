@@ -17,7 +17,8 @@ use serde::Deserialize;
 
 use crate::error::{ApiError, ApiResult};
 use crate::job::{JobKind, JobState};
-use crate::service::{AppState, JobView};
+use crate::state::AppState;
+use crate::view::JobView;
 
 pub fn router() -> Router<AppState> {
     Router::new()
@@ -849,7 +850,7 @@ async fn databases(State(state): State<AppState>) -> ApiResult<Html<String>> {
             "<tr><td><a href=\"/databases/{k}\"><code>{short}</code></a></td><td>{}</td><td class=\"num\">{}</td><td>{}</td><td>revision {}</td></tr>",
             esc(&d.source),
             d.rows,
-            crate::service::rfc3339(d.created_at),
+            crate::view::rfc3339(d.created_at),
             d.engine_revision,
             k = esc(&d.key),
             short = esc(&d.key[..16.min(d.key.len())])

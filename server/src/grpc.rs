@@ -12,11 +12,12 @@ use futures::{Stream, StreamExt};
 use tonic::{Request, Response, Status};
 
 use crate::error::ApiError;
-use crate::hub::{self, JobEvent};
+use crate::follow;
+use crate::hub::JobEvent;
 use crate::job::{JobKind, JobState};
-use crate::service::{
-    AppState, BatchItem, JobView, ResultBody, ResultFormat, ResultParts, SubmitOptions,
-};
+use crate::service::{BatchItem, ResultBody, ResultFormat, ResultParts, SubmitOptions};
+use crate::state::AppState;
+use crate::view::JobView;
 
 /// Rows per `SeriesChunk` by default, and at most: 32768 rows of twelve columns are 3.1 MB,
 /// under the 4 MiB a gRPC client takes in one message by default.
@@ -250,7 +251,7 @@ impl GrpcService {
             .metadata()
             .get("authorization")
             .and_then(|v| v.to_str().ok());
-        let ok = crate::service::bearer_matches(value, token);
+        let ok = crate::auth::bearer_matches(value, token);
         if ok {
             Ok(())
         } else {
@@ -411,7 +412,7 @@ impl pb::simulation_service_server::SimulationService for GrpcService {
     ) -> Result<Response<Self::WatchJobStream>, Status> {
         self.authorize_read(&req)?;
         let id = req.into_inner().id;
-        let stream = hub::watch(self.state.clone(), id)
+        let stream = follow::watch(self.state.clone(), id)
             .await?
             .map(|ev| Ok(event_pb(ev)));
         Ok(Response::new(Box::pin(stream)))
@@ -557,7 +558,7 @@ pub(crate) async fn guard_reflection(
             .headers()
             .get(axum::http::header::AUTHORIZATION)
             .and_then(|v| v.to_str().ok());
-        if !crate::service::bearer_matches(value, token) {
+        if !crate::auth::bearer_matches(value, token) {
             let status: Status = ApiError::Unauthenticated.into();
             return status.into_http();
         }

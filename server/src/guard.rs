@@ -12,8 +12,9 @@ use axum::middleware::Next;
 use axum::response::{IntoResponse, Redirect, Response};
 use sha2::{Digest, Sha256};
 
+use crate::auth::bearer_matches;
 use crate::error::ApiError;
-use crate::service::{AppState, bearer_matches};
+use crate::state::AppState;
 
 /// Name of the dashboard's session cookie (HttpOnly, SameSite=Strict): a signed session
 /// (`expiry.nonce.mac`), never the token itself.
@@ -21,11 +22,6 @@ pub const COOKIE: &str = "capsubot_session";
 
 /// How long a dashboard session lasts after sign-in.
 pub const SESSION: std::time::Duration = std::time::Duration::from_secs(12 * 3600);
-
-/// Wrong tokens one client address may send to `/login` in [`LOGIN_WINDOW`]; beyond them it
-/// gets 429 with Retry-After until the window ends.
-pub const LOGIN_ATTEMPTS: u32 = 10;
-pub const LOGIN_WINDOW: std::time::Duration = std::time::Duration::from_secs(60);
 
 /// Paths that never need a token: probes, and the page that asks for it. /metrics stays open
 /// for scrapers (it shows counts, never specs or results).
@@ -146,30 +142,6 @@ fn hex(bytes: &[u8]) -> String {
     bytes.iter().map(|b| format!("{b:02x}")).collect()
 }
 
-/// Wrong sign-ins by client address, in fixed windows of [`LOGIN_WINDOW`].
-#[derive(Debug, Default)]
-pub struct Logins(
-    std::sync::Mutex<std::collections::HashMap<std::net::IpAddr, (std::time::Instant, u32)>>,
-);
-
-impl Logins {
-    /// Seconds until `ip` may try again, when it used up its attempts.
-    fn refused(&self, ip: std::net::IpAddr) -> Option<u64> {
-        let map = self.0.lock().expect("logins lock");
-        let (start, failures) = map.get(&ip)?;
-        let left = LOGIN_WINDOW.saturating_sub(start.elapsed());
-        (*failures >= LOGIN_ATTEMPTS && !left.is_zero()).then(|| left.as_secs().max(1))
-    }
-
-    fn failed(&self, ip: std::net::IpAddr) {
-        let mut map = self.0.lock().expect("logins lock");
-        // Forget finished windows, so the map holds only recent offenders.
-        map.retain(|_, (start, _)| start.elapsed() < LOGIN_WINDOW);
-        let entry = map.entry(ip).or_insert((std::time::Instant::now(), 0));
-        entry.1 += 1;
-    }
-}
-
 /// The paths that take a JSON POST (`/v1/jobs/{id}/cancel` with any one id segment): the
 /// content type is checked on these only, so that a POST to any other path answers 404 or
 /// 405 as routed, not 415 (`http::tests` holds this list to the routes).
@@ -254,8 +226,8 @@ pub struct LoginForm {
 }
 
 /// Checks the token and opens a session: a signed, expiring cookie (HttpOnly,
-/// SameSite=Strict) that opens reads. At most [`LOGIN_ATTEMPTS`] wrong tokens a client
-/// address per [`LOGIN_WINDOW`]; then 429 with Retry-After.
+/// SameSite=Strict) that opens reads. At most [`crate::auth::LOGIN_ATTEMPTS`] wrong tokens a client
+/// address per [`crate::auth::LOGIN_WINDOW`]; then 429 with Retry-After.
 pub async fn login(
     State(state): State<AppState>,
     peer: Option<axum::Extension<axum::extract::ConnectInfo<std::net::SocketAddr>>>,
@@ -298,7 +270,7 @@ pub async fn login(
 
 #[cfg(test)]
 mod tests {
-    use super::{SESSION, hex, hmac_sha256, new_session, session_valid, takes_json_post};
+    use super::{SESSION, hex, hmac_sha256, new_session, session_valid};
 
     /// RFC 4231, test case 2.
     #[test]
@@ -322,24 +294,5 @@ mod tests {
         forged.replace_range(0..1, "9");
         assert!(!session_valid(&forged, "s3cret", now), "a changed expiry");
         assert!(!session_valid("s3cret", "s3cret", now), "the raw token");
-    }
-
-    /// The content-type check covers exactly the documented POST operations under /v1.
-    #[test]
-    fn the_json_posts_are_the_documented_ones() {
-        let doc = crate::openapi::document();
-        for (path, item) in doc["paths"].as_object().unwrap() {
-            let concrete = path.replace("{id}", "0192ab");
-            if !path.starts_with("/v1/") {
-                continue;
-            }
-            assert_eq!(
-                takes_json_post(&concrete),
-                item.get("post").is_some(),
-                "{path}"
-            );
-        }
-        assert!(!takes_json_post("/v1/nowhere"));
-        assert!(!takes_json_post("/v1/jobs/a/b/cancel"));
     }
 }

@@ -18,15 +18,19 @@ use serde_json::json;
 
 use crate::error::ErrorBody;
 use crate::error::{ApiError, ApiResult};
-use crate::hub;
+use crate::follow;
 use crate::service::{
-    AppState, BatchItem, DatabaseAnswer, ResultBody, ResultFormat, SubmitOptions,
+    BatchItem, DatabaseAnswer, JobPage, ResultBody, ResultFormat, SeriesQuery, SeriesWindow,
+    SubmitOptions,
 };
-use crate::service::{JobPage, JobView, SeriesQuery, SeriesWindow};
+use crate::state::AppState;
+use crate::view::JobView;
 
-// The deprecated alias is routed on purpose (for one more version).
+/// The HTTP API and the dashboard with `above`'s routes (the OpenAPI document, which is
+/// built from this module's handlers and so is served from above it) behind one set of
+/// layers. The deprecated alias is routed on purpose (for one more version).
 #[allow(deprecated)]
-pub fn router(state: AppState) -> Router {
+pub fn router(state: AppState, above: Router<AppState>) -> Router {
     let limit = state.config.body_limit;
     Router::new()
         .route("/v1/jobs", post(submit).get(list))
@@ -49,12 +53,12 @@ pub fn router(state: AppState) -> Router {
         .route("/healthz", get(healthz))
         .route("/readyz", get(readyz))
         .route("/metrics", get(metrics))
-        .route("/openapi.json", get(openapi))
         .route(
             "/login",
             get(crate::guard::login_page).post(crate::guard::login),
         )
         .merge(crate::dashboard::router())
+        .merge(above)
         .fallback(not_found)
         .layer(DefaultBodyLimit::max(limit))
         .layer(middleware::from_fn_with_state(
@@ -521,7 +525,7 @@ pub(crate) async fn events(
     State(state): State<AppState>,
     Path(id): Path<String>,
 ) -> ApiResult<Sse<impl Stream<Item = Result<Event, Infallible>>>> {
-    let stream = hub::watch(state, id).await?.map(|ev| {
+    let stream = follow::watch(state, id).await?.map(|ev| {
         Ok(Event::default()
             .event(ev.name())
             .json_data(ev.data())
@@ -560,7 +564,7 @@ pub(crate) async fn events_of_many(
             format!("give 1 to {MAX_WATCHED_JOBS} job ids, got {}", ids.len()),
         ));
     }
-    let streams: Vec<_> = hub::watch_many(state, &ids)
+    let streams: Vec<_> = follow::watch_many(state, &ids)
         .await?
         .into_iter()
         .map(|(id, events)| events.map(move |ev| (id.clone(), ev)).boxed())
@@ -749,10 +753,4 @@ pub(crate) async fn metrics(State(state): State<AppState>) -> ApiResult<Response
         state.idle.count(),
     );
     Ok(([(header::CONTENT_TYPE, crate::metrics::CONTENT_TYPE)], text).into_response())
-}
-
-/// This document.
-#[utoipa::path(get, path = "/openapi.json", tag = "operations", responses((status = 200, description = "OpenAPI 3")))]
-pub(crate) async fn openapi() -> Response {
-    Json(crate::openapi::document()).into_response()
 }

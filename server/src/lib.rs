@@ -1,6 +1,7 @@
 //! capsubot-server: the job service around capsubot-sim. HTTP/JSON (axum) and gRPC (tonic)
 //! share one port, routed by content type; jobs are queued in SQLite and run by a worker pool.
 
+pub mod auth;
 mod body;
 mod claims;
 mod columns;
@@ -8,6 +9,7 @@ pub mod config;
 pub mod dashboard;
 mod document;
 pub mod error;
+mod follow;
 pub mod grpc;
 pub mod guard;
 mod handoff;
@@ -20,7 +22,10 @@ pub mod notify;
 pub mod openapi;
 mod reads;
 pub mod service;
+pub mod state;
+mod stop;
 pub mod store;
+pub mod view;
 pub mod worker;
 
 use std::collections::HashMap;
@@ -37,7 +42,7 @@ use tokio::sync::{Notify, watch};
 use tower::ServiceExt;
 
 pub use config::Config;
-use service::{AppState, STOP_SHUTDOWN, Shared};
+use state::{AppState, Shared};
 
 /// How often the SQLite write-ahead log is checkpointed (the writer itself never does).
 const CHECKPOINT_EVERY: Duration = Duration::from_millis(500);
@@ -117,7 +122,7 @@ pub fn app(state: AppState) -> Router {
             grpc::count_call,
         ))
         .layer(tower_http::trace::TraceLayer::new_for_grpc());
-    let rest = http::router(state);
+    let rest = http::router(state, openapi::router());
     Router::new().fallback_service(tower::service_fn(move |req: Request| {
         let is_grpc = req
             .headers()
@@ -159,7 +164,7 @@ pub async fn start(config: Config) -> anyhow::Result<RunningServer> {
         running: Mutex::new(HashMap::new()),
         build_locks: Mutex::new(HashMap::new()),
         shutting_down: AtomicBool::new(false),
-        logins: guard::Logins::default(),
+        logins: auth::Logins::default(),
         stop: stop_rx.clone(),
         reads: reads::ReadBudget::new(config.read_memory_bytes),
         config,
@@ -203,7 +208,7 @@ pub async fn start(config: Config) -> anyhow::Result<RunningServer> {
     };
 
     // One check of the store for all the jobs watched here, not one per watcher.
-    let watched = tokio::spawn(hub::check_watched(state.clone()));
+    let watched = tokio::spawn(follow::check_watched(state.clone()));
 
     // While a write was refused for want of space, probe every second: the first write that
     // commits makes the server ready again without waiting for a client to try.
@@ -295,8 +300,7 @@ pub async fn start(config: Config) -> anyhow::Result<RunningServer> {
                     "grace period over: requeueing running jobs"
                 );
                 for f in flags {
-                    let _ =
-                        f.compare_exchange(0, STOP_SHUTDOWN, Ordering::SeqCst, Ordering::SeqCst);
+                    f.raise(stop::Stop::Shutdown);
                 }
                 all.await;
             }

@@ -35,7 +35,7 @@ use tokio::sync::{Semaphore, watch};
 use tower::ServiceExt;
 
 use crate::metrics::Metrics;
-use crate::service::AppState;
+use crate::state::AppState;
 
 /// Connection limits, from the configuration.
 #[derive(Debug, Clone, Copy)]

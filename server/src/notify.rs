@@ -5,42 +5,20 @@
 //! heartbeats read `cancel_requested`, watchers ask the store for the terminal state.
 //! Payloads are small (ids and progress), far below PostgreSQL's 8000-byte limit.
 
-use std::sync::atomic::Ordering;
 use std::time::Duration;
 
 use serde::{Deserialize, Serialize};
 use sqlx::postgres::{PgListener, PgPool};
 use tokio::sync::mpsc;
 
-use crate::hub::JobEvent;
-use crate::service::{AppState, RUN, STOP_CANCEL};
+use crate::hub::{JobEvent, Outgoing};
+use crate::state::AppState;
+use crate::stop::Stop;
 
 pub const CHANNEL: &str = "capsubot_events";
 
 /// Largest payload sent [bytes]; longer ones are dropped (they are progress ticks).
 const MAX_PAYLOAD: usize = 7900;
-
-/// What one replica tells the others.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(tag = "k", rename_all = "snake_case")]
-pub enum Outgoing {
-    /// `n` jobs were queued: wake an idle worker, or all of them for several.
-    Queued {
-        /// (Absent from replicas older than the count: one.)
-        #[serde(default = "one")]
-        n: u64,
-    },
-    /// Cancel this job if you run it.
-    Cancel { job: String },
-    /// A started or progress event of a job.
-    Event { job: String, event: JobEvent },
-    /// The job reached a terminal state (read it from the store).
-    Finished { job: String },
-}
-
-fn one() -> u64 {
-    1
-}
 
 /// Most messages sent in one statement.
 const MAX_BATCH: usize = 256;
@@ -153,7 +131,7 @@ async fn handle(state: &AppState, payload: &str) {
                 .get(&job)
                 .cloned();
             if let Some(flag) = flag {
-                let _ = flag.compare_exchange(RUN, STOP_CANCEL, Ordering::SeqCst, Ordering::SeqCst);
+                flag.raise(Stop::Cancel);
             }
         }
         Outgoing::Event { job, event } => state.hub.publish_local(&job, event),

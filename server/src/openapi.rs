@@ -6,9 +6,16 @@ use serde_json::{Value, json};
 use utoipa::OpenApi;
 use utoipa::openapi::security::{HttpAuthScheme, HttpBuilder, SecurityScheme};
 
+use axum::Json;
+use axum::Router;
+use axum::response::{IntoResponse, Response};
+use axum::routing::get;
+
 use crate::error::ErrorBody;
 use crate::http;
-use crate::service::{JobPage, JobView, SeriesWindow};
+use crate::service::{JobPage, SeriesWindow};
+use crate::state::AppState;
+use crate::view::JobView;
 
 // The document lists the deprecated alias, marked as such.
 #[allow(deprecated)]
@@ -18,12 +25,23 @@ use crate::service::{JobPage, JobView, SeriesWindow};
     paths(
         http::submit, http::submit_batch, http::submit_fit, http::list, http::get_job, http::result, http::events, http::events_of_many, http::series, http::cancel, http::design,
         http::database, http::database_alias, http::list_databases, http::get_database, http::linearize, http::healthz, http::readyz,
-        http::metrics, http::openapi, http::spec_schema
+        http::metrics, serve, http::spec_schema
     ),
     components(schemas(JobView, JobPage, SeriesWindow, ErrorBody, http::BatchRequest, http::BatchJob)),
     modifiers(&Bearer)
 )]
 pub struct ApiDoc;
+
+/// This document.
+#[utoipa::path(get, path = "/openapi.json", tag = "operations", responses((status = 200, description = "OpenAPI 3")))]
+pub(crate) async fn serve() -> Response {
+    Json(document()).into_response()
+}
+
+/// The route of this document, merged into the HTTP router by lib.rs.
+pub fn router() -> Router<AppState> {
+    Router::new().route("/openapi.json", get(serve))
+}
 
 /// The bearer-token scheme that the mutating operations name.
 struct Bearer;
@@ -86,4 +104,28 @@ pub fn document() -> Value {
         }
     }
     doc
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The content-type check covers exactly the documented POST operations under /v1.
+    #[test]
+    fn the_json_posts_are_the_documented_ones() {
+        let doc = document();
+        for (path, item) in doc["paths"].as_object().unwrap() {
+            let concrete = path.replace("{id}", "0192ab");
+            if !path.starts_with("/v1/") {
+                continue;
+            }
+            assert_eq!(
+                crate::guard::takes_json_post(&concrete),
+                item.get("post").is_some(),
+                "{path}"
+            );
+        }
+        assert!(!crate::guard::takes_json_post("/v1/nowhere"));
+        assert!(!crate::guard::takes_json_post("/v1/jobs/a/b/cancel"));
+    }
 }

@@ -1,9 +1,8 @@
 //! The operations behind both APIs (HTTP and gRPC call the same functions), and the shared
 //! application state.
 
-use std::collections::HashMap;
 use std::ops::ControlFlow;
-use std::sync::atomic::{AtomicBool, AtomicU8, AtomicU64, Ordering};
+use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{Arc, Mutex};
 
 use capsubot_sim::JobSpec;
@@ -15,213 +14,14 @@ use capsubot_sim::profile::DesignSpec;
 use capsubot_sim::simulate::estimate_min_steps;
 use futures::StreamExt;
 use serde::{Deserialize, Serialize};
-use tokio::sync::Notify;
 
-use crate::config::Config;
 pub use crate::document::ResultRecords;
 use crate::error::{ApiError, ApiResult};
-use crate::hub::Hub;
-use crate::job::{AttemptError, JobKind, JobState};
-use crate::metrics::Metrics;
-use crate::store::{self, JobRow, NewJob, Store, StoredAttemptError};
-
-/// Why a running job's observer should stop.
-pub const RUN: u8 = 0;
-pub const STOP_CANCEL: u8 = 1;
-pub const STOP_LEASE_LOST: u8 = 2;
-pub const STOP_SHUTDOWN: u8 = 3;
-pub const STOP_STEP_LIMIT: u8 = 4;
-pub const STOP_RESULT_LIMIT: u8 = 5;
-
-/// Until when a running job's lease surely holds, by this process's monotonic clock: its
-/// start or its last successful heartbeat, plus the lease, less a tenth of it for the time
-/// between the statement and the reading here. A worker paused past it (SIGSTOP, a long
-/// stall) may have lost the job to another replica, so it publishes no progress until a
-/// heartbeat renews it (or finds the lease gone and stops the run).
-#[derive(Debug)]
-pub struct LeaseClock {
-    epoch: std::time::Instant,
-    /// Milliseconds after `epoch`.
-    until_ms: AtomicU64,
-    /// The lease less a tenth.
-    holds_for: std::time::Duration,
-}
-
-impl LeaseClock {
-    /// A lease taken at `at` for `lease`.
-    pub fn new(at: std::time::Instant, lease: std::time::Duration) -> LeaseClock {
-        let c = LeaseClock {
-            epoch: at,
-            until_ms: AtomicU64::new(0),
-            holds_for: lease.saturating_sub(lease / 10),
-        };
-        c.renewed(at);
-        c
-    }
-
-    /// A heartbeat sent at `sent` extended the lease.
-    pub fn renewed(&self, sent: std::time::Instant) {
-        let until = (sent + self.holds_for).saturating_duration_since(self.epoch);
-        self.until_ms
-            .fetch_max(until.as_millis() as u64, Ordering::Relaxed);
-    }
-
-    /// Whether the lease surely still holds now.
-    pub fn held(&self) -> bool {
-        let now = self.epoch.elapsed().as_millis() as u64;
-        now < self.until_ms.load(Ordering::Relaxed)
-    }
-}
-
-#[derive(Debug)]
-pub struct Shared {
-    pub config: Config,
-    pub store: Store,
-    pub hub: Hub,
-    pub metrics: Metrics,
-    /// This process's identity in lease owners: `<instance>/w<index>`.
-    pub instance: String,
-    /// Wakes idle workers when a job is queued.
-    pub wake: Notify,
-    /// Idle workers a plain submission can hand its job to.
-    pub(crate) idle: crate::handoff::IdleWorkers,
-    /// Claims of this server's workers that ask at once, made in one statement.
-    pub(crate) claims: crate::claims::ClaimGroups,
-    /// Stop flags of the jobs this server runs, by job id.
-    pub running: Mutex<HashMap<String, Arc<AtomicU8>>>,
-    /// One lock per database key: workers of this replica that need the same missing
-    /// database build it once (the store's key lock does the same across replicas).
-    pub build_locks: Mutex<HashMap<String, Arc<tokio::sync::Mutex<()>>>>,
-    pub shutting_down: AtomicBool,
-    /// Wrong `/login` attempts by client address.
-    pub logins: crate::guard::Logins,
-    /// Turns true when the server starts shutting down: watches and `?wait`s end on it.
-    pub stop: tokio::sync::watch::Receiver<bool>,
-    /// The memory reads of stored results may hold at once (`--read-memory-bytes`).
-    pub reads: crate::reads::ReadBudget,
-}
-
-pub type AppState = Arc<Shared>;
-
-/// A job as the APIs show it. Times are RFC 3339 (UTC, milliseconds).
-#[derive(Debug, Clone, PartialEq, Serialize, serde::Deserialize, utoipa::ToSchema)]
-pub struct JobView {
-    pub id: String,
-    pub kind: JobKind,
-    pub name: String,
-    pub state: JobState,
-    pub priority: i64,
-    pub spec_hash: String,
-    /// The engine that ended the job (succeeded or failed); absent before.
-    pub engine: Option<EngineView>,
-    pub ground_friction: String,
-    pub inner_friction: String,
-    pub created_at: String,
-    pub started_at: Option<String>,
-    pub finished_at: Option<String>,
-    /// Wall time from start to finish [s].
-    pub run_seconds: Option<f64>,
-    pub worker: Option<String>,
-    pub attempts: i64,
-    pub max_attempts: i64,
-    /// The last error.
-    pub error: Option<String>,
-    /// The error of every failed attempt, oldest first.
-    pub errors: Vec<AttemptError>,
-    /// The result's summary (succeeded jobs).
-    #[schema(value_type = Option<Object>)]
-    pub summary: Option<serde_json::Value>,
-}
-
-/// The engine that made a result: `capsubot_sim::ENGINE_REVISION` (bumped whenever a result's
-/// bytes change for the same spec) and the release version.
-#[derive(Debug, Clone, PartialEq, Eq, Serialize, serde::Deserialize, utoipa::ToSchema)]
-pub struct EngineView {
-    pub revision: u32,
-    pub version: String,
-}
-
-impl EngineView {
-    /// A job row's engine: present once the job succeeded or failed. A revision-1 row (stored
-    /// before engines were recorded) is release 0.1.0; a later row without a version was
-    /// ended by no engine (its lease expired), so it has none.
-    fn of(r: &JobRow) -> Option<EngineView> {
-        if !matches!(r.state, JobState::Succeeded | JobState::Failed) {
-            return None;
-        }
-        let revision = u32::try_from(r.engine_revision).ok()?;
-        match (&r.engine_version, revision) {
-            (Some(v), _) => Some(EngineView {
-                revision,
-                version: v.clone(),
-            }),
-            (None, 1) => {
-                let e = capsubot_sim::Engine::default();
-                Some(EngineView {
-                    revision: e.revision,
-                    version: e.version,
-                })
-            }
-            (None, _) => None,
-        }
-    }
-}
-
-/// True when an `Authorization` value is `Bearer <token>`; compared in constant time, the
-/// same check for HTTP headers and gRPC metadata.
-pub fn bearer_matches(value: Option<&str>, token: &str) -> bool {
-    let Some(given) = value.and_then(|v| v.strip_prefix("Bearer ")) else {
-        return false;
-    };
-    let (a, b) = (given.as_bytes(), token.as_bytes());
-    a.len() == b.len() && a.iter().zip(b).fold(0u8, |acc, (x, y)| acc | (x ^ y)) == 0
-}
-
-pub fn rfc3339(ms: i64) -> String {
-    let t = std::time::UNIX_EPOCH + std::time::Duration::from_millis(ms.max(0) as u64);
-    humantime::format_rfc3339_millis(t).to_string()
-}
-
-impl From<JobRow> for JobView {
-    fn from(r: JobRow) -> Self {
-        JobView {
-            engine: EngineView::of(&r),
-            run_seconds: match (r.started_at, r.finished_at) {
-                (Some(s), Some(f)) => Some((f - s) as f64 / 1e3),
-                _ => None,
-            },
-            summary: r
-                .summary
-                .as_deref()
-                .and_then(|s| serde_json::from_str(s).ok()),
-            created_at: rfc3339(r.created_at),
-            started_at: r.started_at.map(rfc3339),
-            finished_at: r.finished_at.map(rfc3339),
-            id: r.id,
-            kind: r.kind,
-            name: r.name,
-            state: r.state,
-            priority: r.priority,
-            spec_hash: r.spec_hash,
-            ground_friction: r.ground_friction,
-            inner_friction: r.inner_friction,
-            worker: r.worker,
-            attempts: r.attempts,
-            max_attempts: r.max_attempts,
-            error: r.error,
-            errors: serde_json::from_str::<Vec<StoredAttemptError>>(&r.errors)
-                .unwrap_or_default()
-                .into_iter()
-                .map(|e| AttemptError {
-                    attempt: e.attempt,
-                    at: rfc3339(e.at),
-                    worker: e.worker,
-                    error: e.error,
-                })
-                .collect(),
-        }
-    }
-}
+use crate::job::{JobKind, JobState};
+use crate::state::{AppState, LeaseClock, Shared};
+use crate::stop::{Stop, StopFlag};
+use crate::store::{self, NewJob};
+use crate::view::JobView;
 
 /// Options of a submission besides the spec.
 #[derive(Debug, Clone, Default)]
@@ -641,7 +441,7 @@ impl Shared {
         } else {
             // The taken worker claims when its channel closes: no wake-up here.
             self.hub
-                .tell_replicas(crate::notify::Outgoing::Queued { n: 1 });
+                .tell_replicas(crate::hub::Outgoing::Queued { n: 1 });
         }
         Ok((JobView::from(row), false))
     }
@@ -676,7 +476,7 @@ impl Shared {
             }
             self.wake.notify_one();
             self.hub
-                .tell_replicas(crate::notify::Outgoing::Queued { n: queued });
+                .tell_replicas(crate::hub::Outgoing::Queued { n: queued });
         }
         Ok(out)
     }
@@ -730,12 +530,9 @@ impl Shared {
         if row.state == JobState::Running {
             let here = self.running.lock().expect("running lock").get(id).cloned();
             match here {
-                Some(flag) => {
-                    let _ =
-                        flag.compare_exchange(RUN, STOP_CANCEL, Ordering::SeqCst, Ordering::SeqCst);
-                }
+                Some(flag) => flag.raise(Stop::Cancel),
                 // Another replica runs it: tell it now rather than at its next heartbeat.
-                None => self.hub.tell_replicas(crate::notify::Outgoing::Cancel {
+                None => self.hub.tell_replicas(crate::hub::Outgoing::Cancel {
                     job: id.to_string(),
                 }),
             }
@@ -1146,7 +943,7 @@ impl Shared {
         wait: std::time::Duration,
     ) -> ApiResult<JobView> {
         let end = tokio::time::timeout(wait, async {
-            while let Some(ev) = crate::hub::next_event(self, id, &mut live).await {
+            while let Some(ev) = crate::follow::next_event(self, id, &mut live).await {
                 if let crate::hub::JobEvent::Finished { job, .. } = ev {
                     return job;
                 }
@@ -1249,11 +1046,11 @@ impl Shared {
     }
 
     /// (database JSON, built now) for a normalized database spec. The build stops when `flag`
-    /// leaves RUN, and fails when its rows take more than max-steps integration steps.
+    /// is raised, and fails when its rows take more than max-steps integration steps.
     pub async fn database_for(
         self: &Arc<Self>,
         spec: &DatabaseSpec,
-        flag: Arc<AtomicU8>,
+        flag: Arc<StopFlag>,
         progress_of: Option<(&str, Arc<LeaseClock>)>,
     ) -> ApiResult<(String, bool)> {
         let key = spec.key();
@@ -1352,7 +1149,7 @@ pub fn check_wait(seconds: f64) -> ApiResult<std::time::Duration> {
 /// Stops a database build at the step limit or when its job is stopped, and reports the
 /// rows done as the job's progress (at most five times a second).
 struct BuildLimit {
-    flag: Arc<AtomicU8>,
+    flag: Arc<StopFlag>,
     /// Steps of the rows done.
     steps: AtomicU64,
     /// Steps reported by the simulated rows as they run (all but each row's last few
@@ -1410,7 +1207,7 @@ impl BuildLimit {
 impl BuildObserver for BuildLimit {
     fn on_steps(&self, steps: u64) -> ControlFlow<()> {
         let total = self.running.fetch_add(steps, Ordering::Relaxed) + steps;
-        if total > self.max_steps || self.flag.load(Ordering::Relaxed) != RUN {
+        if total > self.max_steps || !self.flag.running() {
             ControlFlow::Break(())
         } else {
             ControlFlow::Continue(())
@@ -1421,7 +1218,7 @@ impl BuildObserver for BuildLimit {
         let total = self.steps.fetch_add(steps, Ordering::SeqCst) + steps;
         let done = self.rows_done.fetch_add(1, Ordering::SeqCst) + 1;
         self.report(done, total);
-        if total > self.max_steps || self.flag.load(Ordering::SeqCst) != RUN {
+        if total > self.max_steps || self.flag.get() != Stop::Run {
             ControlFlow::Break(())
         } else {
             ControlFlow::Continue(())

@@ -5,7 +5,7 @@
 
 use std::ops::ControlFlow;
 use std::sync::Arc;
-use std::sync::atomic::{AtomicU8, Ordering};
+use std::sync::atomic::Ordering;
 use std::time::{Duration, Instant};
 
 use capsubot_sim::database::{Database, DatabaseSpec};
@@ -18,10 +18,8 @@ use tracing::Instrument;
 use crate::error::ApiError;
 use crate::hub::{JobEvent, ProgressView};
 use crate::job::JobKind;
-use crate::service::{
-    AppState, LeaseClock, RUN, STOP_CANCEL, STOP_LEASE_LOST, STOP_RESULT_LIMIT, STOP_SHUTDOWN,
-    STOP_STEP_LIMIT,
-};
+use crate::state::{AppState, LeaseClock};
+use crate::stop::{Stop, StopFlag};
 use crate::store::{self, Claimed, EncodedResult};
 
 /// Starts `n` workers and the recorder they hand their outcomes to; they stop claiming when
@@ -347,7 +345,7 @@ async fn settle_store_error(
 struct JobObserver {
     state: AppState,
     id: String,
-    flag: Arc<AtomicU8>,
+    flag: Arc<StopFlag>,
     max_steps: u64,
     /// Series columns of the job, and the result limit [bytes].
     columns: u64,
@@ -367,7 +365,7 @@ impl Observer for JobObserver {
 
     fn on_progress(&mut self, p: &Progress) -> ControlFlow<()> {
         if p.steps > self.max_steps {
-            raise(&self.flag, STOP_STEP_LIMIT);
+            self.flag.raise(Stop::StepLimit);
         }
         let size = Footprint {
             samples: p.samples,
@@ -375,9 +373,9 @@ impl Observer for JobObserver {
             records: p.records,
         };
         if size.bytes() > self.max_result_bytes {
-            raise(&self.flag, STOP_RESULT_LIMIT);
+            self.flag.raise(Stop::ResultLimit);
         }
-        if self.flag.load(Ordering::SeqCst) != RUN {
+        if self.flag.get() != Stop::Run {
             return ControlFlow::Break(());
         }
         let now = Instant::now();
@@ -426,7 +424,7 @@ enum Outcome {
 /// Runs a claimed job to its outcome (not yet recorded): (the job, the outcome, run seconds).
 async fn run_job(state: &AppState, owner: &str, claimed: Claimed) -> (Claimed, Outcome, f64) {
     let id = claimed.job.id.clone();
-    let flag = Arc::new(AtomicU8::new(RUN));
+    let flag = Arc::new(StopFlag::default());
     state
         .running
         .lock()
@@ -463,7 +461,7 @@ async fn keep_lease(
     state: &AppState,
     id: &str,
     owner: &str,
-    flag: &AtomicU8,
+    flag: &StopFlag,
     clock: &LeaseClock,
 ) -> std::convert::Infallible {
     let lease = state.config.lease();
@@ -476,12 +474,12 @@ async fn keep_lease(
             .heartbeat(id, owner, lease.as_millis() as i64)
             .await
         {
-            Ok(false) => raise(flag, STOP_LEASE_LOST),
+            Ok(false) => flag.raise(Stop::LeaseLost),
             Ok(true) => clock.renewed(sent),
             Err(e) => tracing::warn!(error = %e, "heartbeat failed"),
         }
         if let Ok(true) = state.store.cancel_requested(id).await {
-            raise(flag, STOP_CANCEL);
+            flag.raise(Stop::Cancel);
         }
     }
 }
@@ -490,7 +488,7 @@ async fn execute(
     state: &AppState,
     id: &str,
     claimed: &Claimed,
-    flag: Arc<AtomicU8>,
+    flag: Arc<StopFlag>,
     lease: Arc<LeaseClock>,
     started: Instant,
 ) -> Outcome {
@@ -567,7 +565,7 @@ async fn run_fit(
     state: &AppState,
     id: &str,
     claimed: &Claimed,
-    flag: Arc<AtomicU8>,
+    flag: Arc<StopFlag>,
     lease: Arc<LeaseClock>,
     started: Instant,
 ) -> Outcome {
@@ -596,7 +594,7 @@ async fn run_fit(
         Ok((Ok(result), _)) => Outcome::Fit(Box::new(result)),
         Ok((Err(SimError::Cancelled { .. }), steps)) => stopped_by_flag(&flag, 0.0, max_steps)
             .map(|o| match o {
-                Outcome::Failed(_) if flag.load(Ordering::SeqCst) == STOP_STEP_LIMIT => {
+                Outcome::Failed(_) if flag.get() == Stop::StepLimit => {
                     Outcome::Failed(format!(
                         "step limit exceeded: the fit's simulations took {steps} integration steps, more than this server's max-steps {max_steps}"
                     ))
@@ -633,7 +631,7 @@ fn fit_progress(fraction: f64, p: &FitProgress, started: Instant, steps: u64) ->
 struct FitJobObserver {
     state: AppState,
     id: String,
-    flag: Arc<AtomicU8>,
+    flag: Arc<StopFlag>,
     max_steps: u64,
     /// No progress is published while the lease may have passed to another worker.
     lease: Arc<LeaseClock>,
@@ -654,9 +652,9 @@ impl FitObserver for FitJobObserver {
     fn on_iteration(&mut self, p: &FitProgress) -> ControlFlow<()> {
         self.steps = p.steps;
         if p.steps > self.max_steps {
-            raise(&self.flag, STOP_STEP_LIMIT);
+            self.flag.raise(Stop::StepLimit);
         }
-        if self.flag.load(Ordering::SeqCst) != RUN {
+        if self.flag.get() != Stop::Run {
             return ControlFlow::Break(());
         }
         if self.lease.held() {
@@ -669,7 +667,7 @@ impl FitObserver for FitJobObserver {
     }
 
     fn stop_requested(&self) -> bool {
-        self.flag.load(Ordering::Relaxed) != RUN
+        !self.flag.running()
     }
 }
 
@@ -678,7 +676,7 @@ async fn build_database(
     state: &AppState,
     id: &str,
     claimed: &Claimed,
-    flag: Arc<AtomicU8>,
+    flag: Arc<StopFlag>,
     lease: Arc<LeaseClock>,
 ) -> Outcome {
     let spec = match DatabaseSpec::from_json(&claimed.spec_json).and_then(DatabaseSpec::normalize) {
@@ -705,38 +703,31 @@ async fn build_database(
     }
 }
 
-/// Asks a running job to stop for `why` (a STOP_ reason), unless it was asked already: the
-/// first reason is the one reported.
-fn raise(flag: &AtomicU8, why: u8) {
-    let _ = flag.compare_exchange(RUN, why, Ordering::SeqCst, Ordering::SeqCst);
-}
-
 /// The poll of a run between samples: raises the step limit past `max_steps`, and breaks
 /// once the flag asks to stop for any reason.
-fn within_budget(flag: &AtomicU8, steps: u64, max_steps: u64) -> ControlFlow<()> {
+fn within_budget(flag: &StopFlag, steps: u64, max_steps: u64) -> ControlFlow<()> {
     if steps > max_steps {
-        raise(flag, STOP_STEP_LIMIT);
+        flag.raise(Stop::StepLimit);
     }
-    if flag.load(Ordering::Relaxed) != RUN {
+    if !flag.running() {
         return ControlFlow::Break(());
     }
     ControlFlow::Continue(())
 }
 
-/// The outcome a stop flag asks for; None while it says RUN.
-fn stopped_by_flag(flag: &AtomicU8, t: f64, max_steps: u64) -> Option<Outcome> {
-    Some(match flag.load(Ordering::SeqCst) {
-        RUN => return None,
-        STOP_CANCEL => Outcome::Cancelled,
-        STOP_LEASE_LOST => Outcome::LeaseLost,
-        STOP_SHUTDOWN => Outcome::Requeue,
-        STOP_STEP_LIMIT => Outcome::Failed(format!(
+/// The outcome a stop flag asks for; None while no reason was raised.
+fn stopped_by_flag(flag: &StopFlag, t: f64, max_steps: u64) -> Option<Outcome> {
+    Some(match flag.get() {
+        Stop::Run => return None,
+        Stop::Cancel => Outcome::Cancelled,
+        Stop::LeaseLost => Outcome::LeaseLost,
+        Stop::Shutdown => Outcome::Requeue,
+        Stop::StepLimit => Outcome::Failed(format!(
             "step limit exceeded at t = {t} s: more than this server's max-steps {max_steps}"
         )),
-        STOP_RESULT_LIMIT => Outcome::Failed(format!(
+        Stop::ResultLimit => Outcome::Failed(format!(
             "result limit exceeded at t = {t} s: the result would be larger than this server's max-result-bytes"
         )),
-        other => Outcome::Failed(format!("stopped at t = {t} s (flag {other})")),
     })
 }
 
@@ -813,7 +804,7 @@ fn published(
 ) {
     let Some(row) = finished else { return };
     let _in_job = span.enter();
-    let job = crate::service::JobView::from(row);
+    let job = crate::view::JobView::from(row);
     tracing::info!(state = %job.state, seconds = secs, "finished");
     let event = JobEvent::finished_from(&job);
     if told {

@@ -627,7 +627,7 @@ async fn wrong_sign_ins_are_limited_per_client_address() {
             .form(&[("token", token)])
             .send()
     };
-    for _ in 0..capsubot_server::guard::LOGIN_ATTEMPTS {
+    for _ in 0..capsubot_server::auth::LOGIN_ATTEMPTS {
         assert_eq!(login("wrong").await.unwrap().status(), 401);
     }
     let r = login("wrong").await.unwrap();

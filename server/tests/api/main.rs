@@ -13,6 +13,7 @@ mod full_disk;
 mod grpc;
 mod hardening;
 mod http;
+mod layout;
 mod observability;
 mod outage;
 mod processes;

@@ -298,7 +298,7 @@ async fn drain(listener: &mut sqlx::postgres::PgListener) -> Vec<Value> {
 }
 
 /// notify.rs's wire form of a message from "replica-a".
-fn wire(m: capsubot_server::notify::Outgoing) -> Value {
+fn wire(m: capsubot_server::hub::Outgoing) -> Value {
     let mut v = serde_json::to_value(m).unwrap();
     v["o"] = Value::from("replica-a");
     v
@@ -306,7 +306,7 @@ fn wire(m: capsubot_server::notify::Outgoing) -> Value {
 
 fn started(job: &str, worker: &str) -> Value {
     use capsubot_server::hub::JobEvent;
-    wire(capsubot_server::notify::Outgoing::Event {
+    wire(capsubot_server::hub::Outgoing::Event {
         job: job.into(),
         event: JobEvent::Started {
             worker: worker.into(),
@@ -316,7 +316,7 @@ fn started(job: &str, worker: &str) -> Value {
 }
 
 fn finished(job: &str) -> Value {
-    wire(capsubot_server::notify::Outgoing::Finished { job: job.into() })
+    wire(capsubot_server::hub::Outgoing::Finished { job: job.into() })
 }
 
 fn sorted(mut v: Vec<Value>) -> Vec<Value> {
