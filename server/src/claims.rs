@@ -111,17 +111,15 @@ mod tests {
         for i in 0..n {
             let job = NewJob {
                 id: format!("job-{i}"),
-                kind: JobKind::Simulation,
-                name: format!("job {i}"),
-                priority: 0,
-                spec_json: "{}".into(),
-                spec_hash: format!("hash-{i}"),
-                idempotency_key: None,
-                dedupe: false,
-                ground_friction: "coulomb".into(),
-                inner_friction: "none".into(),
                 created_at: i64::from(i),
-                max_attempts: 3,
+                ..NewJob::new(
+                    JobKind::Simulation,
+                    format!("job {i}"),
+                    "{}".into(),
+                    format!("hash-{i}"),
+                    ["coulomb", "none"],
+                    3,
+                )
             };
             store.insert_job(&job, 100).await.unwrap();
         }

@@ -171,9 +171,12 @@ impl Role {
 }
 
 impl Config {
-    /// Defaults for an in-process server (tests): port 0, the given database.
+    /// Defaults for an in-process server (tests): port 0, the given database, and the flags'
+    /// defaults only: no `CAPSUBOT_*` variable of the environment the tests run in reaches it.
     pub fn for_tests(database: &str) -> Config {
-        let mut c = Config::parse_from(["capsubot-server"]);
+        let matches = hermetic_command().get_matches_from(["capsubot-server"]);
+        let mut c = <Config as clap::FromArgMatches>::from_arg_matches(&matches)
+            .expect("the defaults parse");
         c.listen = "127.0.0.1:0".parse().expect("valid address");
         c.database = database.to_string();
         c.workers = Some(2);
@@ -193,6 +196,11 @@ impl Config {
     pub fn shutdown_grace(&self) -> Duration {
         Duration::from_secs_f64(self.shutdown_grace_seconds.max(0.0))
     }
+}
+
+/// The command line without its environment variables.
+fn hermetic_command() -> clap::Command {
+    <Config as clap::CommandFactory>::command().mut_args(|a| a.env(None))
 }
 
 impl Config {
@@ -224,5 +232,25 @@ impl Config {
 
     pub fn http2_keepalive(&self) -> Duration {
         Duration::from_secs_f64(self.http2_keepalive_seconds.max(1.0))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Tests' configs read no environment: every flag of the command they parse has its
+    /// variable removed (the real command has them).
+    #[test]
+    fn the_test_config_reads_no_environment() {
+        let real = <Config as clap::CommandFactory>::command();
+        assert!(real.get_arguments().any(|a| a.get_env().is_some()));
+        assert!(
+            hermetic_command()
+                .get_arguments()
+                .all(|a| a.get_env().is_none())
+        );
+        let c = Config::for_tests("sqlite://x");
+        assert_eq!((c.database.as_str(), c.listen.port()), ("sqlite://x", 0));
     }
 }

@@ -20,7 +20,7 @@ use crate::error::{ApiError, ApiResult};
 use crate::job::{JobKind, JobState};
 use crate::state::{AppState, LeaseClock, Shared};
 use crate::stop::{Stop, StopFlag};
-use crate::store::{self, NewJob};
+use crate::store::NewJob;
 use crate::view::JobView;
 
 /// Options of a submission besides the spec.
@@ -29,6 +29,18 @@ pub struct SubmitOptions {
     pub priority: i64,
     pub idempotency_key: Option<String>,
     pub dedupe: bool,
+}
+
+impl SubmitOptions {
+    /// `new` with these options.
+    fn apply(self, new: NewJob) -> NewJob {
+        NewJob {
+            priority: self.priority,
+            idempotency_key: self.idempotency_key,
+            dedupe: self.dedupe,
+            ..new
+        }
+    }
 }
 
 /// How a result is served.
@@ -287,20 +299,20 @@ impl Shared {
         // The hash of a spec is that of its JSON text: the text stored is hashed, not
         // serialized again.
         let spec_json = serde_json::to_string(&spec)?;
-        Ok(NewJob {
-            id: uuid::Uuid::now_v7().to_string(),
-            kind: JobKind::Simulation,
-            name: spec.name.clone(),
-            priority: opts.priority,
-            spec_hash: capsubot_sim::spec::hash_text(spec_json.as_bytes()),
+        let hash = capsubot_sim::spec::hash_text(spec_json.as_bytes());
+        let friction = [
+            spec.friction.ground.model_name(),
+            spec.friction.inner.model_name(),
+        ];
+        let new = NewJob::new(
+            JobKind::Simulation,
+            spec.name.clone(),
             spec_json,
-            idempotency_key: opts.idempotency_key,
-            dedupe: opts.dedupe,
-            ground_friction: spec.friction.ground.model_name().to_string(),
-            inner_friction: spec.friction.inner.model_name().to_string(),
-            created_at: store::now_ms(),
-            max_attempts: self.config.max_attempts,
-        })
+            hash,
+            friction,
+            self.config.max_attempts,
+        );
+        Ok(opts.apply(new))
     }
 
     /// [`Shared::prepare`] for a fit: the fit is normalized (so that nothing runs on a bad
@@ -322,20 +334,20 @@ impl Shared {
             format!("fit: {}", spec.job.name)
         };
         let spec_json = serde_json::to_string(&spec)?;
-        Ok(NewJob {
-            id: uuid::Uuid::now_v7().to_string(),
-            kind: JobKind::Fit,
+        let hash = capsubot_sim::spec::hash_text(spec_json.as_bytes());
+        let friction = [
+            spec.job.friction.ground.model_name(),
+            spec.job.friction.inner.model_name(),
+        ];
+        let new = NewJob::new(
+            JobKind::Fit,
             name,
-            priority: opts.priority,
-            spec_hash: capsubot_sim::spec::hash_text(spec_json.as_bytes()),
             spec_json,
-            idempotency_key: opts.idempotency_key,
-            dedupe: opts.dedupe,
-            ground_friction: spec.job.friction.ground.model_name().to_string(),
-            inner_friction: spec.job.friction.inner.model_name().to_string(),
-            created_at: store::now_ms(),
-            max_attempts: self.config.max_attempts,
-        })
+            hash,
+            friction,
+            self.config.max_attempts,
+        );
+        Ok(opts.apply(new))
     }
 
     /// A fit runs its experiment up to [`FitSpec::max_evaluations`] times: each run is
@@ -878,19 +890,20 @@ impl Shared {
             capsubot_sim::spec::DatabaseSource::Analytic => "analytic",
             capsubot_sim::spec::DatabaseSource::Simulated => "simulated",
         };
+        // Deduped by its key: a build already queued or running is joined.
         let new = NewJob {
-            id: uuid::Uuid::now_v7().to_string(),
-            kind: JobKind::Database,
-            name: format!("{source} database, {rows} rows"),
-            priority: 0,
-            spec_json: serde_json::to_string(&spec)?,
-            spec_hash: key.clone(),
-            idempotency_key: None,
             dedupe: true,
-            ground_friction: spec.friction.ground.model_name().to_string(),
-            inner_friction: spec.friction.inner.model_name().to_string(),
-            created_at: store::now_ms(),
-            max_attempts: self.config.max_attempts,
+            ..NewJob::new(
+                JobKind::Database,
+                format!("{source} database, {rows} rows"),
+                serde_json::to_string(&spec)?,
+                key.clone(),
+                [
+                    spec.friction.ground.model_name(),
+                    spec.friction.inner.model_name(),
+                ],
+                self.config.max_attempts,
+            )
         };
         let (job, _) = self.enqueue(new).await?;
         let job = self.await_terminal(&job.id, wait).await?;

@@ -322,6 +322,36 @@ pub struct NewJob {
     pub max_attempts: i64,
 }
 
+impl NewJob {
+    /// The one way a job to queue is made: a fresh UUIDv7 id, created now, priority 0, no
+    /// idempotency key, no dedupe (a submission sets its options over these). `spec_hash` is
+    /// its dedupe key (a spec's hash, a database's key); the friction model names are
+    /// the ground's and the inner contact's, for listings.
+    pub fn new(
+        kind: JobKind,
+        name: String,
+        spec_json: String,
+        spec_hash: String,
+        friction: [&str; 2],
+        max_attempts: i64,
+    ) -> NewJob {
+        NewJob {
+            id: uuid::Uuid::now_v7().to_string(),
+            kind,
+            name,
+            priority: 0,
+            spec_json,
+            spec_hash,
+            idempotency_key: None,
+            dedupe: false,
+            ground_friction: friction[0].to_string(),
+            inner_friction: friction[1].to_string(),
+            created_at: now_ms(),
+            max_attempts,
+        }
+    }
+}
+
 /// What [`Store::result_document`] found.
 #[derive(Debug, Clone)]
 pub struct StoredResult {

@@ -239,19 +239,19 @@ pub async fn job_count(base: &str) -> usize {
 
 /// A plain queued job for the store tests: job `n` (ids and creation times in order).
 pub fn new_job(n: u32, priority: i64) -> capsubot_server::store::NewJob {
-    capsubot_server::store::NewJob {
-        id: format!("{:020}-{n:04}", capsubot_server::store::now_ms()),
-        kind: capsubot_server::job::JobKind::Simulation,
-        name: format!("job {n}"),
+    use capsubot_server::store::{NewJob, now_ms};
+    NewJob {
+        id: format!("{:020}-{n:04}", now_ms()),
         priority,
-        spec_json: "{}".into(),
-        spec_hash: format!("hash-{n}"),
-        idempotency_key: None,
-        dedupe: false,
-        ground_friction: "coulomb".into(),
-        inner_friction: "none".into(),
-        created_at: capsubot_server::store::now_ms() + i64::from(n),
-        max_attempts: 3,
+        created_at: now_ms() + i64::from(n),
+        ..NewJob::new(
+            capsubot_server::job::JobKind::Simulation,
+            format!("job {n}"),
+            "{}".into(),
+            format!("hash-{n}"),
+            ["coulomb", "none"],
+            3,
+        )
     }
 }
 
