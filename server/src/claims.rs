@@ -121,7 +121,13 @@ mod tests {
                     3,
                 )
             };
-            store.insert_job(&job, 100).await.unwrap();
+            store
+                .insert_jobs(&[job], 100)
+                .await
+                .unwrap()
+                .pop()
+                .unwrap()
+                .unwrap();
         }
         (store, dir)
     }

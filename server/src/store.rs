@@ -731,18 +731,11 @@ impl Store {
         })
     }
 
-    /// Inserts a job, or returns an existing one (same idempotency key, or same spec hash with
-    /// `dedupe`). The queue limit applies to new jobs only. Returns (job, existing).
-    pub async fn insert_job(&self, new: &NewJob, queue_limit: u64) -> ApiResult<(JobRow, bool)> {
-        self.insert_jobs(std::slice::from_ref(new), queue_limit)
-            .await?
-            .pop()
-            .ok_or_else(|| ApiError::Internal("insert returned nothing".into()))?
-    }
-
-    /// Inserts several jobs in one transaction, each as [`Store::insert_job`] would, answering
-    /// in order. An idempotency conflict fails its own item only; new jobs beyond the queue
-    /// limit fail the whole batch and nothing is stored.
+    /// Inserts jobs in one transaction, answering in order: each is a new job, or an existing
+    /// one (same idempotency key, or same spec hash of this engine revision with `dedupe`),
+    /// with `true`. The queue limit applies to new jobs only. An idempotency conflict fails
+    /// its own item only; new jobs beyond the queue limit fail the whole batch and nothing
+    /// is stored.
     pub async fn insert_jobs(
         &self,
         news: &[NewJob],
@@ -1159,21 +1152,9 @@ impl Store {
         })
     }
 
-    /// Stores the result and marks the job succeeded, if the lease is still ours; returns the
-    /// finished row (None: the lease is gone and nothing was written). Takes the result by
-    /// value: it is encoded and dropped, never copied.
-    pub async fn finish_success(
-        &self,
-        id: &str,
-        owner: &str,
-        result: SimResult,
-    ) -> ApiResult<Option<JobRow>> {
-        let stored = EncodedResult::encode(result)?;
-        self.finish_stored(id, owner, &stored).await
-    }
-
-    /// [`Store::finish_success`] of an encoded result: one statement and one commit on
-    /// PostgreSQL, two autocommit statements on SQLite.
+    /// Stores an encoded result and marks the job succeeded, if the lease is still ours;
+    /// returns the finished row (None: the lease is gone and nothing was written). One
+    /// statement and one commit on PostgreSQL, two autocommit statements on SQLite.
     pub async fn finish_stored(
         &self,
         id: &str,

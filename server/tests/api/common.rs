@@ -315,3 +315,27 @@ impl Db {
         }
     }
 }
+
+/// One job inserted as a submission of one would be: the store's batch insert of one.
+pub async fn insert_job(
+    store: &capsubot_server::store::Store,
+    new: &capsubot_server::store::NewJob,
+    queue_limit: u64,
+) -> capsubot_server::error::ApiResult<(capsubot_server::store::JobRow, bool)> {
+    store
+        .insert_jobs(std::slice::from_ref(new), queue_limit)
+        .await?
+        .pop()
+        .expect("one answer for one job")
+}
+
+/// Stores a simulation's result and marks its job succeeded, as a worker does.
+pub async fn finish_success(
+    store: &capsubot_server::store::Store,
+    id: &str,
+    owner: &str,
+    result: capsubot_sim::SimResult,
+) -> capsubot_server::error::ApiResult<Option<capsubot_server::store::JobRow>> {
+    let stored = capsubot_server::store::EncodedResult::encode(result)?;
+    store.finish_stored(id, owner, &stored).await
+}

@@ -28,7 +28,7 @@ where
 async fn claims_go_by_priority_then_age_spend_attempts_and_tell_whether_more_wait() {
     on_each_backend(|store, be| async move {
         for (n, p) in [(0, 0), (1, 5), (2, 0), (3, 5)] {
-            store.insert_job(&new_job(n, p), 100).await.unwrap();
+            insert_job(&store, &new_job(n, p), 100).await.unwrap();
         }
         let mut order = Vec::new();
         let mut more = Vec::new();
@@ -50,7 +50,7 @@ async fn claims_go_by_priority_then_age_spend_attempts_and_tell_whether_more_wai
 async fn a_group_claim_gives_the_best_jobs_to_the_owners_in_order_each_under_its_own_lease() {
     on_each_backend(|store, be| async move {
         for (n, p) in [(0, 0), (1, 5), (2, 0), (3, 5), (4, 0)] {
-            store.insert_job(&new_job(n, p), 100).await.unwrap();
+            insert_job(&store, &new_job(n, p), 100).await.unwrap();
         }
         // (worker, job, more) of each claim.
         let seen = |claims: &[capsubot_server::store::Claimed]| -> Vec<(String, String, bool)> {
@@ -140,7 +140,7 @@ async fn a_handed_job_runs_at_once_only_when_no_ready_job_would_be_claimed_befor
 
         // A ready queued job of the same priority goes first: the new one is queued behind it.
         let first = new_job(1, 3);
-        store.insert_job(&first, 100).await.unwrap();
+        insert_job(&store, &first, 100).await.unwrap();
         let (row, claimed) = store
             .insert_handed(&new_job(2, 3), 100, "w", 10_000)
             .await
@@ -182,7 +182,7 @@ async fn a_handed_job_runs_at_once_only_when_no_ready_job_would_be_claimed_befor
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn every_worker_update_is_fenced_by_the_lease_owner() {
     on_each_backend(|store, be| async move {
-        store.insert_job(&new_job(0, 0), 100).await.unwrap();
+        insert_job(&store, &new_job(0, 0), 100).await.unwrap();
         let c = store.claim("a", 10_000).await.unwrap().unwrap();
         let id = c.job.id.as_str();
         assert!(store.heartbeat(id, "a", 10_000).await.unwrap(), "{be}");
@@ -222,7 +222,7 @@ async fn lost_leases_spend_attempts_until_max_attempts_then_fail() {
     on_each_backend(|store, be| async move {
         let mut j = new_job(0, 0);
         j.max_attempts = 2;
-        store.insert_job(&j, 100).await.unwrap();
+        insert_job(&store, &j, 100).await.unwrap();
         for round in 1..=2 {
             let c = store.claim("dead", 1).await.unwrap().unwrap();
             assert_eq!(c.job.attempts, round, "{be}");
@@ -250,7 +250,7 @@ async fn lost_leases_spend_attempts_until_max_attempts_then_fail() {
                 .starts_with("worker lost (its lease expired at 20")
         );
         // A retry later is not claimable before its time; an unspent requeue gives the attempt back.
-        store.insert_job(&new_job(1, 0), 100).await.unwrap();
+        insert_job(&store, &new_job(1, 0), 100).await.unwrap();
         let c = store.claim("w", 10_000).await.unwrap().unwrap();
         assert!(
             store
@@ -262,7 +262,7 @@ async fn lost_leases_spend_attempts_until_max_attempts_then_fail() {
             store.claim("w", 10_000).await.unwrap().is_none(),
             "{be}: backoff respected"
         );
-        store.insert_job(&new_job(2, 0), 100).await.unwrap();
+        insert_job(&store, &new_job(2, 0), 100).await.unwrap();
         let c = store.claim("w", 10_000).await.unwrap().unwrap();
         assert!(store.requeue_unspent(&c.job.id, "w").await.unwrap());
         assert_eq!(store.get_job(&c.job.id).await.unwrap().attempts, 0, "{be}");
@@ -275,17 +275,17 @@ async fn idempotency_keys_dedupe_and_the_queue_limit() {
     on_each_backend(|store, be| async move {
         let mut a = new_job(0, 0);
         a.idempotency_key = Some("key-1".into());
-        let (row, existing) = store.insert_job(&a, 100).await.unwrap();
+        let (row, existing) = insert_job(&store, &a, 100).await.unwrap();
         assert!(!existing);
         let mut again = new_job(1, 0);
         again.idempotency_key = Some("key-1".into());
         again.spec_hash = a.spec_hash.clone();
-        let (same, existing) = store.insert_job(&again, 100).await.unwrap();
+        let (same, existing) = insert_job(&store, &again, 100).await.unwrap();
         assert!(existing && same.id == row.id, "{be}");
         again.spec_hash = "other".into();
         assert!(
             matches!(
-                store.insert_job(&again, 100).await,
+                insert_job(&store, &again, 100).await,
                 Err(ApiError::Conflict(_))
             ),
             "{be}"
@@ -293,12 +293,12 @@ async fn idempotency_keys_dedupe_and_the_queue_limit() {
         let mut d = new_job(2, 0);
         d.spec_hash = a.spec_hash.clone();
         d.dedupe = true;
-        let (dd, existing) = store.insert_job(&d, 100).await.unwrap();
+        let (dd, existing) = insert_job(&store, &d, 100).await.unwrap();
         assert!(existing && dd.id == row.id, "{be}: dedupe by spec hash");
-        store.insert_job(&new_job(3, 0), 2).await.unwrap();
+        insert_job(&store, &new_job(3, 0), 2).await.unwrap();
         assert!(
             matches!(
-                store.insert_job(&new_job(4, 0), 2).await,
+                insert_job(&store, &new_job(4, 0), 2).await,
                 Err(ApiError::QueueFull {
                     queued: 2,
                     limit: 2
@@ -319,13 +319,13 @@ async fn concurrent_inserts_with_one_key_make_one_job_and_concurrent_claims_take
                 let mut j = new_job(100 + n, 0);
                 j.idempotency_key = Some("race".into());
                 j.spec_hash = "same".into();
-                store.insert_job(&j, 1000).await.unwrap().0.id
+                insert_job(&store, &j, 1000).await.unwrap().0.id
             }
         });
         let ids = futures::future::join_all(inserts).await;
         assert!(ids.iter().all(|i| *i == ids[0]), "{be}: {ids:?}");
         for n in 0..40 {
-            store.insert_job(&new_job(n, 0), 1000).await.unwrap();
+            insert_job(&store, &new_job(n, 0), 1000).await.unwrap();
         }
         let claimers = (0..8).map(|w| {
             let store = store.clone();
@@ -363,7 +363,7 @@ async fn pagination_filters_results_databases_and_cancel() {
             } else {
                 format!("odd {n}")
             };
-            store.insert_job(&j, 100).await.unwrap();
+            insert_job(&store, &j, 100).await.unwrap();
         }
         let mut seen = Vec::new();
         let mut before: Option<String> = None;
@@ -387,8 +387,7 @@ async fn pagination_filters_results_databases_and_cancel() {
         let spec =
             capsubot_sim::JobSpec::from_json(&example("utorque_forward_cycle.json")).unwrap();
         let result = capsubot_sim::simulate(&spec).unwrap();
-        let done = store
-            .finish_success(&c.job.id, "w", result.clone())
+        let done = finish_success(&store, &c.job.id, "w", result.clone())
             .await
             .unwrap()
             .expect("our lease");
@@ -536,7 +535,7 @@ async fn batch_inserts_answer_in_order_and_are_all_or_nothing_for_the_queue() {
         // A single plain insert checks the limit in its one statement.
         assert!(
             matches!(
-                store.insert_job(&new_job(20, 0), 5).await,
+                insert_job(&store, &new_job(20, 0), 5).await,
                 Err(ApiError::QueueFull {
                     queued: 5,
                     limit: 5
@@ -584,12 +583,11 @@ async fn result_rows_of_earlier_forms_are_served_unchanged() {
     use sqlx::Connection;
     let (url, dir) = temp_db();
     let store = Store::open(&url).await.unwrap();
-    store.insert_job(&new_job(0, 0), 10).await.unwrap();
+    insert_job(&store, &new_job(0, 0), 10).await.unwrap();
     let c = store.claim("w", 10_000).await.unwrap().unwrap();
     let spec = capsubot_sim::JobSpec::from_json(&example("utorque_forward_cycle.json")).unwrap();
     let result = capsubot_sim::simulate(&spec).unwrap();
-    store
-        .finish_success(&c.job.id, "w", result.clone())
+    finish_success(&store, &c.job.id, "w", result.clone())
         .await
         .unwrap()
         .unwrap();
@@ -632,7 +630,7 @@ async fn result_rows_of_earlier_forms_are_served_unchanged() {
 async fn a_group_of_successes_is_fenced_item_by_item_and_stores_each_result() {
     on_each_backend(|store, be| async move {
         for n in 0..3 {
-            store.insert_job(&new_job(n, 0), 100).await.unwrap();
+            insert_job(&store, &new_job(n, 0), 100).await.unwrap();
         }
         let owners = ["w0", "w1", "w2"];
         let mut ids = Vec::new();

@@ -345,7 +345,7 @@ async fn starts_and_successes_tell_the_replicas_in_their_own_statements() {
     // A claim: its statement sends the job's `started`.
     let mut ids = Vec::new();
     for n in 0..2 {
-        store.insert_job(&new_job(n, 0), 100).await.unwrap();
+        insert_job(&store, &new_job(n, 0), 100).await.unwrap();
         let claimed = store.claim("a/w0", 10_000).await.unwrap().unwrap();
         assert!(claimed.told, "the claim told the replicas");
         ids.push(claimed.job.id);
@@ -372,7 +372,7 @@ async fn starts_and_successes_tell_the_replicas_in_their_own_statements() {
 
     // A group claim: one `started` for each job it claimed, with that job's worker.
     for n in 2..5 {
-        store.insert_job(&new_job(n, 0), 100).await.unwrap();
+        insert_job(&store, &new_job(n, 0), 100).await.unwrap();
     }
     let owners = ["a/w1", "a/w2", "a/w3", "a/w4"];
     let group = store.claim_group(&owners, 10_000).await.unwrap();
@@ -416,7 +416,7 @@ async fn starts_and_successes_tell_the_replicas_in_their_own_statements() {
         .unwrap();
     assert!(claimed.expect("handed over").told);
     assert_eq!(drain(&mut listener).await, [started(&row.id, "a/w5")]);
-    store.insert_job(&new_job(6, 9), 100).await.unwrap();
+    insert_job(&store, &new_job(6, 9), 100).await.unwrap();
     let (_, claimed) = store
         .insert_handed(&new_job(7, 0), 100, "a/w6", 10_000)
         .await
