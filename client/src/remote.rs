@@ -86,42 +86,26 @@ pub async fn connect(
             "--ca-cert is for an https:// server, not {server}"
         )));
     }
-    let start = std::time::Instant::now();
-    let mut tried = 0;
-    let channel = loop {
-        let e = match endpoint.connect().await {
-            Ok(c) => break c,
-            Err(e) => e,
-        };
-        let message = format!("cannot reach the server at {server}: {}", source_chain(&e));
-        if !retry::connect_failed_for_now(&e) {
-            anyhow::bail!("{message}");
-        }
-        if tried >= policy.retries {
-            if tried == 0 {
-                anyhow::bail!("{message}");
-            }
-            anyhow::bail!(
-                "{message}; gave up after {} attempts (--retries {})",
-                tried + 1,
-                policy.retries
-            );
-        }
-        tried += 1;
-        let wait = retry::delay(tried, None, retry::jitter());
-        if start.elapsed() + wait > policy.deadline {
-            anyhow::bail!(
-                "{message}; gave up after {tried} attempts in {:.1} s (--retry-deadline {} s)",
-                start.elapsed().as_secs_f64(),
-                policy.deadline.as_secs_f64()
-            );
-        }
-        eprintln!(
-            "capsubot: {message}; retrying in {:.1} s (retry {tried} of {})",
-            wait.as_secs_f64(),
-            policy.retries
-        );
-        tokio::time::sleep(wait).await;
+    let unreachable = |e: &tonic::transport::Error| {
+        format!("cannot reach the server at {server}: {}", source_chain(e))
+    };
+    let connected = retry::retrying(
+        &policy,
+        |e| {
+            retry::connect_failed_for_now(e).then(|| retry::Retryable {
+                why: unreachable(e),
+                server_delay: None,
+            })
+        },
+        || endpoint.connect(),
+    )
+    .await;
+    let channel = match connected {
+        Ok(c) => c,
+        Err(g) => match g.reason {
+            Some(r) => anyhow::bail!("{}; {r}", unreachable(&g.status)),
+            None => anyhow::bail!("{}", unreachable(&g.status)),
+        },
     };
     let auth = match token {
         Some(t) => Some(

@@ -128,7 +128,7 @@ pub fn delay(n: u32, server_delay: Option<Duration>, jitter: f64) -> Duration {
 }
 
 /// A number in [0, 1) that differs between processes and calls: jitter needs no more.
-pub fn jitter() -> f64 {
+fn jitter() -> f64 {
     use std::sync::atomic::{AtomicU64, Ordering};
     static STATE: AtomicU64 = AtomicU64::new(0);
     let seed = STATE.fetch_add(0x9E37_79B9_7F4A_7C15, Ordering::Relaxed)
@@ -143,10 +143,11 @@ pub fn jitter() -> f64 {
     ((z ^ (z >> 31)) >> 11) as f64 / (1u64 << 53) as f64
 }
 
-/// A call that gave up: the last status and what the waits were.
+/// A call that gave up: its last error (a status, or a connection's error) and why it stopped
+/// waiting.
 #[derive(Debug)]
-pub struct GaveUp {
-    pub status: Status,
+pub struct GaveUp<E = Status> {
+    pub status: E,
     /// Why it stopped retrying, when it had been retrying.
     pub reason: Option<String>,
 }
@@ -157,11 +158,30 @@ pub async fn run<T, F, Fut>(
     policy: &Policy,
     safety: Safety,
     hopeless: impl Fn(&Status) -> bool,
-    mut call: F,
+    call: F,
 ) -> Result<T, GaveUp>
 where
     F: FnMut() -> Fut,
     Fut: Future<Output = Result<T, Status>>,
+{
+    retrying(
+        policy,
+        |s| retryable(s, safety).filter(|_| !hopeless(s)),
+        call,
+    )
+    .await
+}
+
+/// The loop of [`run`] for any error: `classify` says whether (and why) an error is worth
+/// another attempt; the waits and the stop are the policy's.
+pub async fn retrying<T, E, F, Fut>(
+    policy: &Policy,
+    classify: impl Fn(&E) -> Option<Retryable>,
+    mut call: F,
+) -> Result<T, GaveUp<E>>
+where
+    F: FnMut() -> Fut,
+    Fut: Future<Output = Result<T, E>>,
 {
     let start = Instant::now();
     let mut n = 0;
@@ -170,7 +190,7 @@ where
             Ok(v) => return Ok(v),
             Err(s) => s,
         };
-        let Some(r) = retryable(&status, safety).filter(|_| !hopeless(&status)) else {
+        let Some(r) = classify(&status) else {
             return Err(GaveUp {
                 status,
                 reason: None,
